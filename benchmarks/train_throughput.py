@@ -1,0 +1,158 @@
+"""Training throughput: our Lightning training step against a plain PyTorch loop.
+
+For each cell (hidden 100, 1 layer, batch 512, the paper's 25 -> 30 windows of 10 variables)
+and for one and two torch threads, measures training windows per second of
+
+- ours: ``Trainer.fit`` of :class:`NowcastModule` over a :class:`WindowSet` loader (the
+  package's real path: window gathering, MC-dropout masks, Lightning hooks, Adam), and
+- plain: a hand-written eager loop over pre-built batches of the same network
+  (``nn.GRU``/``nn.LSTM``/``nn.RNN`` encoder and decoder, ``nn.Dropout``, ``nn.Linear``, Adam),
+
+side by side, alternating, median of several repeats; and the FLOP bound: training FLOPs per
+window (3 x forward) over the float32 GEMM rate measured in the same run on a
+(512 x 256) @ (256 x 768) product.
+
+    python benchmarks/train_throughput.py [--batches 30] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+import warnings
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from torch import nn
+
+from hpo_nowcast.config import ModelConfig, TrainingConfig
+from hpo_nowcast.model import CELL_TYPES, Seq2Seq
+from hpo_nowcast.training import NowcastModule, make_trainer
+from hpo_nowcast.windows import MinMaxScaler, Segment, WindowSet
+
+GATES = {"rnn": 1, "gru": 3, "lstm": 4}
+VARIABLES, ENCODER, DECODER, HIDDEN, BATCH = 10, 25, 30, 100, 512
+
+
+class PlainSeq2Seq(nn.Module):
+    """The same encoder-decoder written the ordinary way, for reference."""
+
+    def __init__(self, cell: str, dropout: float = 0.2) -> None:
+        super().__init__()
+        kind = CELL_TYPES[cell]
+        self.encoder = kind(VARIABLES, HIDDEN, batch_first=True)
+        self.decoder = kind(HIDDEN, HIDDEN, batch_first=True)
+        self.drop = nn.Dropout(dropout)
+        self.head = nn.Linear(HIDDEN, VARIABLES)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out, state = self.encoder(self.drop(x))
+        z = out[:, -1:, :].expand(-1, DECODER, -1)
+        d, _ = self.decoder(self.drop(z), state)
+        return self.head(self.drop(d))
+
+
+class _Timer(pl.Callback):
+    def __init__(self, warmup: int) -> None:
+        self.warmup, self.start, self.end, self.windows = warmup, 0.0, 0.0, 0
+
+    def on_train_batch_start(self, trainer, module, batch, batch_idx) -> None:
+        if batch_idx == self.warmup:
+            self.start = time.perf_counter()
+
+    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
+        if batch_idx >= self.warmup:
+            self.windows += len(batch[0])
+            self.end = time.perf_counter()
+
+
+def window_set(batches: int) -> WindowSet:
+    samples = batches * BATCH + ENCODER + DECODER - 1
+    rng = np.random.default_rng(0)
+    values = np.cumsum(rng.standard_normal((samples, VARIABLES)), axis=0)
+    scaler = MinMaxScaler.fit(values, tuple(f"v{i}" for i in range(VARIABLES)))
+    names = scaler.variables
+    return WindowSet([Segment("run", 0, values)], scaler, names, names, ENCODER, DECODER)
+
+
+def ours(cell: str, windows: WindowSet, warmup: int) -> float:
+    torch.manual_seed(0)
+    config = ModelConfig(cell=cell, hidden_units=HIDDEN, dropout=0.2)
+    module = NowcastModule(Seq2Seq(VARIABLES, VARIABLES, DECODER, config), 1e-3)
+    timer = _Timer(warmup)
+    trainer = make_trainer(TrainingConfig(max_epochs=1), [timer], progress=False,
+                           limit_val_batches=0)
+    trainer.fit(module, train_dataloaders=windows.loader(BATCH, shuffle=True))
+    return timer.windows / (timer.end - timer.start)
+
+
+def plain(cell: str, batches: list[tuple[torch.Tensor, torch.Tensor]], warmup: int) -> float:
+    torch.manual_seed(0)
+    model = PlainSeq2Seq(cell).train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    loss_fn = nn.MSELoss()
+    windows, start = 0, 0.0
+    for i, (x, y) in enumerate(batches):
+        if i == warmup:
+            start = time.perf_counter()
+        optimizer.zero_grad()
+        loss = loss_fn(model(x), y)
+        loss.backward()
+        optimizer.step()
+        if i >= warmup:
+            windows += len(x)
+    return windows / (time.perf_counter() - start)
+
+
+def gemm_rate(repeats: int = 50) -> float:
+    a, b = torch.randn(512, 256), torch.randn(256, 768)
+    for _ in range(5):
+        a @ b
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * 512 * 256 * 768 * repeats / (time.perf_counter() - start)
+
+
+def training_flops_per_window(cell: str) -> float:
+    g, d, m = GATES[cell], VARIABLES, HIDDEN
+    forward = ENCODER * 2 * g * (d * m + m * m) + DECODER * (2 * g * 2 * m * m + 2 * m * d)
+    return 3 * forward  # backward costs about twice the forward
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batches", type=int, default=30, help="timed batches per measurement")
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    warnings.filterwarnings("ignore")
+    import logging
+
+    logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
+    windows = window_set(args.batches + args.warmup)
+    generator = torch.Generator().manual_seed(0)
+    order = torch.randperm(len(windows), generator=generator).tolist()
+    batches = [windows[order[i : i + BATCH]] for i in range(0, len(order), BATCH)]
+    print("| threads | cell | ours (windows/s) | plain (windows/s) | ours / plain | "
+          "FLOP bound (windows/s) | ours / bound |")
+    print("|---|---|---|---|---|---|---|")
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        rate = gemm_rate()
+        for cell in ("rnn", "gru", "lstm"):
+            ours_runs, plain_runs = [], []
+            for _ in range(args.repeats):
+                ours_runs.append(ours(cell, windows, args.warmup))
+                plain_runs.append(plain(cell, batches, args.warmup))
+            a, b = statistics.median(ours_runs), statistics.median(plain_runs)
+            bound = rate / training_flops_per_window(cell)
+            print(f"| {threads} | {cell} | {a:,.0f} | {b:,.0f} | {a / b:.2f} | {bound:,.0f} | "
+                  f"{a / bound:.2f} |")
+        print(f"| {threads} | GEMM rate | {rate / 1e9:.1f} GFLOP/s | | | | |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,31 @@
+# The default run: the embedded sea-state-7 surrogate of the paper's CFD data set and the
+# paper's best model. Every key is shown with its default; `hpo-nowcast train` without
+# --config uses exactly these values.
+data:
+  source: embedded          # embedded | records (your own files, see hakusan.yaml)
+  surrogate_seed: 5415      # random wave phases of the 8 runs
+  # variables / inputs / targets: default all ten
+  #   wave, surge, sway, heave, roll, pitch, yaw, rudder, ip3, ip5
+  rate_hz: 8.613333333      # 129.2 Hz / 15, as in the paper
+  encoder_steps: 25         # the paper's T (about 18 s); or encoder_seconds
+  decoder_steps: 30         # the paper's T' - T (about 20 s); or decoder_seconds
+  train_stride: 1           # step between training windows
+  split:
+    mode: chronological     # first 70 % of every run trains, next 24 % validates, last 6 % tests
+    fractions: [0.70, 0.24, 0.06]
+    # mode: runs            # or whole runs, by name or 1-based index:
+    # train_runs: [1, 2, 3, 4, 5, 6]
+    # validation_runs: [7]
+    # test_runs: [8]
+model:
+  cell: gru                 # rnn | gru | lstm
+  num_layers: 1
+  hidden_units: 100         # the paper's M
+  dropout: 0.2              # time-locked MC-dropout masks on layer inputs and outputs
+  recurrent_dropout: false  # also mask the recurrent state (slower)
+training:
+  batch_size: 512
+  learning_rate: 0.001
+  max_epochs: 1000
+  patience: 20              # early stopping on the validation loss
+  seed: 0

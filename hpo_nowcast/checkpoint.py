@@ -1,0 +1,122 @@
+"""Self-describing checkpoints that load without unpickling anything.
+
+One ``.safetensors`` file: the weights as tensors and, in its JSON header, our versioned
+metadata (format name and version, the run config, the data description with the scaler,
+variable names, rate and window lengths, and a SHA-256 of the weights). safetensors never
+executes code on load; the digest catches a file whose weights were altered after writing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
+
+from hpo_nowcast.config import RunConfig, config_from_dict
+from hpo_nowcast.errors import CheckpointError, ConfigError
+from hpo_nowcast.model import Seq2Seq
+from hpo_nowcast.windows import MinMaxScaler
+
+FORMAT = "hpo-nowcast-checkpoint"
+VERSION = 1
+_KEY = "hpo_nowcast"
+
+
+@dataclass
+class Checkpoint:
+    """A rebuilt model with everything needed to use it on new data."""
+
+    model: Seq2Seq
+    config: RunConfig
+    data: dict[str, Any]  # as PreparedData.describe(): variables, scaler, rate, windows
+    extra: dict[str, Any]  # free-form results (metrics, training time, provenance)
+
+    @property
+    def scaler(self) -> MinMaxScaler:
+        return MinMaxScaler.from_dict(self.data["scaler"])
+
+
+def save_checkpoint(
+    path: str | Path,
+    model: Seq2Seq,
+    config: RunConfig,
+    data: dict[str, Any],
+    extra: dict[str, Any] | None = None,
+) -> Path:
+    """Write the model and its metadata atomically to ``path`` (a .safetensors file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
+    metadata = {
+        "format": FORMAT,
+        "version": VERSION,
+        "config": config.to_dict(),
+        "data": data,
+        "extra": extra or {},
+        "weights_sha256": _digest(tensors),
+    }
+    temporary = path.with_name(path.name + ".tmp")
+    save_file(tensors, str(temporary), metadata={_KEY: json.dumps(metadata)})
+    os.replace(temporary, path)
+    return path
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    """Rebuild a model from a checkpoint; a foreign or altered file is a CheckpointError."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        with safe_open(str(path), framework="pt") as handle:
+            header = handle.metadata() or {}
+            tensors = {key: handle.get_tensor(key) for key in handle.keys()}
+    except (SafetensorError, OSError, ValueError) as error:
+        raise CheckpointError(
+            f"{path}: not an hpo-nowcast checkpoint (not a safetensors file: {error})"
+        ) from None
+    if _KEY not in header:
+        raise CheckpointError(f"{path}: not an hpo-nowcast checkpoint (no {_KEY} metadata)")
+    try:
+        metadata = json.loads(header[_KEY])
+    except json.JSONDecodeError:
+        raise CheckpointError(f"{path}: damaged metadata (not valid JSON)") from None
+    if metadata.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not an hpo-nowcast checkpoint (format mismatch)")
+    if metadata.get("version") != VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint format version {metadata.get('version')!r}; this hpo-nowcast "
+            f"reads version {VERSION}"
+        )
+    if metadata.get("weights_sha256") != _digest(tensors):
+        raise CheckpointError(
+            f"{path}: the weights do not match their recorded digest (tampered or corrupted)"
+        )
+    try:
+        config = config_from_dict(metadata["config"], source=str(path))
+        data = metadata["data"]
+        model = Seq2Seq(
+            len(data["inputs"]), len(data["targets"]), data["decoder_steps"], config.model
+        )
+        model.load_state_dict(tensors)
+    except (KeyError, TypeError, RuntimeError, ConfigError) as error:
+        raise CheckpointError(f"{path}: inconsistent checkpoint ({error})") from None
+    model.eval()
+    return Checkpoint(model, config, data, metadata.get("extra", {}))
+
+
+def _digest(tensors: dict[str, torch.Tensor]) -> str:
+    digest = hashlib.sha256()
+    for key in sorted(tensors):
+        tensor = tensors[key].contiguous()
+        digest.update(key.encode())
+        digest.update(str(tensor.dtype).encode())
+        digest.update(str(tuple(tensor.shape)).encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()

@@ -1,0 +1,223 @@
+"""The ``hpo-nowcast`` command line: a table of small commands.
+
+Every command is a function ``(args) -> int``. Problems with the user's input
+(:class:`NowcastError`) become one line on stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from datetime import datetime
+from pathlib import Path
+
+from hpo_nowcast.config import CELLS, RunConfig, load_config
+from hpo_nowcast.errors import NowcastError
+
+_logger = logging.getLogger(__name__)
+
+
+def _run_config(args: argparse.Namespace) -> RunConfig:
+    config = load_config(args.config) if args.config else RunConfig()
+    model_changes = {"cell": args.cell} if getattr(args, "cell", None) else {}
+    if model_changes:
+        config = config.replace("model", **model_changes)
+    training_changes = {
+        key: getattr(args, key)
+        for key in ("max_epochs", "seed", "patience", "threads")
+        if getattr(args, key, None) is not None
+    }
+    if training_changes:
+        config = config.replace("training", **training_changes)
+    return config
+
+
+def cmd_data_generate(args: argparse.Namespace) -> int:
+    """Write the embedded surrogate's runs as CSV records, in the format users bring."""
+    import numpy as np
+
+    from hpo_nowcast import seakeeping
+    from hpo_nowcast.records import Record, resample
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = seakeeping.generate(seakeeping.SurrogateConfig(seed=args.seed))
+    for i, values in enumerate(runs):
+        record = Record(f"run{i + 1}", seakeeping.GENERATOR_RATE_HZ, seakeeping.VARIABLES, values)
+        if args.rate_hz is not None:
+            record = resample(record, args.rate_hz)
+        path = out / f"{record.name}.csv"
+        if path.exists() and not args.overwrite:
+            raise NowcastError(f"{path}: exists; pass --overwrite to replace it")
+        time_s = np.arange(len(record.values)) / record.rate_hz
+        header = ",".join(("time",) + record.variables)
+        np.savetxt(
+            path,
+            np.column_stack([time_s, record.values]),
+            delimiter=",",
+            header=header,
+            comments="",
+            fmt="%.8g",
+        )
+        print(f"wrote {path} ({len(record.values)} samples at {record.rate_hz:.4g} Hz)")
+    return 0
+
+
+def cmd_data_stats(args: argparse.Namespace) -> int:
+    """Print the statistics of the embedded surrogate's runs."""
+    from hpo_nowcast import seakeeping
+
+    config = seakeeping.SurrogateConfig(seed=args.seed)
+    started = time.perf_counter()
+    runs = seakeeping.generate(config)
+    seconds = time.perf_counter() - started
+    table = seakeeping.statistics_table(runs, config.rate_hz)
+    total = sum(len(r) for r in runs) / config.rate_hz
+    print(
+        f"{len(runs)} runs, {total:.1f} s in all at {config.rate_hz:g} Hz "
+        f"(loaded or generated in {seconds:.1f} s); natural roll period "
+        f"{seakeeping.natural_roll_period_s(config.hull):.2f} s"
+    )
+    print(_markdown(table))
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train one network and report its NRMSE next to persistence and the linear map."""
+    from hpo_nowcast.checkpoint import save_checkpoint
+    from hpo_nowcast.model import Seq2Seq, parameter_count
+    from hpo_nowcast.training import format_table, nrmse_table, train
+    from hpo_nowcast.windows import prepare_data
+
+    config = _run_config(args)
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out) if args.out else Path("runs") / "train" / f"{config.model.cell}-{stamp}"
+    checkpoint_path = out / "model.safetensors"
+    if checkpoint_path.exists():
+        raise NowcastError(f"{checkpoint_path}: exists; choose another --out")
+    data = prepare_data(config.data)
+    m, t = config.model, config.training
+    print(
+        f"data: {len(data.runs)} runs at {config.data.rate_hz:.4g} Hz, windows "
+        f"{data.config.encoder_length} -> {data.config.decoder_length} steps; "
+        f"train/validation/test windows {len(data.train)}/{len(data.validation)}/"
+        f"{len(data.test)}; inputs {len(data.inputs)}, targets {len(data.targets)}"
+    )
+    probe = Seq2Seq(len(data.inputs), len(data.targets), data.config.decoder_length, m)
+    print(
+        f"model: {m.cell.upper()}, {m.num_layers} layer(s) x {m.hidden_units} units, dropout "
+        f"{m.dropout}, {parameter_count(probe)} parameters; batch {t.batch_size}, lr "
+        f"{t.learning_rate:g}, at most {t.max_epochs} epochs, patience {t.patience}, seed {t.seed}"
+    )
+    result = train(config, data, progress=not args.no_progress)
+    table = nrmse_table(result.model, data)
+    out.mkdir(parents=True, exist_ok=True)
+    extra = {
+        "best_val_loss": result.best_val_loss,
+        "best_epoch": result.best_epoch,
+        "epochs": result.epochs,
+        "train_seconds": result.seconds,
+        "seconds_per_epoch": result.seconds_per_epoch,
+        "created": stamp,
+    }
+    save_checkpoint(checkpoint_path, result.model, config, data.describe(), extra)
+    table.to_csv(out / "nrmse.csv")
+    markdown = format_table(table)
+    (out / "nrmse.md").write_text(markdown + "\n")
+    print(
+        f"trained {result.epochs} epochs in {result.seconds:.1f} s "
+        f"({result.seconds_per_epoch:.2f} s per epoch); best validation loss "
+        f"{result.best_val_loss:.5f} at epoch {result.best_epoch + 1}"
+        + ("; stopped early" if result.stopped_early else "")
+    )
+    print("NRMSE (the paper's definition; dropout off):")
+    print(markdown)
+    print(f"checkpoint: {checkpoint_path}")
+    return 0
+
+
+def _markdown(frame) -> str:
+    """A DataFrame as a Markdown table (numbers to 3 decimals)."""
+    rows = [
+        [str(index)] + [f"{v:.3f}" if isinstance(v, float) else str(v) for v in row]
+        for index, row in zip(frame.index, frame.itertuples(index=False), strict=True)
+    ]
+    header = [frame.index.name or ""] + [str(c) for c in frame.columns]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hpo-nowcast",
+        description="Hyperparameter studies for recurrent seq2seq ship-motion nowcasting.",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    data = commands.add_parser("data", help="the embedded sea-state-7 data set")
+    data_commands = data.add_subparsers(dest="data_command", required=True)
+    generate = data_commands.add_parser(
+        "generate", help="write the surrogate's runs as CSV records (the users' format)"
+    )
+    generate.add_argument("--out", required=True, help="folder for run1.csv .. run8.csv")
+    generate.add_argument("--seed", type=int, default=5415, help="random phases (5415)")
+    generate.add_argument(
+        "--rate-hz",
+        type=float,
+        default=None,
+        help="down-sample (causally) to this rate; default: 129.2 Hz as generated",
+    )
+    generate.add_argument("--overwrite", action="store_true", help="replace existing files")
+    stats = data_commands.add_parser("stats", help="print the surrogate's statistics")
+    stats.add_argument("--seed", type=int, default=5415)
+
+    train = commands.add_parser("train", help="train one network and report its NRMSE")
+    train.add_argument("--cell", choices=CELLS, help="recurrent cell (default: the config's)")
+    train.add_argument(
+        "--config", help="YAML run config (default: embedded data, paper's best model)"
+    )
+    train.add_argument("--max-epochs", type=int, help="at most this many epochs (1000)")
+    train.add_argument("--patience", type=int, help="early-stopping patience in epochs (20)")
+    train.add_argument("--seed", type=int, help="training seed (0)")
+    train.add_argument("--threads", type=int, help="torch threads (torch's default)")
+    train.add_argument("--out", help="output folder (default runs/train/<cell>-<time>)")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+_COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
+    "data generate": cmd_data_generate,
+    "data stats": cmd_data_stats,
+    "train": cmd_train,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``hpo-nowcast`` script."""
+    args = _parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    for noisy in ("lightning.pytorch", "lightning.fabric", "lightning"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", message=".*does not have many workers.*")
+    warnings.filterwarnings("ignore", message=".*LeafSpec.*")
+    try:
+        key = " ".join(filter(None, (args.command, getattr(args, "data_command", None))))
+        return _COMMANDS[key](args)
+    except NowcastError as error:
+        print(f"hpo-nowcast: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("hpo-nowcast: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,298 @@
+"""Typed configuration for data, model and training: YAML in, validated frozen dataclasses out.
+
+YAML is turned into dataclasses once, here, at the edge. Unknown keys, wrong types and values
+out of range raise :class:`ConfigError` naming the file and the dotted key
+(``configs/x.yaml: data.encoder_steps: ...``). Nothing past this module reads raw dicts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from hpo_nowcast.errors import ConfigError
+
+#: The embedded surrogate is generated at 129.2 Hz and decimated by 15, as in the paper.
+EMBEDDED_RATE_HZ = 129.2 / 15
+
+Cell = Literal["rnn", "gru", "lstm"]
+CELLS: tuple[str, ...] = typing.get_args(Cell)
+
+
+@dataclass(frozen=True)
+class RecordsConfig:
+    """Where users' own records are and how their columns map to variables."""
+
+    files: tuple[str, ...] = ()  # one CSV or Parquet file per run; relative to the config file
+    folder: str | None = None  # or every *.csv / *.parquet in this folder, sorted by name
+    time_column: str | None = "time"  # seconds; None when the file has no time column
+    sample_rate_hz: float | None = None  # the declared rate of files without a time column
+    columns: dict[str, str] = field(default_factory=dict)  # file column -> variable name
+
+    def __post_init__(self) -> None:
+        if not self.files and self.folder is None:
+            raise ConfigError("data.records: give 'files' (a list) or 'folder'")
+        if self.files and self.folder is not None:
+            raise ConfigError("data.records: give either 'files' or 'folder', not both")
+        if self.sample_rate_hz is not None and self.sample_rate_hz <= 0:
+            raise ConfigError("data.records.sample_rate_hz: must be positive")
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    """How runs are split into training, validation and test parts without leakage.
+
+    ``chronological`` cuts every run in time: its first 70 % trains, the next 24 % validates,
+    the last 6 % tests (the paper's 70/24/6; it does not say how it split). ``runs`` assigns
+    whole runs by name or 1-based index (for example 6/1/1 of the 8 embedded runs).
+    """
+
+    mode: Literal["chronological", "runs"] = "chronological"
+    fractions: tuple[float, float, float] = (0.70, 0.24, 0.06)
+    train_runs: tuple[str, ...] = ()
+    validation_runs: tuple[str, ...] = ()
+    test_runs: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if any(f <= 0 for f in self.fractions) or abs(sum(self.fractions) - 1) > 1e-6:
+            raise ConfigError("data.split.fractions: three positive numbers that sum to 1")
+        named = (self.train_runs, self.validation_runs, self.test_runs)
+        if self.mode == "runs" and not all(named):
+            raise ConfigError(
+                "data.split: mode 'runs' needs train_runs, validation_runs and test_runs"
+            )
+        if self.mode == "chronological" and any(named):
+            raise ConfigError("data.split: *_runs lists need mode: runs")
+        flat = [str(r) for group in named for r in group]
+        if len(flat) != len(set(flat)):
+            raise ConfigError("data.split: a run is listed in more than one part")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """The records, the variables, the model's sampling rate and the window lengths.
+
+    Window lengths (the paper's T = 25 observed steps and T' - T = 30 predicted steps) are
+    given either in steps or in seconds at ``rate_hz``, never both.
+    """
+
+    source: Literal["embedded", "records"] = "embedded"
+    records: RecordsConfig | None = None
+    surrogate_seed: int = 5415  # the embedded surrogate's random phases
+    variables: tuple[str, ...] | None = None  # variables to keep; default: all in the records
+    inputs: tuple[str, ...] | None = None  # default: all variables
+    targets: tuple[str, ...] | None = None  # default: all variables
+    rate_hz: float = EMBEDDED_RATE_HZ  # the model's rate; faster records are down-sampled
+    encoder_steps: int | None = None
+    encoder_seconds: float | None = None
+    decoder_steps: int | None = None
+    decoder_seconds: float | None = None
+    train_stride: int = 1  # step between consecutive training windows
+    split: SplitConfig = field(default_factory=SplitConfig)
+
+    def __post_init__(self) -> None:
+        if self.source == "records" and self.records is None:
+            raise ConfigError("data.records: required when data.source is 'records'")
+        if self.source == "embedded" and self.records is not None:
+            raise ConfigError("data.records: only with data.source: records")
+        if self.rate_hz <= 0:
+            raise ConfigError("data.rate_hz: must be positive")
+        if self.train_stride < 1:
+            raise ConfigError("data.train_stride: must be at least 1")
+        for name in ("encoder", "decoder"):
+            steps, seconds = getattr(self, f"{name}_steps"), getattr(self, f"{name}_seconds")
+            if steps is not None and seconds is not None:
+                raise ConfigError(f"data: give {name}_steps or {name}_seconds, not both")
+            if (steps is not None and steps < 1) or (seconds is not None and seconds <= 0):
+                raise ConfigError(f"data.{name}_*: must be positive")
+            if self._steps(steps, seconds, 1) < 1:
+                raise ConfigError(f"data.{name}_seconds: shorter than one step at rate_hz")
+        for key in ("variables", "inputs", "targets"):
+            names = getattr(self, key)
+            if names is not None and (not names or len(names) != len(set(names))):
+                raise ConfigError(f"data.{key}: a non-empty list without repeats")
+
+    def _steps(self, steps: int | None, seconds: float | None, default: int) -> int:
+        if steps is not None:
+            return steps
+        if seconds is not None:
+            return round(seconds * self.rate_hz)
+        return default
+
+    @property
+    def encoder_length(self) -> int:
+        """Observed steps per window (the paper's T; 25 by default)."""
+        return self._steps(self.encoder_steps, self.encoder_seconds, 25)
+
+    @property
+    def decoder_length(self) -> int:
+        """Predicted steps per window (the paper's T' - T; 30 by default)."""
+        return self._steps(self.decoder_steps, self.decoder_seconds, 30)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The seq2seq network: cell type, depth, width and dropout (the paper's grid axes)."""
+
+    cell: Cell = "gru"
+    num_layers: int = 1
+    hidden_units: int = 100  # the paper's M
+    dropout: float = 0.2  # time-locked masks on every layer's inputs and on the outputs
+    recurrent_dropout: bool = False  # also mask the state carried between steps (slower)
+
+    def __post_init__(self) -> None:
+        if self.num_layers < 1:
+            raise ConfigError("model.num_layers: must be at least 1")
+        if self.hidden_units < 1:
+            raise ConfigError("model.hidden_units: must be at least 1")
+        if not 0 <= self.dropout < 1:
+            raise ConfigError("model.dropout: must be in [0, 1)")
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """Optimisation: the paper's Adam, batch 512, early stopping and at most 1000 epochs."""
+
+    batch_size: int = 512
+    learning_rate: float = 1e-3
+    max_epochs: int = 1000
+    patience: int = 20  # epochs without a better validation loss before stopping
+    seed: int = 0
+    threads: int | None = None  # torch intra-op threads; None keeps torch's default
+
+    def __post_init__(self) -> None:
+        for key in ("batch_size", "max_epochs", "patience"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"training.{key}: must be at least 1")
+        if self.learning_rate <= 0:
+            raise ConfigError("training.learning_rate: must be positive")
+        if self.threads is not None and self.threads < 1:
+            raise ConfigError("training.threads: must be at least 1")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything one training run needs."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+
+    def replace(self, section: str, **changes: Any) -> RunConfig:
+        """A copy with some fields of one section changed (validated again)."""
+        try:
+            new = dataclasses.replace(getattr(self, section), **changes)
+        except ConfigError as error:
+            raise ConfigError(f"{section}: {error}") from None
+        return dataclasses.replace(self, **{section: new})
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready form (tuples become lists); :func:`config_from_dict` reverses it."""
+        return _plain(dataclasses.asdict(self))
+
+
+def load_config(path: str | Path) -> RunConfig:
+    """Read a YAML run configuration; relative record paths resolve against its folder."""
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except yaml.YAMLError as error:
+        raise ConfigError(f"{path}: not valid YAML ({error})") from None
+    config = config_from_dict(raw or {}, source=str(path))
+    records = config.data.records
+    if records is None:
+        return config
+    base = path.parent
+    resolved = dataclasses.replace(
+        records,
+        files=tuple(str(base / f) for f in records.files),
+        folder=None if records.folder is None else str(base / records.folder),
+    )
+    return dataclasses.replace(config, data=dataclasses.replace(config.data, records=resolved))
+
+
+def config_from_dict(raw: dict[str, Any], source: str = "config") -> RunConfig:
+    """Validate a nested mapping into a :class:`RunConfig`; errors name ``source`` and the key."""
+    try:
+        return _build(RunConfig, raw, "")
+    except ConfigError as error:
+        raise ConfigError(f"{source}: {error}") from None
+
+
+def _build(cls: type, raw: Any, where: str) -> Any:
+    """Build dataclass ``cls`` from ``raw``, checking keys and types field by field."""
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{where or 'top level'}: expected a mapping, got {raw!r}")
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise ConfigError(f"unknown key '{where}{unknown[0]}' (known: {', '.join(sorted(known))})")
+    values = {key: _convert(hints[key], value, f"{where}{key}") for key, value in raw.items()}
+    try:
+        return cls(**values)
+    except ConfigError as error:
+        raise ConfigError(str(error)) from None
+
+
+def _convert(hint: Any, value: Any, key: str) -> Any:
+    """Check one value against its type hint and convert lists to tuples."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _convert(inner, value, key)
+    if dataclasses.is_dataclass(hint):
+        return _build(hint, value, f"{key}.")
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(f"{key}: {value!r} is not one of {', '.join(map(str, args))}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        item_hints = [args[0]] * len(value) if args[-1] is Ellipsis else list(args)
+        if len(item_hints) != len(value):
+            raise ConfigError(f"{key}: expected {len(item_hints)} items, got {len(value)}")
+        return tuple(
+            _convert(h, v, f"{key}[{i}]")
+            for i, (h, v) in enumerate(zip(item_hints, value, strict=True))
+        )
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a mapping, got {value!r}")
+        return {str(k): _convert(args[1], v, f"{key}.{k}") for k, v in value.items()}
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if isinstance(value, bool) or not isinstance(value, str | int):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return str(value)
+    raise TypeError(f"unsupported config type {hint!r} at {key}")  # a bug, not user input
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return value

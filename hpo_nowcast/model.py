@@ -1,0 +1,149 @@
+"""The one encoder-decoder network, with the recurrent cell (RNN, GRU, LSTM) as a parameter.
+
+The encoder reads x_1 .. x_T; the decoder starts from the encoder's final states and is fed
+the encoder's last output z_T at each of its T' - T steps; a linear head maps each decoder
+output to the K targets (the paper's f_t = W_zf z_t). See the paper's section 2.
+
+Dropout here is Monte Carlo dropout (Gal and Ghahramani), explicit and separate from torch's
+``nn.GRU(dropout=...)``, which acts only between stacked layers and only in training mode:
+
+- default: *time-locked* masks, one per window and per realization, the same at every time
+  step, on the input of every encoder and decoder layer and on the decoder output before the
+  head. They act with one layer too.
+- ``recurrent_dropout=True`` also masks the state carried into every step (one mask per
+  window and layer, time-locked). The layers then run step by step, which is slower.
+
+Dropout is active while training and, for Monte Carlo sampling, whenever ``mc_dropout`` is
+set, whatever ``model.training`` says. Masks are drawn per realization, or passed in
+explicitly so that another implementation (an exported model) can be checked mask for mask.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from hpo_nowcast.config import ModelConfig
+
+CELL_TYPES: dict[str, type[nn.RNNBase]] = {"rnn": nn.RNN, "gru": nn.GRU, "lstm": nn.LSTM}
+
+Masks = dict[str, torch.Tensor]
+State = torch.Tensor | tuple[torch.Tensor, torch.Tensor]
+
+
+class Seq2Seq(nn.Module):
+    """Encoder-decoder recurrent network mapping (batch, T, D) windows to (batch, T', K)."""
+
+    def __init__(
+        self, input_size: int, output_size: int, decoder_steps: int, config: ModelConfig
+    ) -> None:
+        super().__init__()
+        self.config = config
+        self.input_size, self.output_size = input_size, output_size
+        self.decoder_steps = decoder_steps
+        cell, hidden = CELL_TYPES[config.cell], config.hidden_units
+        self.encoder = nn.ModuleList(
+            cell(input_size if i == 0 else hidden, hidden, batch_first=True)
+            for i in range(config.num_layers)
+        )
+        self.decoder = nn.ModuleList(
+            cell(hidden, hidden, batch_first=True) for _ in range(config.num_layers)
+        )
+        self.head = nn.Linear(hidden, output_size)
+        self.mc_dropout = False  # the switch that keeps dropout on at inference
+
+    @property
+    def dropout_active(self) -> bool:
+        return self.config.dropout > 0 and (self.training or self.mc_dropout)
+
+    def mask_shapes(self, batch: int) -> dict[str, tuple[int, int]]:
+        """Name and shape of every dropout mask for ``batch`` windows (realizations)."""
+        hidden = self.config.hidden_units
+        shapes = {}
+        for i in range(self.config.num_layers):
+            shapes[f"encoder_input.{i}"] = (batch, self.input_size if i == 0 else hidden)
+            shapes[f"decoder_input.{i}"] = (batch, hidden)
+            if self.config.recurrent_dropout:
+                shapes[f"encoder_state.{i}"] = (batch, hidden)
+                shapes[f"decoder_state.{i}"] = (batch, hidden)
+        shapes["output"] = (batch, hidden)
+        return shapes
+
+    def draw_masks(self, batch: int, generator: torch.Generator | None = None) -> Masks:
+        """Fresh inverted-dropout masks (0 or 1 / (1 - p)) for ``batch`` windows."""
+        keep = 1 - self.config.dropout
+        return {
+            name: torch.bernoulli(torch.full(shape, keep), generator=generator) / keep
+            for name, shape in self.mask_shapes(batch).items()
+        }
+
+    def forward(self, x: torch.Tensor, masks: Masks | None = None) -> torch.Tensor:
+        """Predict (batch, T', K) from (batch, T, D); masks drawn here if dropout is active."""
+        if masks is None and self.dropout_active:
+            masks = self.draw_masks(x.shape[0])
+        states = []
+        h = x
+        for i, layer in enumerate(self.encoder):
+            h, state = self._run(
+                layer, _masked(h, masks, f"encoder_input.{i}"), None, masks, f"encoder_state.{i}"
+            )
+            states.append(state)
+        z_last = h[:, -1:, :]  # (batch, 1, hidden): z_T, fed at every decoder step
+        d = z_last.expand(-1, self.decoder_steps, -1)
+        for i, layer in enumerate(self.decoder):
+            d, _ = self._run(
+                layer,
+                _masked(d, masks, f"decoder_input.{i}"),
+                states[i],
+                masks,
+                f"decoder_state.{i}",
+            )
+        return self.head(_masked(d, masks, "output"))  # (batch, T', K)
+
+    def sample(
+        self, x: torch.Tensor, samples: int, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """``samples`` realizations (samples, batch, T', K) in one batched forward pass.
+
+        Each realization of each window gets its own masks when dropout is active; with the
+        switch off (and not training) all realizations are the same deterministic output.
+        """
+        batch = x.shape[0]
+        repeated = x.repeat(samples, 1, 1)  # (samples * batch, T, D), realization-major
+        masks = self.draw_masks(len(repeated), generator) if self.dropout_active else None
+        out = self.forward(repeated, masks)
+        return out.view(samples, batch, self.decoder_steps, self.output_size)
+
+    def _run(
+        self,
+        layer: nn.RNNBase,
+        inputs: torch.Tensor,
+        state: State | None,
+        masks: Masks | None,
+        state_mask_name: str,
+    ) -> tuple[torch.Tensor, State]:
+        state_mask = None if masks is None else masks.get(state_mask_name)
+        if state_mask is None:
+            return layer(inputs, state)
+        # Step by step, masking the state carried into each step (h only, for the LSTM).
+        outputs = []
+        for t in range(inputs.shape[1]):
+            if state is not None:
+                state = _mask_state(state, state_mask)
+            out, state = layer(inputs[:, t : t + 1], state)
+            outputs.append(out)
+        return torch.cat(outputs, dim=1), state
+
+
+def _masked(h: torch.Tensor, masks: Masks | None, name: str) -> torch.Tensor:
+    return h if masks is None else h * masks[name][:, None, :]
+
+
+def _mask_state(state: State, mask: torch.Tensor) -> State:
+    if isinstance(state, tuple):  # LSTM (h, c): mask the hidden state, keep the cell memory
+        return state[0] * mask[None], state[1]
+    return state * mask[None]
+
+
+def parameter_count(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

@@ -1,0 +1,300 @@
+"""Runs as records: read users' CSV/Parquet files, validate them, down-sample them causally.
+
+A record is one run: a uniformly sampled multivariate time series. Users bring one CSV or
+Parquet file per run (a header row; a ``time`` column in seconds, or a declared sample rate);
+the embedded sea-state-7 surrogate produces the same records, so both go through one path.
+
+Down-sampling to the model's rate uses :class:`CausalResampler`: a causal Butterworth low-pass
+(no sample of the future leaks into an encoder window) followed by picking, for each output
+instant, the latest input sample at or before it. The filter keeps its state between blocks,
+so a replayed record and a live stream pushed sample by sample give identical outputs.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy import signal
+
+from hpo_nowcast.config import DataConfig, RecordsConfig
+from hpo_nowcast.errors import RecordError
+
+_logger = logging.getLogger(__name__)
+
+#: Relative tolerance on the sampling interval before a time column counts as non-uniform.
+TIME_JITTER_TOLERANCE = 0.01
+#: Rates within this relative distance count as equal (no resampling).
+RATE_TOLERANCE = 1e-3
+#: Order and cutoff (fraction of the output Nyquist frequency) of the anti-aliasing filter.
+FILTER_ORDER = 8
+FILTER_CUTOFF = 0.8
+
+
+@dataclass(frozen=True)
+class Record:
+    """One run: ``values[i, j]`` is variable ``variables[j]`` at time ``i / rate_hz``."""
+
+    name: str
+    rate_hz: float
+    variables: tuple[str, ...]
+    values: np.ndarray  # (samples, variables), float64, physical units
+
+    def select(self, variables: tuple[str, ...]) -> Record:
+        """The same run restricted to (and ordered as) ``variables``."""
+        index = [self.variables.index(v) for v in variables]
+        return Record(self.name, self.rate_hz, variables, self.values[:, index])
+
+
+class CausalResampler:
+    """Stateful causal down-sampler from ``input_rate_hz`` to ``output_rate_hz``.
+
+    Output sample k stands for time k / output_rate_hz after the first input sample; its
+    value is the low-passed input at the latest input sample at or before that instant.
+    """
+
+    def __init__(self, input_rate_hz: float, output_rate_hz: float, channels: int) -> None:
+        if input_rate_hz < output_rate_hz * (1 - RATE_TOLERANCE):
+            raise RecordError(
+                f"cannot up-sample from {input_rate_hz:g} Hz to {output_rate_hz:g} Hz"
+            )
+        self.input_rate_hz = input_rate_hz
+        self.output_rate_hz = output_rate_hz
+        self.channels = channels
+        self.passthrough = abs(input_rate_hz / output_rate_hz - 1) <= RATE_TOLERANCE
+        cutoff = FILTER_CUTOFF * output_rate_hz / input_rate_hz  # of the input Nyquist
+        self._sos = signal.butter(FILTER_ORDER, cutoff, output="sos")
+        self._state: np.ndarray | None = None
+        self._consumed = 0  # input samples seen so far
+        self._emitted = 0  # output samples produced so far
+
+    def push(self, block: np.ndarray) -> np.ndarray:
+        """Feed input samples ``(n, channels)``; return the output samples now complete."""
+        block = np.asarray(block, dtype=float).reshape(-1, self.channels)
+        if self.passthrough or len(block) == 0:
+            self._consumed += len(block)
+            return block
+        if self._state is None:
+            # Start in steady state at the first sample, so there is no start-up transient.
+            self._state = signal.sosfilt_zi(self._sos)[:, :, None] * block[0]
+        filtered, self._state = signal.sosfilt(self._sos, block, axis=0, zi=self._state)
+        first, end = self._consumed, self._consumed + len(block)
+        self._consumed = end
+        ratio = self.input_rate_hz / self.output_rate_hz
+        picks = []
+        while True:
+            index = int(np.floor(self._emitted * ratio + 1e-9))
+            if index >= end:
+                break
+            picks.append(index - first)
+            self._emitted += 1
+        return filtered[picks]
+
+
+def resample(record: Record, rate_hz: float) -> Record:
+    """Down-sample a whole record causally (the same filter a live stream goes through)."""
+    if record.rate_hz < rate_hz * (1 - RATE_TOLERANCE):
+        raise RecordError(
+            f"{record.name}: sampled at {record.rate_hz:g} Hz, slower than the model's rate "
+            f"{rate_hz:g} Hz; records are never up-sampled: set data.rate_hz to "
+            f"{record.rate_hz:g} or lower in the config"
+        )
+    resampler = CausalResampler(record.rate_hz, rate_hz, len(record.variables))
+    if resampler.passthrough:
+        return record
+    return Record(record.name, rate_hz, record.variables, resampler.push(record.values))
+
+
+def load_records(data: DataConfig) -> list[Record]:
+    """All runs of a data config at the model's rate, restricted to the variables it uses."""
+    if data.source == "embedded":
+        from hpo_nowcast import seakeeping
+
+        runs = seakeeping.generate(seakeeping.SurrogateConfig(seed=data.surrogate_seed))
+        raw = [
+            Record(f"run{i + 1}", seakeeping.GENERATOR_RATE_HZ, seakeeping.VARIABLES, values)
+            for i, values in enumerate(runs)
+        ]
+        available = seakeeping.VARIABLES
+    else:
+        assert data.records is not None
+        paths = record_paths(data.records)
+        raw = [read_record(p, data.records) for p in paths]
+        available = raw[0].variables
+        for record in raw[1:]:
+            if set(record.variables) != set(available):
+                raise RecordError(
+                    f"{record.name}: variables {sorted(record.variables)} differ from "
+                    f"{raw[0].name}'s {sorted(available)}"
+                )
+    variables = used_variables(data, available)
+    return [resample(r.select(variables), data.rate_hz) for r in raw]
+
+
+def used_variables(data: DataConfig, available: tuple[str, ...]) -> tuple[str, ...]:
+    """The variables a config keeps, in record order; unknown names are errors."""
+    for key in ("variables", "inputs", "targets"):
+        for name in getattr(data, key) or ():
+            if name not in available:
+                raise RecordError(
+                    f"data.{key}: unknown variable '{name}' (the records have: "
+                    f"{', '.join(available)})"
+                )
+    keep = set(data.variables or available)
+    if data.variables is None and (data.inputs or data.targets):
+        keep = set(data.inputs or available) | set(data.targets or available)
+    for key in ("inputs", "targets"):
+        outside = set(getattr(data, key) or ()) - keep
+        if outside:
+            raise RecordError(f"data.{key}: {sorted(outside)} not in data.variables")
+    return tuple(v for v in available if v in keep)
+
+
+def record_paths(records: RecordsConfig) -> list[Path]:
+    """The files a records config names, in run order."""
+    if records.folder is not None:
+        folder = Path(records.folder)
+        if not folder.is_dir():
+            raise RecordError(f"{folder}: no such folder")
+        paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".csv", ".parquet"))
+        if not paths:
+            raise RecordError(f"{folder}: no .csv or .parquet files")
+        return paths
+    return [Path(f) for f in records.files]
+
+
+def read_record(path: Path, records: RecordsConfig) -> Record:
+    """Read and validate one run file; every problem is a one-line :class:`RecordError`."""
+    frame = _read_table(path)
+    header = list(frame.columns)
+    renamed = [records.columns.get(c, c) for c in header]
+    for column in records.columns:
+        if column not in header:
+            raise RecordError(
+                f"{path}: missing column '{column}' (named in data.records.columns; "
+                f"the file has: {', '.join(header)})"
+            )
+    seen: dict[str, str] = {}
+    for column, name in zip(header, renamed, strict=True):
+        if name in seen:
+            raise RecordError(
+                f"{path}: duplicate column '{name}'"
+                + (f" (from '{seen[name]}' and '{column}')" if seen[name] != column else "")
+            )
+        seen[name] = column
+    frame.columns = renamed
+    if len(frame) == 0:
+        raise RecordError(f"{path}: empty file (a header but no rows)")
+    numeric = {name: _numeric_column(frame[name], path, seen[name]) for name in renamed}
+    time_name = records.time_column
+    if time_name is not None and time_name in numeric:
+        rate = _rate_from_time(numeric.pop(time_name), path, time_name)
+        if records.sample_rate_hz is not None and abs(rate / records.sample_rate_hz - 1) > 0.01:
+            raise RecordError(
+                f"{path}: column '{time_name}' gives {rate:g} Hz but "
+                f"data.records.sample_rate_hz says {records.sample_rate_hz:g}"
+            )
+    elif records.sample_rate_hz is not None:
+        rate = records.sample_rate_hz
+    else:
+        raise RecordError(
+            f"{path}: no '{time_name}' column and no data.records.sample_rate_hz declared"
+        )
+    if not numeric:
+        raise RecordError(f"{path}: no variable columns besides time")
+    values = np.column_stack(list(numeric.values()))
+    return Record(path.stem, rate, tuple(numeric), values)
+
+
+def _read_table(path: Path) -> pd.DataFrame:
+    if not path.is_file():
+        raise RecordError(f"{path}: no such file")
+    if path.stat().st_size == 0:
+        raise RecordError(f"{path}: empty file")
+    suffix = path.suffix.lower()
+    if suffix == ".parquet":
+        return _read_parquet(path)
+    if suffix != ".csv":
+        raise RecordError(f"{path}: unsupported file type '{suffix}' (use .csv or .parquet)")
+    with path.open(newline="") as handle:
+        header = next(csv.reader(handle), [])
+    if not any(h.strip() for h in header):
+        raise RecordError(f"{path}: empty file (no header row)")
+    _check_unique(header, path)
+    try:
+        # Read as text: numeric parsing happens per column so errors can name the row.
+        return pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
+    except (pd.errors.ParserError, UnicodeDecodeError) as error:
+        raise RecordError(f"{path}: not a readable CSV file ({error})") from None
+
+
+def _read_parquet(path: Path) -> pd.DataFrame:
+    try:
+        import pyarrow.parquet as pq
+    except ImportError:
+        raise RecordError(
+            f"{path}: reading Parquet needs pyarrow: pip install 'hpo-nowcast[parquet]'"
+        ) from None
+    try:
+        table = pq.read_table(path)
+    except Exception as error:  # pyarrow raises several types for a broken file
+        raise RecordError(f"{path}: not a readable Parquet file ({error})") from None
+    _check_unique(table.column_names, path)
+    return table.to_pandas()
+
+
+def _check_unique(header: list[str], path: Path) -> None:
+    seen = set()
+    for name in header:
+        if name in seen:
+            raise RecordError(f"{path}: duplicate column '{name}'")
+        seen.add(name)
+
+
+def _numeric_column(column: pd.Series, path: Path, name: str) -> np.ndarray:
+    """A column as float64; the first bad cell is reported with its row in the file."""
+    if pd.api.types.is_numeric_dtype(column.dtype) and not pd.api.types.is_bool_dtype(column.dtype):
+        values = column.to_numpy(dtype=float)
+    else:
+        text = column.astype(str).str.strip()
+        values = pd.to_numeric(text, errors="coerce").to_numpy(dtype=float)
+        unparsed = np.isnan(values) & ~text.str.lower().isin(["nan", ""]).to_numpy()
+        if unparsed.any():
+            row = int(np.argmax(unparsed))
+            raise RecordError(
+                f"{path}: column '{name}', row {row + 2}: non-numeric value {text.iloc[row]!r}"
+            )
+    bad = ~np.isfinite(values)
+    if bad.any():
+        row = int(np.argmax(bad))
+        what = "NaN or empty" if np.isnan(values[row]) else "infinite"
+        raise RecordError(f"{path}: column '{name}', row {row + 2}: {what} value")
+    return values
+
+
+def _rate_from_time(time: np.ndarray, path: Path, name: str) -> float:
+    """The sample rate of a strictly increasing, uniform time column (seconds)."""
+    if len(time) < 2:
+        raise RecordError(f"{path}: column '{name}' has one row; cannot tell the rate")
+    step = np.diff(time)
+    not_increasing = step <= 0
+    if not_increasing.any():
+        row = int(np.argmax(not_increasing)) + 1
+        raise RecordError(
+            f"{path}: column '{name}', row {row + 2}: time not strictly increasing "
+            f"({time[row - 1]:g} then {time[row]:g})"
+        )
+    period = float(np.median(step))
+    off = np.abs(step - period) > TIME_JITTER_TOLERANCE * period
+    if off.any():
+        row = int(np.argmax(off)) + 1
+        raise RecordError(
+            f"{path}: column '{name}', row {row + 2}: time step {step[row - 1]:g} s differs "
+            f"from the typical {period:g} s by more than {TIME_JITTER_TOLERANCE:.0%} "
+            "(a gap or non-uniform sampling)"
+        )
+    return 1.0 / period

@@ -1,0 +1,231 @@
+"""Training: the thin LightningModule around :class:`Seq2Seq`, the trainer, and evaluation.
+
+The loss is the paper's eq. (1): the mean squared error on targets scaled to [-1, 1],
+unweighted over variables and steps. Adam, batch 512, early stopping on the validation loss,
+at most 1000 epochs; the weights of the best validation epoch are restored at the end.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import lightning.pytorch as pl
+import numpy as np
+import pandas as pd
+import torch
+from lightning.pytorch.callbacks import Callback, EarlyStopping
+from torch import nn
+
+from hpo_nowcast.baselines import LinearBaseline, persistence
+from hpo_nowcast.config import RunConfig, TrainingConfig
+from hpo_nowcast.metrics import nrmse
+from hpo_nowcast.model import Seq2Seq
+from hpo_nowcast.windows import PreparedData, WindowSet
+
+_logger = logging.getLogger(__name__)
+
+
+class NowcastModule(pl.LightningModule):
+    """Trains a :class:`Seq2Seq` on scaled windows with MSE and Adam."""
+
+    def __init__(self, model: Seq2Seq, learning_rate: float) -> None:
+        super().__init__()
+        self.model = model
+        self.learning_rate = learning_rate
+        self.loss = nn.MSELoss()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.model(x)
+
+    def training_step(self, batch: tuple[torch.Tensor, torch.Tensor], batch_index: int):
+        x, y = batch
+        loss = self.loss(self.model(x), y)
+        self.log("train_loss", loss, on_step=False, on_epoch=True, prog_bar=True, batch_size=len(x))
+        return loss
+
+    def validation_step(self, batch: tuple[torch.Tensor, torch.Tensor], batch_index: int):
+        x, y = batch
+        loss = self.loss(self.model(x), y)
+        self.log("val_loss", loss, on_step=False, on_epoch=True, prog_bar=True, batch_size=len(x))
+        return loss
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        return torch.optim.Adam(self.model.parameters(), lr=self.learning_rate)
+
+
+class BestWeights(Callback):
+    """Keeps the weights of the best validation epoch and restores them when fitting ends."""
+
+    def __init__(self) -> None:
+        self.best_loss = math.inf
+        self.best_epoch = -1
+        self._state: dict | None = None
+
+    def on_validation_end(self, trainer: pl.Trainer, module: pl.LightningModule) -> None:
+        if trainer.sanity_checking:
+            return
+        loss = trainer.callback_metrics.get("val_loss")
+        if loss is not None and math.isfinite(float(loss)) and float(loss) < self.best_loss:
+            self.best_loss, self.best_epoch = float(loss), trainer.current_epoch
+            self._state = copy.deepcopy(module.state_dict())
+
+    def on_fit_end(self, trainer: pl.Trainer, module: pl.LightningModule) -> None:
+        if self._state is not None:
+            module.load_state_dict(self._state)
+
+
+class EpochClock(Callback):
+    """Wall-clock seconds of each training epoch (its validation included)."""
+
+    def __init__(self) -> None:
+        self.seconds: list[float] = []
+        self._start = 0.0
+
+    def on_train_epoch_start(self, trainer: pl.Trainer, module: pl.LightningModule) -> None:
+        self._start = time.perf_counter()
+
+    def on_validation_end(self, trainer: pl.Trainer, module: pl.LightningModule) -> None:
+        if not trainer.sanity_checking and self._start:
+            self.seconds.append(time.perf_counter() - self._start)
+
+
+@dataclass
+class TrainResult:
+    """A trained model and how its training went."""
+
+    model: Seq2Seq
+    best_val_loss: float
+    best_epoch: int
+    epochs: int
+    seconds: float
+    epoch_seconds: list[float] = field(default_factory=list)
+    stopped_early: bool = False
+
+    @property
+    def seconds_per_epoch(self) -> float:
+        return float(np.mean(self.epoch_seconds)) if self.epoch_seconds else math.nan
+
+
+def make_trainer(
+    training: TrainingConfig, callbacks: list[Callback], progress: bool, **overrides
+) -> pl.Trainer:
+    """A CPU trainer with no logger and no Lightning checkpoints (we write our own)."""
+    options = dict(
+        accelerator="cpu",
+        devices=1,
+        max_epochs=training.max_epochs,
+        callbacks=callbacks,
+        logger=False,
+        enable_checkpointing=False,
+        enable_model_summary=False,
+        enable_progress_bar=progress,
+        num_sanity_val_steps=0,
+    )
+    options.update(overrides)
+    return pl.Trainer(**options)
+
+
+def train(
+    config: RunConfig,
+    data: PreparedData,
+    progress: bool = True,
+    callbacks: list[Callback] | None = None,
+) -> TrainResult:
+    """Train one network on prepared windows; returns it with the best weights restored."""
+    training = config.training
+    if training.threads is not None:
+        torch.set_num_threads(training.threads)
+    pl.seed_everything(training.seed, verbose=False)
+    model = Seq2Seq(len(data.inputs), len(data.targets), data.config.decoder_length, config.model)
+    module = NowcastModule(model, training.learning_rate)
+    best, clock = BestWeights(), EpochClock()
+    stopper = EarlyStopping(
+        monitor="val_loss", patience=training.patience, mode="min", check_finite=True
+    )
+    trainer = make_trainer(training, [best, clock, stopper, *(callbacks or [])], progress)
+    started = time.perf_counter()
+    trainer.fit(
+        module,
+        train_dataloaders=data.train.loader(training.batch_size, shuffle=True, seed=training.seed),
+        val_dataloaders=data.validation.loader(4096, shuffle=False),
+    )
+    seconds = time.perf_counter() - started
+    model.eval()
+    return TrainResult(
+        model=model,
+        best_val_loss=best.best_loss,
+        best_epoch=best.best_epoch,
+        epochs=trainer.current_epoch,
+        seconds=seconds,
+        epoch_seconds=clock.seconds,
+        stopped_early=stopper.stopped_epoch > 0,
+    )
+
+
+@torch.no_grad()
+def predict(model: Seq2Seq, windows: WindowSet, batch_size: int = 4096) -> np.ndarray:
+    """Deterministic predictions (dropout off) for every window: (N, T', K), scaled."""
+    was_training, was_mc = model.training, model.mc_dropout
+    model.eval()
+    model.mc_dropout = False
+    try:
+        out = [model(x).numpy() for x, _ in windows.loader(batch_size, shuffle=False)]
+    finally:
+        model.train(was_training)
+        model.mc_dropout = was_mc
+    return np.concatenate(out) if out else np.zeros((0, windows.decoder_steps, 0))
+
+
+def nrmse_table(
+    model: Seq2Seq,
+    data: PreparedData,
+    parts: tuple[str, ...] = ("validation", "test"),
+    name: str | None = None,
+) -> pd.DataFrame:
+    """NRMSE per target variable of the model and both baselines on the same windows.
+
+    Columns are (part, predictor); the last row is the mean over variables, as in the
+    paper's Table 2.
+    """
+    name = name or model.config.cell.upper()
+    linear = LinearBaseline().fit(data.train)
+    columns, table = [], []
+    for part in parts:
+        windows = data.part(part)
+        x, y = windows.tensors()
+        truth = data.to_physical(y.numpy())
+        guesses = {
+            name: predict(model, windows),
+            "persistence": persistence(x, data.inputs, data.targets, windows.decoder_steps),
+            "linear": linear.predict(x),
+        }
+        for label, guess in guesses.items():
+            columns.append((part, label))
+            if guess is None:
+                table.append(np.full(len(data.targets), np.nan))
+            else:
+                table.append(nrmse(truth, data.to_physical(guess)))
+    frame = pd.DataFrame(
+        np.array(table).T, index=list(data.targets), columns=pd.MultiIndex.from_tuples(columns)
+    )
+    frame.loc["mean"] = frame.mean(axis=0, skipna=True)
+    return frame
+
+
+def format_table(frame: pd.DataFrame) -> str:
+    """A Markdown table; a missing NRMSE reads 'no spread' (or 'n/a' for persistence)."""
+    headers = ["variable"] + [f"{part} {label}" for part, label in frame.columns]
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    for variable, row in frame.iterrows():
+        cells = []
+        for (_, label), value in row.items():
+            if np.isnan(value):
+                cells.append("n/a" if label == "persistence" else "no spread")
+            else:
+                cells.append(f"{value:.4f}")
+        lines.append(f"| {variable} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -1,0 +1,80 @@
+"""The command line end to end: training runs and one-line errors."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import HAKUSAN, make_runs
+from hpo_nowcast.checkpoint import load_checkpoint
+from hpo_nowcast.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def write_runs(folder: Path) -> None:
+    folder.mkdir()
+    for record in make_runs(samples=1000):
+        t = np.arange(len(record.values)) / record.rate_hz
+        np.savetxt(folder / f"{record.name}.csv", np.column_stack([t, record.values]),
+                   delimiter=",", header="time,a,b,c", comments="")
+
+
+def test_train_from_a_config_of_user_records(tmp_path, capsys):
+    write_runs(tmp_path / "runs")
+    config = tmp_path / "run.yaml"
+    config.write_text(
+        "data:\n  source: records\n  records: {folder: runs}\n  rate_hz: 5.0\n"
+        "  encoder_seconds: 2.0\n  decoder_seconds: 1.0\n"
+        "model: {hidden_units: 8}\ntraining: {batch_size: 64, max_epochs: 2, threads: 1}\n"
+    )
+    code = main(["train", "--cell", "lstm", "--config", str(config), "--out",
+                 str(tmp_path / "out"), "--no-progress"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "windows 10 -> 5 steps" in out  # 10 Hz records down-sampled to 5 Hz
+    assert "| mean |" in out and "test linear" in out and "s per epoch" in out
+    checkpoint = load_checkpoint(tmp_path / "out" / "model.safetensors")
+    assert checkpoint.config.model.cell == "lstm" and checkpoint.data["rate_hz"] == 5.0
+    assert (tmp_path / "out" / "nrmse.csv").is_file()
+    assert main(["train", "--config", str(config), "--out", str(tmp_path / "out")]) == 2
+    assert "exists; choose another --out" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_hakusan_end_to_end(tmp_path, capsys):
+    """The real ship record: import, column mapping, windows in seconds, training, table."""
+    if not HAKUSAN.is_file():
+        pytest.skip(f"{HAKUSAN} is not there (the shared data folder beside the checkout)")
+    code = main(["train", "--config", str(ROOT / "configs" / "hakusan.yaml"),
+                 "--max-epochs", "15", "--out", str(tmp_path / "h"), "--no-progress"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "train/validation/test windows 671/211/31" in out
+    for variable in ("yaw_rate", "roll", "pitch", "rudder"):
+        assert f"| {variable} |" in out
+    table = np.genfromtxt(tmp_path / "h" / "nrmse.csv", delimiter=",", skip_header=2)
+    assert np.isfinite(table[:, 1:]).all()
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        ("model: {cell: transformer}\n", "model.cell: 'transformer' is not one of"),
+        ("data: {source: records, records: {files: [missing.csv]}}\n",
+         "missing.csv: no such file"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(tmp_path, content, message):
+    config = tmp_path / "bad.yaml"
+    config.write_text(content)
+    result = subprocess.run(
+        [sys.executable, "-m", "hpo_nowcast.cli", "train", "--config", str(config)],
+        capture_output=True, text=True, cwd=tmp_path,
+    )
+    assert result.returncode == 2
+    assert message in result.stderr
+    assert "Traceback" not in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1

@@ -1,0 +1,92 @@
+import pytest
+import torch
+
+from hpo_nowcast.config import ModelConfig
+from hpo_nowcast.model import Seq2Seq
+
+CELLS = ("rnn", "gru", "lstm")
+
+
+def make(cell="gru", layers=1, dropout=0.2, recurrent=False, hidden=12):
+    torch.manual_seed(0)
+    config = ModelConfig(cell=cell, num_layers=layers, hidden_units=hidden, dropout=dropout,
+                         recurrent_dropout=recurrent)
+    return Seq2Seq(input_size=10, output_size=4, decoder_steps=30, config=config)
+
+
+@pytest.mark.parametrize("cell", CELLS)
+@pytest.mark.parametrize("layers", [1, 2])
+def test_shapes(cell, layers):
+    model = make(cell, layers)
+    x = torch.randn(7, 25, 10)
+    assert model(x).shape == (7, 30, 4)
+    model.eval()
+    assert model.sample(x, samples=5).shape == (5, 7, 30, 4)
+    assert len(model.encoder) == len(model.decoder) == layers
+
+
+def test_lstm_hands_h_and_c_to_the_decoder():
+    model = make("lstm", 2).eval()
+    seen = []
+    model.decoder[1].register_forward_hook(lambda m, inputs, out: seen.append(inputs[1]))
+    model(torch.randn(3, 25, 10))
+    h, c = seen[0]
+    assert h.shape == c.shape == (1, 3, 12)
+    assert not torch.equal(h, c)
+
+
+def test_decoder_is_fed_z_T_at_every_step():
+    model = make("gru", 1).eval()
+    fed = []
+    model.decoder[0].register_forward_hook(lambda m, inputs, out: fed.append(inputs[0]))
+    x = torch.randn(2, 25, 10)
+    encoded, _ = model.encoder[0](x)
+    model(x)
+    torch.testing.assert_close(fed[0], encoded[:, -1:, :].expand(-1, 30, -1))
+
+
+@pytest.mark.parametrize("cell", CELLS)
+@pytest.mark.parametrize("recurrent", [False, True])
+def test_mc_switch(cell, recurrent):
+    model = make(cell, 1, dropout=0.3, recurrent=recurrent).eval()
+    x = torch.randn(4, 25, 10)
+    off = model.sample(x, samples=6)
+    assert torch.equal(off[0], off[5])  # switch off: deterministic, even with one layer
+    torch.testing.assert_close(off[0], model(x))
+    model.mc_dropout = True
+    on = model.sample(x, samples=6)
+    assert not torch.allclose(on[0], on[1])
+    assert model.training is False
+
+
+def test_no_dropout_means_no_spread_even_with_mc_on():
+    model = make(dropout=0.0).eval()
+    model.mc_dropout = True
+    out = model.sample(torch.randn(2, 25, 10), samples=4)
+    assert torch.equal(out[0], out[3])
+
+
+@pytest.mark.parametrize("recurrent", [False, True])
+def test_explicit_masks_reproduce_a_realization(recurrent):
+    model = make("lstm", 2, dropout=0.5, recurrent=recurrent).eval()
+    model.mc_dropout = True
+    x = torch.randn(3, 25, 10)
+    masks = model.draw_masks(3, torch.Generator().manual_seed(4))
+    assert set(masks) >= {"encoder_input.0", "encoder_input.1", "decoder_input.0", "output"}
+    assert recurrent == ("encoder_state.0" in masks)
+    torch.testing.assert_close(model(x, masks), model(x, masks))
+    ones = {k: torch.ones_like(v) for k, v in masks.items()}
+    model.mc_dropout = False
+    torch.testing.assert_close(model(x, ones), model(x))
+
+
+def test_masks_are_time_locked():
+    """The same input mask applies at every encoder step (a dropped variable stays dropped)."""
+    model = make(dropout=0.5).eval()
+    masks = model.draw_masks(1, torch.Generator().manual_seed(0))
+    seen = []
+    model.encoder[0].register_forward_hook(lambda m, inputs, out: seen.append(inputs[0]))
+    model(torch.ones(1, 25, 10), masks)
+    steps = seen[0][0]  # (25, 10)
+    assert torch.equal(steps, steps[:1].expand(25, -1))
+    assert set(steps[0].tolist()) <= {0.0, 2.0}

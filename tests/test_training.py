@@ -1,0 +1,85 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
+from hpo_nowcast.errors import CheckpointError
+from hpo_nowcast.training import nrmse_table, predict, train
+from hpo_nowcast.windows import prepare_data
+
+
+@pytest.mark.parametrize("cell", ["rnn", "gru", "lstm"])
+def test_short_training_lowers_the_loss(runs, tiny_config, cell):
+    config = tiny_config.replace("model", cell=cell).replace("training", max_epochs=8)
+    data = prepare_data(config.data, runs)
+    from hpo_nowcast.model import Seq2Seq
+
+    torch.manual_seed(config.training.seed)
+    untrained = Seq2Seq(3, 3, 5, config.model).eval()
+    x, y = data.validation.tensors()
+    before = torch.nn.functional.mse_loss(untrained(x), y).item()
+    result = train(config, data, progress=False)
+    after = torch.nn.functional.mse_loss(result.model(x), y).item()
+    assert after < 0.7 * before
+    assert result.best_val_loss == pytest.approx(after, rel=1e-4)  # best weights restored
+    assert result.epochs == 8 and len(result.epoch_seconds) == 8
+
+
+def test_table_has_model_and_both_baselines(runs, tiny_config):
+    data = prepare_data(tiny_config.data, runs)
+    result = train(tiny_config, data, progress=False)
+    table = nrmse_table(result.model, data)
+    assert list(table.columns) == [
+        (p, m) for p in ("validation", "test") for m in ("GRU", "persistence", "linear")
+    ]
+    assert list(table.index) == ["a", "b", "c", "mean"]
+    assert np.isfinite(table.to_numpy()).all()
+
+
+def test_checkpoint_round_trip(runs, tiny_config, tmp_path):
+    data = prepare_data(tiny_config.data, runs)
+    result = train(tiny_config, data, progress=False)
+    path = save_checkpoint(tmp_path / "m.safetensors", result.model, tiny_config,
+                           data.describe(), {"epochs": result.epochs})
+    loaded = load_checkpoint(path)
+    assert loaded.config == tiny_config
+    assert loaded.data["targets"] == ["a", "b", "c"] and loaded.data["rate_hz"] == 10.0
+    assert loaded.extra == {"epochs": result.epochs}
+    np.testing.assert_allclose(predict(loaded.model, data.test), predict(result.model, data.test))
+    np.testing.assert_allclose(loaded.scaler.maximum, data.scaler.maximum)
+
+
+def test_foreign_and_tampered_checkpoints(runs, tiny_config, tmp_path):
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        load_checkpoint(tmp_path / "absent.safetensors")
+    pickled = tmp_path / "model.ckpt"
+    torch.save({"state_dict": {}}, pickled)
+    with pytest.raises(CheckpointError, match="not an hpo-nowcast checkpoint"):
+        load_checkpoint(pickled)
+    foreign = tmp_path / "foreign.safetensors"
+    save_file({"w": torch.zeros(2)}, str(foreign))
+    with pytest.raises(CheckpointError, match="no hpo_nowcast metadata"):
+        load_checkpoint(foreign)
+
+    data = prepare_data(tiny_config.data, runs)
+    model = train(tiny_config, data, progress=False).model
+    path = save_checkpoint(tmp_path / "m.safetensors", model, tiny_config, data.describe())
+    raw = bytearray(path.read_bytes())
+    raw[-3] ^= 0xFF  # flip bits in the last weight
+    tampered = tmp_path / "tampered.safetensors"
+    tampered.write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError, match="do not match their recorded digest"):
+        load_checkpoint(tampered)
+    with path.open("rb") as handle:
+        size = int.from_bytes(handle.read(8), "little")
+        header = json.loads(handle.read(size))
+    meta = json.loads(header["__metadata__"]["hpo_nowcast"])
+    meta["version"] = 99
+    state = {k: v for k, v in model.state_dict().items()}
+    newer = tmp_path / "newer.safetensors"
+    save_file(state, str(newer), metadata={"hpo_nowcast": json.dumps(meta)})
+    with pytest.raises(CheckpointError, match="format version 99"):
+        load_checkpoint(newer)
