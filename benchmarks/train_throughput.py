@@ -82,8 +82,9 @@ def ours(cell: str, windows: WindowSet, warmup: int) -> float:
     config = ModelConfig(cell=cell, hidden_units=HIDDEN, dropout=0.2)
     module = NowcastModule(Seq2Seq(VARIABLES, VARIABLES, DECODER, config), 1e-3)
     timer = _Timer(warmup)
-    trainer = make_trainer(TrainingConfig(max_epochs=1), [timer], progress=False,
-                           limit_val_batches=0)
+    trainer = make_trainer(
+        TrainingConfig(max_epochs=1), [timer], progress=False, limit_val_batches=0
+    )
     trainer.fit(module, train_dataloaders=windows.loader(BATCH, shuffle=True))
     return timer.windows / (timer.end - timer.start)
 
@@ -136,8 +137,10 @@ def main() -> None:
     generator = torch.Generator().manual_seed(0)
     order = torch.randperm(len(windows), generator=generator).tolist()
     batches = [windows[order[i : i + BATCH]] for i in range(0, len(order), BATCH)]
-    print("| threads | cell | ours (windows/s) | plain (windows/s) | ours / plain | "
-          "FLOP bound (windows/s) | ours / bound |")
+    print(
+        "| threads | cell | ours (windows/s) | plain (windows/s) | ours / plain | "
+        "FLOP bound (windows/s) | ours / bound |"
+    )
     print("|---|---|---|---|---|---|---|")
     for threads in (1, 2):
         torch.set_num_threads(threads)
@@ -149,8 +152,10 @@ def main() -> None:
                 plain_runs.append(plain(cell, batches, args.warmup))
             a, b = statistics.median(ours_runs), statistics.median(plain_runs)
             bound = rate / training_flops_per_window(cell)
-            print(f"| {threads} | {cell} | {a:,.0f} | {b:,.0f} | {a / b:.2f} | {bound:,.0f} | "
-                  f"{a / bound:.2f} |")
+            print(
+                f"| {threads} | {cell} | {a:,.0f} | {b:,.0f} | {a / b:.2f} | {bound:,.0f} | "
+                f"{a / bound:.2f} |"
+            )
         print(f"| {threads} | GEMM rate | {rate / 1e9:.1f} GFLOP/s | | | | |")
 
 

@@ -140,10 +140,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cell(value) -> str:
+    if isinstance(value, float):
+        return "" if value != value else f"{value:.3f}"  # NaN: not applicable
+    return str(value)
+
+
 def _markdown(frame) -> str:
     """A DataFrame as a Markdown table (numbers to 3 decimals)."""
     rows = [
-        [str(index)] + [f"{v:.3f}" if isinstance(v, float) else str(v) for v in row]
+        [str(index)] + [_cell(v) for v in row]
         for index, row in zip(frame.index, frame.itertuples(index=False), strict=True)
     ]
     header = [frame.index.name or ""] + [str(c) for c in frame.columns]

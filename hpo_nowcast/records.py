@@ -68,6 +68,9 @@ class CausalResampler:
         self.passthrough = abs(input_rate_hz / output_rate_hz - 1) <= RATE_TOLERANCE
         cutoff = FILTER_CUTOFF * output_rate_hz / input_rate_hz  # of the input Nyquist
         self._sos = signal.butter(FILTER_ORDER, cutoff, output="sos")
+        ratio = input_rate_hz / output_rate_hz
+        # A ratio within rounding of an integer is that integer: plain decimation, no drift.
+        self._ratio = round(ratio) if abs(ratio - round(ratio)) < 1e-6 * ratio else ratio
         self._state: np.ndarray | None = None
         self._consumed = 0  # input samples seen so far
         self._emitted = 0  # output samples produced so far
@@ -84,7 +87,7 @@ class CausalResampler:
         filtered, self._state = signal.sosfilt(self._sos, block, axis=0, zi=self._state)
         first, end = self._consumed, self._consumed + len(block)
         self._consumed = end
-        ratio = self.input_rate_hz / self.output_rate_hz
+        ratio = self._ratio
         picks = []
         while True:
             index = int(np.floor(self._emitted * ratio + 1e-9))
@@ -297,4 +300,6 @@ def _rate_from_time(time: np.ndarray, path: Path, name: str) -> float:
             f"from the typical {period:g} s by more than {TIME_JITTER_TOLERANCE:.0%} "
             "(a gap or non-uniform sampling)"
         )
-    return 1.0 / period
+    # The mean step over the whole span: exact to the precision of the first and last stamps,
+    # where a median of rounded steps can be off enough to shift decimation by a sample.
+    return (len(time) - 1) / float(time[-1] - time[0])

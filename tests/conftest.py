@@ -13,8 +13,9 @@ SHARED = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared"
 HAKUSAN = SHARED / "data" / "hakusan.csv"
 
 
-def make_runs(n_runs: int = 3, samples: int = 400, rate_hz: float = 10.0,
-              seed: int = 0) -> list[Record]:
+def make_runs(
+    n_runs: int = 3, samples: int = 400, rate_hz: float = 10.0, seed: int = 0
+) -> list[Record]:
     """Runs of three variables: two coupled oscillations and a clipped (wet/dry) channel."""
     rng = np.random.default_rng(seed)
     runs = []

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import HAKUSAN, make_runs
+
 from hpo_nowcast.checkpoint import load_checkpoint
 from hpo_nowcast.cli import main
 
@@ -18,8 +18,13 @@ def write_runs(folder: Path) -> None:
     folder.mkdir()
     for record in make_runs(samples=1000):
         t = np.arange(len(record.values)) / record.rate_hz
-        np.savetxt(folder / f"{record.name}.csv", np.column_stack([t, record.values]),
-                   delimiter=",", header="time,a,b,c", comments="")
+        np.savetxt(
+            folder / f"{record.name}.csv",
+            np.column_stack([t, record.values]),
+            delimiter=",",
+            header="time,a,b,c",
+            comments="",
+        )
 
 
 def test_train_from_a_config_of_user_records(tmp_path, capsys):
@@ -30,8 +35,18 @@ def test_train_from_a_config_of_user_records(tmp_path, capsys):
         "  encoder_seconds: 2.0\n  decoder_seconds: 1.0\n"
         "model: {hidden_units: 8}\ntraining: {batch_size: 64, max_epochs: 2, threads: 1}\n"
     )
-    code = main(["train", "--cell", "lstm", "--config", str(config), "--out",
-                 str(tmp_path / "out"), "--no-progress"])
+    code = main(
+        [
+            "train",
+            "--cell",
+            "lstm",
+            "--config",
+            str(config),
+            "--out",
+            str(tmp_path / "out"),
+            "--no-progress",
+        ]
+    )
     out = capsys.readouterr().out
     assert code == 0
     assert "windows 10 -> 5 steps" in out  # 10 Hz records down-sampled to 5 Hz
@@ -48,8 +63,18 @@ def test_hakusan_end_to_end(tmp_path, capsys):
     """The real ship record: import, column mapping, windows in seconds, training, table."""
     if not HAKUSAN.is_file():
         pytest.skip(f"{HAKUSAN} is not there (the shared data folder beside the checkout)")
-    code = main(["train", "--config", str(ROOT / "configs" / "hakusan.yaml"),
-                 "--max-epochs", "15", "--out", str(tmp_path / "h"), "--no-progress"])
+    code = main(
+        [
+            "train",
+            "--config",
+            str(ROOT / "configs" / "hakusan.yaml"),
+            "--max-epochs",
+            "15",
+            "--out",
+            str(tmp_path / "h"),
+            "--no-progress",
+        ]
+    )
     out = capsys.readouterr().out
     assert code == 0, out
     assert "train/validation/test windows 671/211/31" in out
@@ -63,8 +88,7 @@ def test_hakusan_end_to_end(tmp_path, capsys):
     ("content", "message"),
     [
         ("model: {cell: transformer}\n", "model.cell: 'transformer' is not one of"),
-        ("data: {source: records, records: {files: [missing.csv]}}\n",
-         "missing.csv: no such file"),
+        ("data: {source: records, records: {files: [missing.csv]}}\n", "missing.csv: no such file"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(tmp_path, content, message):
@@ -72,9 +96,31 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, content, message):
     config.write_text(content)
     result = subprocess.run(
         [sys.executable, "-m", "hpo_nowcast.cli", "train", "--config", str(config)],
-        capture_output=True, text=True, cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
     )
     assert result.returncode == 2
     assert message in result.stderr
     assert "Traceback" not in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_generated_csv_records_are_the_embedded_data(tmp_path, capsys):
+    """`data generate` writes what users bring; importing it gives the embedded data set."""
+    from hpo_nowcast.config import DataConfig, RecordsConfig
+    from hpo_nowcast.records import load_records
+
+    assert main(["data", "generate", "--out", str(tmp_path / "csv")]) == 0
+    assert "run8.csv (53666 samples at 129.2 Hz)" in capsys.readouterr().out
+    imported = load_records(
+        DataConfig(source="records", records=RecordsConfig(folder=str(tmp_path / "csv")))
+    )
+    embedded = load_records(DataConfig())
+    assert [r.name for r in imported] == [r.name for r in embedded]
+    for mine, theirs in zip(imported, embedded, strict=True):
+        assert mine.variables == theirs.variables
+        np.testing.assert_allclose(mine.values, theirs.values, rtol=1e-6, atol=1e-5)
+    assert main(["data", "generate", "--out", str(tmp_path / "csv")]) == 2
+    assert "exists; pass --overwrite" in capsys.readouterr().err

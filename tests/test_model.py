@@ -9,8 +9,13 @@ CELLS = ("rnn", "gru", "lstm")
 
 def make(cell="gru", layers=1, dropout=0.2, recurrent=False, hidden=12):
     torch.manual_seed(0)
-    config = ModelConfig(cell=cell, num_layers=layers, hidden_units=hidden, dropout=dropout,
-                         recurrent_dropout=recurrent)
+    config = ModelConfig(
+        cell=cell,
+        num_layers=layers,
+        hidden_units=hidden,
+        dropout=dropout,
+        recurrent_dropout=recurrent,
+    )
     return Seq2Seq(input_size=10, output_size=4, decoder_steps=30, config=config)
 
 

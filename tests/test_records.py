@@ -1,8 +1,8 @@
 import numpy as np
 import pandas as pd
 import pytest
-
 from conftest import HAKUSAN
+
 from hpo_nowcast.config import DataConfig, RecordsConfig
 from hpo_nowcast.errors import RecordError
 from hpo_nowcast.records import CausalResampler, Record, load_records, read_record, resample
@@ -63,8 +63,12 @@ def test_no_time_needs_a_declared_rate(tmp_path):
 
 def test_unknown_variable_in_config(tmp_path):
     path = write_csv(tmp_path / "r.csv", GOOD)
-    data = DataConfig(source="records", records=RecordsConfig(files=(str(path),)),
-                      rate_hz=10.0, targets=("a", "heave"))
+    data = DataConfig(
+        source="records",
+        records=RecordsConfig(files=(str(path),)),
+        rate_hz=10.0,
+        targets=("a", "heave"),
+    )
     with pytest.raises(RecordError, match="data.targets: unknown variable 'heave'"):
         load_records(data)
 
@@ -101,7 +105,9 @@ def test_stream_and_replay_give_identical_outputs():
     values = rng.standard_normal((2000, 2)).cumsum(axis=0)
     whole = CausalResampler(50.0, 8.0, 2).push(values)
     stream = CausalResampler(50.0, 8.0, 2)
-    pieces = [stream.push(values[i : i + n]) for i, n in zip(range(0, 2000, 7), [7] * 286)]
+    pieces = [
+        stream.push(values[i : i + n]) for i, n in zip(range(0, 2000, 7), [7] * 286, strict=True)
+    ]
     np.testing.assert_array_equal(np.concatenate(pieces), whole)
 
 
@@ -119,8 +125,9 @@ def test_resampler_removes_aliases_and_keeps_slow_signals():
 def test_hakusan_reads_with_its_config():
     record = read_record(
         HAKUSAN,
-        RecordsConfig(files=(str(HAKUSAN),), time_column=None, sample_rate_hz=1.0,
-                      columns={"Rolling": "roll"}),
+        RecordsConfig(
+            files=(str(HAKUSAN),), time_column=None, sample_rate_hz=1.0, columns={"Rolling": "roll"}
+        ),
     )
     assert record.values.shape == (1000, 4)
     assert record.variables == ("YawRate", "roll", "Pitching", "Rudder")

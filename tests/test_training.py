@@ -42,8 +42,13 @@ def test_table_has_model_and_both_baselines(runs, tiny_config):
 def test_checkpoint_round_trip(runs, tiny_config, tmp_path):
     data = prepare_data(tiny_config.data, runs)
     result = train(tiny_config, data, progress=False)
-    path = save_checkpoint(tmp_path / "m.safetensors", result.model, tiny_config,
-                           data.describe(), {"epochs": result.epochs})
+    path = save_checkpoint(
+        tmp_path / "m.safetensors",
+        result.model,
+        tiny_config,
+        data.describe(),
+        {"epochs": result.epochs},
+    )
     loaded = load_checkpoint(path)
     assert loaded.config == tiny_config
     assert loaded.data["targets"] == ["a", "b", "c"] and loaded.data["rate_hz"] == 10.0

@@ -3,8 +3,8 @@ import logging
 import numpy as np
 import pytest
 import torch
-
 from conftest import make_runs
+
 from hpo_nowcast.config import DataConfig, SplitConfig
 from hpo_nowcast.errors import ConfigError, RecordError
 from hpo_nowcast.records import Record
@@ -52,16 +52,19 @@ def test_windows_hold_the_right_samples(runs):
 
 def test_split_by_whole_runs(runs):
     with pytest.raises(ConfigError, match="more than one part"):
-        SplitConfig(mode="runs", train_runs=("run1", "2"), validation_runs=("run3",),
-                    test_runs=("run1",))
-    split = SplitConfig(mode="runs", train_runs=("run1", "2"), validation_runs=("run3",),
-                        test_runs=("run9",))
+        SplitConfig(
+            mode="runs", train_runs=("run1", "2"), validation_runs=("run3",), test_runs=("run1",)
+        )
+    split = SplitConfig(
+        mode="runs", train_runs=("run1", "2"), validation_runs=("run3",), test_runs=("run9",)
+    )
     with pytest.raises(RecordError, match="unknown run 'run9'"):
         split_runs(runs, split)
     runs.append(make_runs(1, seed=5)[0])
     runs[-1] = Record("run4", 10.0, runs[0].variables, runs[-1].values)
-    split = SplitConfig(mode="runs", train_runs=("run1", "2"), validation_runs=("run3",),
-                        test_runs=("4",))
+    split = SplitConfig(
+        mode="runs", train_runs=("run1", "2"), validation_runs=("run3",), test_runs=("4",)
+    )
     data = prepare_data(data_config(split=split), runs)
     assert [s.run for s in data.test.segments] == ["run4"]
     assert len(data.train) == 2 * (400 - 13 + 1)
