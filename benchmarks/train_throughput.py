@@ -6,7 +6,8 @@ and for one and two torch threads, measures training windows per second of
 - ours: ``Trainer.fit`` of :class:`NowcastModule` over a :class:`WindowSet` loader (the
   package's real path: window gathering, MC-dropout masks, Lightning hooks, Adam), and
 - plain: a hand-written eager loop over pre-built batches of the same network
-  (``nn.GRU``/``nn.LSTM``/``nn.RNN`` encoder and decoder, ``nn.Dropout``, ``nn.Linear``, Adam),
+  (``nn.GRU``/``nn.LSTM``/``nn.RNN`` encoder and decoder, ``nn.Dropout`` on the decoder's
+  input and output as ours, but drawn per step, ``nn.Linear``, Adam),
 
 side by side, alternating, median of several repeats; and the FLOP bound: training FLOPs per
 window (3 x forward) over the float32 GEMM rate measured in the same run on a
@@ -48,7 +49,7 @@ class PlainSeq2Seq(nn.Module):
         self.head = nn.Linear(HIDDEN, VARIABLES)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out, state = self.encoder(self.drop(x))
+        out, state = self.encoder(x)
         z = out[:, -1:, :].expand(-1, DECODER, -1)
         d, _ = self.decoder(self.drop(z), state)
         return self.head(self.drop(d))

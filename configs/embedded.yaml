@@ -21,7 +21,8 @@ model:
   cell: gru                 # rnn | gru | lstm
   num_layers: 1
   hidden_units: 100         # the paper's M
-  dropout: 0.2              # time-locked MC-dropout masks on layer inputs and outputs
+  dropout: 0.2              # time-locked MC-dropout masks on hidden layer inputs and outputs
+  observation_dropout: false  # also mask the observed variables (drops a whole history)
   recurrent_dropout: false  # also mask the recurrent state (slower)
 training:
   batch_size: 512

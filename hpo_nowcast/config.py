@@ -143,7 +143,8 @@ class ModelConfig:
     cell: Cell = "gru"
     num_layers: int = 1
     hidden_units: int = 100  # the paper's M
-    dropout: float = 0.2  # time-locked masks on every layer's inputs and on the outputs
+    dropout: float = 0.2  # time-locked MC-dropout masks on hidden layer inputs and outputs
+    observation_dropout: bool = False  # also mask the observed variables (see model.py)
     recurrent_dropout: bool = False  # also mask the state carried between steps (slower)
 
     def __post_init__(self) -> None:

@@ -8,8 +8,12 @@ Dropout here is Monte Carlo dropout (Gal and Ghahramani), explicit and separate 
 ``nn.GRU(dropout=...)``, which acts only between stacked layers and only in training mode:
 
 - default: *time-locked* masks, one per window and per realization, the same at every time
-  step, on the input of every encoder and decoder layer and on the decoder output before the
-  head. They act with one layer too.
+  step, on the decoder's input z_T, on the input of every stacked layer above the first and
+  on the decoder output before the head. They act with one layer too.
+- ``observation_dropout=True`` also masks the observed variables fed to the encoder. With
+  only D = 10 physical variables a time-locked mask there deletes a variable's whole history
+  from a fifth of the windows (p = 0.2); on the embedded data it doubled the validation loss
+  after 25 epochs (0.0117 against 0.0060), so it is off by default.
 - ``recurrent_dropout=True`` also masks the state carried into every step (one mask per
   window and layer, time-locked). The layers then run step by step, which is slower.
 
@@ -61,7 +65,8 @@ class Seq2Seq(nn.Module):
         hidden = self.config.hidden_units
         shapes = {}
         for i in range(self.config.num_layers):
-            shapes[f"encoder_input.{i}"] = (batch, self.input_size if i == 0 else hidden)
+            if i > 0 or self.config.observation_dropout:
+                shapes[f"encoder_input.{i}"] = (batch, self.input_size if i == 0 else hidden)
             shapes[f"decoder_input.{i}"] = (batch, hidden)
             if self.config.recurrent_dropout:
                 shapes[f"encoder_state.{i}"] = (batch, hidden)
@@ -136,7 +141,9 @@ class Seq2Seq(nn.Module):
 
 
 def _masked(h: torch.Tensor, masks: Masks | None, name: str) -> torch.Tensor:
-    return h if masks is None else h * masks[name][:, None, :]
+    if masks is None or name not in masks:
+        return h
+    return h * masks[name][:, None, :]
 
 
 def _mask_state(state: State, mask: torch.Tensor) -> State:

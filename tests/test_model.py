@@ -7,7 +7,7 @@ from hpo_nowcast.model import Seq2Seq
 CELLS = ("rnn", "gru", "lstm")
 
 
-def make(cell="gru", layers=1, dropout=0.2, recurrent=False, hidden=12):
+def make(cell="gru", layers=1, dropout=0.2, recurrent=False, hidden=12, observation=False):
     torch.manual_seed(0)
     config = ModelConfig(
         cell=cell,
@@ -15,6 +15,7 @@ def make(cell="gru", layers=1, dropout=0.2, recurrent=False, hidden=12):
         hidden_units=hidden,
         dropout=dropout,
         recurrent_dropout=recurrent,
+        observation_dropout=observation,
     )
     return Seq2Seq(input_size=10, output_size=4, decoder_steps=30, config=config)
 
@@ -73,7 +74,7 @@ def test_no_dropout_means_no_spread_even_with_mc_on():
 
 @pytest.mark.parametrize("recurrent", [False, True])
 def test_explicit_masks_reproduce_a_realization(recurrent):
-    model = make("lstm", 2, dropout=0.5, recurrent=recurrent).eval()
+    model = make("lstm", 2, dropout=0.5, recurrent=recurrent, observation=True).eval()
     model.mc_dropout = True
     x = torch.randn(3, 25, 10)
     masks = model.draw_masks(3, torch.Generator().manual_seed(4))
@@ -85,9 +86,24 @@ def test_explicit_masks_reproduce_a_realization(recurrent):
     torch.testing.assert_close(model(x, ones), model(x))
 
 
+def test_observations_are_not_masked_by_default():
+    model = make(dropout=0.5).eval()
+    model.mc_dropout = True
+    assert "encoder_input.0" not in model.draw_masks(1)
+    seen, fed = [], []
+    model.encoder[0].register_forward_hook(lambda m, inputs, out: seen.append(inputs[0]))
+    model.decoder[0].register_forward_hook(lambda m, inputs, out: fed.append(inputs[0]))
+    x = torch.randn(2, 25, 10)
+    model(x)
+    assert torch.equal(seen[0], x)
+    decoder_input = fed[0]  # z_T masked once for the whole horizon: time-locked
+    assert torch.equal(decoder_input, decoder_input[:, :1].expand(-1, 30, -1))
+    assert (decoder_input == 0).any()
+
+
 def test_masks_are_time_locked():
     """The same input mask applies at every encoder step (a dropped variable stays dropped)."""
-    model = make(dropout=0.5).eval()
+    model = make(dropout=0.5, observation=True).eval()
     masks = model.draw_masks(1, torch.Generator().manual_seed(0))
     seen = []
     model.encoder[0].register_forward_hook(lambda m, inputs, out: seen.append(inputs[0]))
