@@ -13,7 +13,10 @@ side by side, alternating, median of several repeats; and the FLOP bound: traini
 window (3 x forward) over the float32 GEMM rate measured in the same run on a
 (512 x 256) @ (256 x 768) product.
 
-    python benchmarks/train_throughput.py [--batches 30] [--repeats 3]
+    python benchmarks/train_throughput.py [--batches 30] [--repeats 3] [--dropout 0.2]
+
+With dropout 0.2 the plain loop draws ``nn.Dropout`` masks at every step, ours one
+time-locked mask per window; ``--dropout 0`` compares the two paths without dropout.
 """
 
 from __future__ import annotations
@@ -78,9 +81,9 @@ def window_set(batches: int) -> WindowSet:
     return WindowSet([Segment("run", 0, values)], scaler, names, names, ENCODER, DECODER)
 
 
-def ours(cell: str, windows: WindowSet, warmup: int) -> float:
+def ours(cell: str, windows: WindowSet, warmup: int, dropout: float) -> float:
     torch.manual_seed(0)
-    config = ModelConfig(cell=cell, hidden_units=HIDDEN, dropout=0.2)
+    config = ModelConfig(cell=cell, hidden_units=HIDDEN, dropout=dropout)
     module = NowcastModule(Seq2Seq(VARIABLES, VARIABLES, DECODER, config), 1e-3)
     timer = _Timer(warmup)
     trainer = make_trainer(
@@ -90,9 +93,11 @@ def ours(cell: str, windows: WindowSet, warmup: int) -> float:
     return timer.windows / (timer.end - timer.start)
 
 
-def plain(cell: str, batches: list[tuple[torch.Tensor, torch.Tensor]], warmup: int) -> float:
+def plain(
+    cell: str, batches: list[tuple[torch.Tensor, torch.Tensor]], warmup: int, dropout: float
+) -> float:
     torch.manual_seed(0)
-    model = PlainSeq2Seq(cell).train()
+    model = PlainSeq2Seq(cell, dropout).train()
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
     loss_fn = nn.MSELoss()
     windows, start = 0, 0.0
@@ -129,6 +134,9 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=30, help="timed batches per measurement")
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--dropout", type=float, default=0.2, help="0 compares the frameworks alone (0.2)"
+    )
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
     import logging
@@ -149,8 +157,8 @@ def main() -> None:
         for cell in ("rnn", "gru", "lstm"):
             ours_runs, plain_runs = [], []
             for _ in range(args.repeats):
-                ours_runs.append(ours(cell, windows, args.warmup))
-                plain_runs.append(plain(cell, batches, args.warmup))
+                ours_runs.append(ours(cell, windows, args.warmup, args.dropout))
+                plain_runs.append(plain(cell, batches, args.warmup, args.dropout))
             a, b = statistics.median(ours_runs), statistics.median(plain_runs)
             bound = rate / training_flops_per_window(cell)
             print(
