@@ -84,7 +84,7 @@ def window_set(batches: int) -> WindowSet:
 def ours(cell: str, windows: WindowSet, warmup: int, dropout: float) -> float:
     torch.manual_seed(0)
     config = ModelConfig(cell=cell, hidden_units=HIDDEN, dropout=dropout)
-    module = NowcastModule(Seq2Seq(VARIABLES, VARIABLES, DECODER, config), 1e-3)
+    module = NowcastModule(Seq2Seq(VARIABLES, VARIABLES, ENCODER, DECODER, config), 1e-3)
     timer = _Timer(warmup)
     trainer = make_trainer(
         TrainingConfig(max_epochs=1), [timer], progress=False, limit_val_batches=0

@@ -102,7 +102,11 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         config = config_from_dict(metadata["config"], source=str(path))
         data = metadata["data"]
         model = Seq2Seq(
-            len(data["inputs"]), len(data["targets"]), data["decoder_steps"], config.model
+            len(data["inputs"]),
+            len(data["targets"]),
+            data["encoder_steps"],
+            data["decoder_steps"],
+            config.model,
         )
         model.load_state_dict(tensors)
     except (KeyError, TypeError, RuntimeError, ConfigError) as error:

@@ -23,7 +23,11 @@ _logger = logging.getLogger(__name__)
 
 def _run_config(args: argparse.Namespace) -> RunConfig:
     config = load_config(args.config) if args.config else RunConfig()
-    model_changes = {"cell": args.cell} if getattr(args, "cell", None) else {}
+    model_changes = {
+        key: getattr(args, key)
+        for key in ("cell", "skip", "skip_training")
+        if getattr(args, key, None) is not None
+    }
     if model_changes:
         config = config.replace("model", **model_changes)
     training_changes = {
@@ -82,15 +86,16 @@ def cmd_data_stats(args: argparse.Namespace) -> int:
         f"(loaded or generated in {seconds:.1f} s); natural roll period "
         f"{seakeeping.natural_roll_period_s(config.hull):.2f} s"
     )
-    print(_markdown(table))
+    blank = table.astype(object).where(table.notna(), None)  # NaN: not applicable
+    print(blank.to_markdown(floatfmt=".3f", missingval=""))
     return 0
 
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Train one network and report its NRMSE next to persistence and the linear map."""
     from hpo_nowcast.checkpoint import save_checkpoint
-    from hpo_nowcast.model import Seq2Seq, parameter_count
-    from hpo_nowcast.training import format_table, nrmse_table, train
+    from hpo_nowcast.model import parameter_count
+    from hpo_nowcast.training import build_model, format_table, model_label, nrmse_table, train
     from hpo_nowcast.windows import prepare_data
 
     config = _run_config(args)
@@ -107,14 +112,29 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"train/validation/test windows {len(data.train)}/{len(data.validation)}/"
         f"{len(data.test)}; inputs {len(data.inputs)}, targets {len(data.targets)}"
     )
-    probe = Seq2Seq(len(data.inputs), len(data.targets), data.config.decoder_length, m)
     print(
-        f"model: {m.cell.upper()}, {m.num_layers} layer(s) x {m.hidden_units} units, dropout "
-        f"{m.dropout}, {parameter_count(probe)} parameters; batch {t.batch_size}, lr "
-        f"{t.learning_rate:g}, at most {t.max_epochs} epochs, patience {t.patience}, seed {t.seed}"
+        f"model: {model_label(m)}, {m.num_layers} layer(s) x {m.hidden_units} units, dropout "
+        f"{m.dropout}, {parameter_count(build_model(m, data))} parameters; batch "
+        f"{t.batch_size}, lr {t.learning_rate:g}, at most {t.max_epochs} epochs, patience "
+        f"{t.patience}, seed {t.seed}"
+        + (f"; linear part {m.skip_training}, ridge {m.skip_ridge:g}" if m.skip != "none" else "")
     )
-    result = train(config, data, progress=not args.no_progress)
-    table = nrmse_table(result.model, data)
+    configs = {model_label(m): config}
+    if m.skip != "none" and not args.no_plain:
+        plain = config.replace("model", skip="none")
+        configs[model_label(plain.model)] = plain  # the plain model, same settings, to compare
+    results = {}
+    for label, run_config in configs.items():
+        print(f"training {label}")
+        result = results[label] = train(run_config, data, progress=not args.no_progress)
+        print(
+            f"{label}: {result.epochs} epochs in {result.seconds:.1f} s "
+            f"({result.seconds_per_epoch:.2f} s per epoch); best validation loss "
+            f"{result.best_val_loss:.5f} at epoch {result.best_epoch + 1}"
+            + ("; stopped early" if result.stopped_early else "")
+        )
+    result = results[model_label(m)]
+    table = nrmse_table({label: r.model for label, r in results.items()}, data)
     out.mkdir(parents=True, exist_ok=True)
     extra = {
         "best_val_loss": result.best_val_loss,
@@ -128,33 +148,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     table.to_csv(out / "nrmse.csv")
     markdown = format_table(table)
     (out / "nrmse.md").write_text(markdown + "\n")
-    print(
-        f"trained {result.epochs} epochs in {result.seconds:.1f} s "
-        f"({result.seconds_per_epoch:.2f} s per epoch); best validation loss "
-        f"{result.best_val_loss:.5f} at epoch {result.best_epoch + 1}"
-        + ("; stopped early" if result.stopped_early else "")
-    )
     print("NRMSE (the paper's definition; dropout off):")
     print(markdown)
     print(f"checkpoint: {checkpoint_path}")
     return 0
-
-
-def _cell(value) -> str:
-    if isinstance(value, float):
-        return "" if value != value else f"{value:.3f}"  # NaN: not applicable
-    return str(value)
-
-
-def _markdown(frame) -> str:
-    """A DataFrame as a Markdown table (numbers to 3 decimals)."""
-    rows = [
-        [str(index)] + [_cell(v) for v in row]
-        for index, row in zip(frame.index, frame.itertuples(index=False), strict=True)
-    ]
-    header = [frame.index.name or ""] + [str(c) for c in frame.columns]
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -186,6 +183,19 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--cell", choices=CELLS, help="recurrent cell (default: the config's)")
     train.add_argument(
         "--config", help="YAML run config (default: embedded data, paper's best model)"
+    )
+    train.add_argument(
+        "--skip",
+        choices=("none", "linear"),
+        help="linear: the hybrid, a linear map of the window plus the recurrent seq2seq",
+    )
+    train.add_argument(
+        "--skip-training", choices=("frozen", "joint"), help="train the hybrid's linear part?"
+    )
+    train.add_argument(
+        "--no-plain",
+        action="store_true",
+        help="with --skip linear: do not also train the plain model",
     )
     train.add_argument("--max-epochs", type=int, help="at most this many epochs (1000)")
     train.add_argument("--patience", type=int, help="early-stopping patience in epochs (20)")

@@ -146,8 +146,13 @@ class ModelConfig:
     dropout: float = 0.2  # time-locked MC-dropout masks on hidden layer inputs and outputs
     observation_dropout: bool = False  # also mask the observed variables (see model.py)
     recurrent_dropout: bool = False  # also mask the state carried between steps (slower)
+    skip: Literal["none", "linear"] = "none"  # hybrid: add a linear map of the window
+    skip_ridge: float = 1e-4  # ridge regularisation of the linear map's closed-form start
+    skip_training: Literal["frozen", "joint"] = "frozen"  # train the linear map too, or not
 
     def __post_init__(self) -> None:
+        if self.skip_ridge < 0:
+            raise ConfigError("model.skip_ridge: must be non-negative")
         if self.num_layers < 1:
             raise ConfigError("model.num_layers: must be at least 1")
         if self.hidden_units < 1:

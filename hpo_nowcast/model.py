@@ -4,6 +4,13 @@ The encoder reads x_1 .. x_T; the decoder starts from the encoder's final states
 the encoder's last output z_T at each of its T' - T steps; a linear head maps each decoder
 output to the K targets (the paper's f_t = W_zf z_t). See the paper's section 2.
 
+With ``skip: linear`` the network is a hybrid: its output is a linear map of the flattened
+window (started from the closed-form ridge solution, frozen or trained jointly) plus the
+recurrent output, whose head starts at zero, so the untrained hybrid is exactly the ridge map
+and the network learns the residual. Its first decoder layer reads, next to z_T, the linear
+forecast of its own step, so it can bend that forecast non-linearly. The linear part has no
+dropout: it is the same in every Monte Carlo realization and adds no variance to the band.
+
 Dropout here is Monte Carlo dropout (Gal and Ghahramani), explicit and separate from torch's
 ``nn.GRU(dropout=...)``, which acts only between stacked layers and only in training mode:
 
@@ -39,22 +46,45 @@ class Seq2Seq(nn.Module):
     """Encoder-decoder recurrent network mapping (batch, T, D) windows to (batch, T', K)."""
 
     def __init__(
-        self, input_size: int, output_size: int, decoder_steps: int, config: ModelConfig
+        self,
+        input_size: int,
+        output_size: int,
+        encoder_steps: int,
+        decoder_steps: int,
+        config: ModelConfig,
     ) -> None:
         super().__init__()
         self.config = config
         self.input_size, self.output_size = input_size, output_size
-        self.decoder_steps = decoder_steps
+        self.encoder_steps, self.decoder_steps = encoder_steps, decoder_steps
         cell, hidden = CELL_TYPES[config.cell], config.hidden_units
+        hybrid = config.skip == "linear"
         self.encoder = nn.ModuleList(
             cell(input_size if i == 0 else hidden, hidden, batch_first=True)
             for i in range(config.num_layers)
         )
+        # The hybrid's decoder also reads the linear forecast of its step (K more inputs).
         self.decoder = nn.ModuleList(
-            cell(hidden, hidden, batch_first=True) for _ in range(config.num_layers)
+            cell(hidden + (output_size if hybrid and i == 0 else 0), hidden, batch_first=True)
+            for i in range(config.num_layers)
         )
         self.head = nn.Linear(hidden, output_size)
+        self.skip: nn.Linear | None = None
+        if hybrid:
+            self.skip = nn.Linear(encoder_steps * input_size, decoder_steps * output_size)
+            # The recurrent part starts at zero, so the hybrid starts as the linear map.
+            nn.init.zeros_(self.head.weight)
+            nn.init.zeros_(self.head.bias)
         self.mc_dropout = False  # the switch that keeps dropout on at inference
+
+    def set_linear_map(self, weights: torch.Tensor, bias: torch.Tensor) -> None:
+        """Start the hybrid's linear part from a fitted map (T*D -> T'*K); freeze it if asked."""
+        if self.skip is None:
+            raise ValueError("this model has no linear skip (model.skip: none)")
+        with torch.no_grad():
+            self.skip.weight.copy_(weights)
+            self.skip.bias.copy_(bias)
+        self.skip.requires_grad_(self.config.skip_training == "joint")
 
     @property
     def dropout_active(self) -> bool:
@@ -87,6 +117,9 @@ class Seq2Seq(nn.Module):
         if masks is None and self.dropout_active:
             masks = self.draw_masks(x.shape[0])
         states = []
+        linear = None
+        if self.skip is not None:
+            linear = self.skip(x.flatten(1)).view(-1, self.decoder_steps, self.output_size)
         h = x
         for i, layer in enumerate(self.encoder):
             h, state = self._run(
@@ -96,14 +129,12 @@ class Seq2Seq(nn.Module):
         z_last = h[:, -1:, :]  # (batch, 1, hidden): z_T, fed at every decoder step
         d = z_last.expand(-1, self.decoder_steps, -1)
         for i, layer in enumerate(self.decoder):
-            d, _ = self._run(
-                layer,
-                _masked(d, masks, f"decoder_input.{i}"),
-                states[i],
-                masks,
-                f"decoder_state.{i}",
-            )
-        return self.head(_masked(d, masks, "output"))  # (batch, T', K)
+            d = _masked(d, masks, f"decoder_input.{i}")
+            if i == 0 and linear is not None:
+                d = torch.cat([d, linear], dim=-1)  # (batch, T', hidden + K)
+            d, _ = self._run(layer, d, states[i], masks, f"decoder_state.{i}")
+        out = self.head(_masked(d, masks, "output"))  # (batch, T', K)
+        return out if linear is None else out + linear
 
     def sample(
         self, x: torch.Tensor, samples: int, generator: torch.Generator | None = None

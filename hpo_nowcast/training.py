@@ -21,7 +21,7 @@ from lightning.pytorch.callbacks import Callback, EarlyStopping
 from torch import nn
 
 from hpo_nowcast.baselines import LinearBaseline, persistence
-from hpo_nowcast.config import RunConfig, TrainingConfig
+from hpo_nowcast.config import ModelConfig, RunConfig, TrainingConfig
 from hpo_nowcast.metrics import nrmse
 from hpo_nowcast.model import Seq2Seq
 from hpo_nowcast.windows import PreparedData, WindowSet
@@ -129,6 +129,25 @@ def make_trainer(
     return pl.Trainer(**options)
 
 
+def build_model(config: ModelConfig, data: PreparedData) -> Seq2Seq:
+    """The (untrained) network for a model config and the shape of prepared data."""
+    return Seq2Seq(
+        len(data.inputs),
+        len(data.targets),
+        data.config.encoder_length,
+        data.config.decoder_length,
+        config,
+    )
+
+
+def fit_linear_map(model: Seq2Seq, data: PreparedData) -> LinearBaseline:
+    """Start a hybrid's linear part from the closed-form ridge map of the training windows."""
+    baseline = LinearBaseline(model.config.skip_ridge).fit(data.train)
+    weights = torch.tensor(baseline.weights, dtype=torch.float32)  # (T*D + 1, T'*K)
+    model.set_linear_map(weights[:-1].T, weights[-1])
+    return baseline
+
+
 def train(
     config: RunConfig,
     data: PreparedData,
@@ -140,14 +159,16 @@ def train(
     if training.threads is not None:
         torch.set_num_threads(training.threads)
     pl.seed_everything(training.seed, verbose=False)
-    model = Seq2Seq(len(data.inputs), len(data.targets), data.config.decoder_length, config.model)
+    started = time.perf_counter()  # the hybrid's ridge fit counts in its training time
+    model = build_model(config.model, data)
+    if model.skip is not None:
+        fit_linear_map(model, data)
     module = NowcastModule(model, training.learning_rate)
     best, clock = BestWeights(), EpochClock()
     stopper = EarlyStopping(
         monitor="val_loss", patience=training.patience, mode="min", check_finite=True
     )
     trainer = make_trainer(training, [best, clock, stopper, *(callbacks or [])], progress)
-    started = time.perf_counter()
     trainer.fit(
         module,
         train_dataloaders=data.train.loader(training.batch_size, shuffle=True, seed=training.seed),
@@ -180,29 +201,32 @@ def predict(model: Seq2Seq, windows: WindowSet, batch_size: int = 4096) -> np.nd
     return np.concatenate(out) if out else np.zeros((0, windows.decoder_steps, 0))
 
 
+def model_label(config: ModelConfig) -> str:
+    """How tables name a model: the cell, with '+linear' for the hybrid."""
+    return config.cell.upper() + ("+linear" if config.skip == "linear" else "")
+
+
 def nrmse_table(
-    model: Seq2Seq,
+    models: Seq2Seq | dict[str, Seq2Seq],
     data: PreparedData,
     parts: tuple[str, ...] = ("validation", "test"),
-    name: str | None = None,
 ) -> pd.DataFrame:
-    """NRMSE per target variable of the model and both baselines on the same windows.
+    """NRMSE per target variable of the models and both baselines on the same windows.
 
     Columns are (part, predictor); the last row is the mean over variables, as in the
-    paper's Table 2.
+    paper's Table 2. A single model is labelled by :func:`model_label`.
     """
-    name = name or model.config.cell.upper()
+    if isinstance(models, Seq2Seq):
+        models = {model_label(models.config): models}
     linear = LinearBaseline().fit(data.train)
     columns, table = [], []
     for part in parts:
         windows = data.part(part)
         x, y = windows.tensors()
         truth = data.to_physical(y.numpy())
-        guesses = {
-            name: predict(model, windows),
-            "persistence": persistence(x, data.inputs, data.targets, windows.decoder_steps),
-            "linear": linear.predict(x),
-        }
+        guesses = {name: predict(model, windows) for name, model in models.items()}
+        guesses["persistence"] = persistence(x, data.inputs, data.targets, windows.decoder_steps)
+        guesses["linear"] = linear.predict(x)
         for label, guess in guesses.items():
             columns.append((part, label))
             if guess is None:

@@ -17,7 +17,7 @@ def make(cell="gru", layers=1, dropout=0.2, recurrent=False, hidden=12, observat
         recurrent_dropout=recurrent,
         observation_dropout=observation,
     )
-    return Seq2Seq(input_size=10, output_size=4, decoder_steps=30, config=config)
+    return Seq2Seq(input_size=10, output_size=4, encoder_steps=25, decoder_steps=30, config=config)
 
 
 @pytest.mark.parametrize("cell", CELLS)

@@ -18,7 +18,7 @@ def test_short_training_lowers_the_loss(runs, tiny_config, cell):
     from hpo_nowcast.model import Seq2Seq
 
     torch.manual_seed(config.training.seed)
-    untrained = Seq2Seq(3, 3, 5, config.model).eval()
+    untrained = Seq2Seq(3, 3, 8, 5, config.model).eval()
     x, y = data.validation.tensors()
     before = torch.nn.functional.mse_loss(untrained(x), y).item()
     result = train(config, data, progress=False)

@@ -1,0 +1,100 @@
+"""The hybrid (linear-skip) seq2seq: a linear map of the window plus the recurrent output."""
+
+import numpy as np
+import pytest
+import torch
+
+from hpo_nowcast.baselines import LinearBaseline
+from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
+from hpo_nowcast.training import build_model, fit_linear_map, predict, train
+from hpo_nowcast.windows import prepare_data
+
+
+@pytest.fixture
+def hybrid_config(tiny_config):
+    return tiny_config.replace("model", skip="linear", skip_ridge=1e-3)
+
+
+@pytest.mark.parametrize("cell", ["rnn", "gru", "lstm"])
+def test_untrained_hybrid_is_exactly_the_ridge_map(runs, hybrid_config, cell):
+    config = hybrid_config.replace("model", cell=cell)
+    data = prepare_data(config.data, runs)
+    model = build_model(config.model, data)
+    ridge = fit_linear_map(model, data)
+    x, _ = data.test.tensors()
+    np.testing.assert_allclose(predict(model, data.test), ridge.predict(x), atol=1e-5)
+    # MC dropout on: the recurrent part is still zero, so every realization is the ridge map.
+    model.mc_dropout = True
+    samples = model.sample(x, samples=4)
+    torch.testing.assert_close(samples[0], samples[3])
+
+
+@pytest.mark.parametrize("mode", ["frozen", "joint"])
+def test_linear_part_is_frozen_or_trained(runs, hybrid_config, mode):
+    config = hybrid_config.replace("model", skip_training=mode)
+    data = prepare_data(config.data, runs)
+    start = LinearBaseline(1e-3).fit(data.train).weights
+    model = train(config, data, progress=False).model
+    weights = model.skip.weight.detach().numpy()
+    changed = not np.allclose(weights, start[:-1].T, atol=1e-6)
+    assert changed == (mode == "joint")
+    assert model.head.weight.abs().sum() > 0  # the recurrent residual has learned something
+
+
+def test_mc_band_comes_from_the_recurrent_residual(runs, hybrid_config):
+    data = prepare_data(hybrid_config.data, runs)
+    model = train(hybrid_config.replace("training", max_epochs=2), data, progress=False).model
+    x, _ = data.test.tensors()
+    model.mc_dropout = True
+    samples = model.sample(x[:16], samples=50)  # (50, 16, T', K)
+    band = samples.std(dim=0)
+    assert torch.isfinite(band).all() and (band > 0).all()  # every step and variable
+    linear = model.skip(x[:16].flatten(1)).view_as(samples[0])
+    # The linear part is identical in every realization: it adds no variance.
+    torch.testing.assert_close((samples - linear).std(dim=0), band)
+    model.mc_dropout = False
+    still = model.sample(x[:16], samples=5)
+    assert torch.equal(still[0], still[4])
+
+
+def test_hybrid_checkpoint_rebuilds_the_model(runs, hybrid_config, tmp_path):
+    data = prepare_data(hybrid_config.data, runs)
+    model = train(hybrid_config, data, progress=False).model
+    path = save_checkpoint(tmp_path / "h.safetensors", model, hybrid_config, data.describe())
+    loaded = load_checkpoint(path)
+    assert loaded.config.model.skip == "linear"
+    np.testing.assert_allclose(predict(loaded.model, data.test), predict(model, data.test))
+
+
+def test_cli_trains_the_hybrid_next_to_the_plain_model(tmp_path, capsys):
+    from test_cli import write_runs
+
+    from hpo_nowcast.cli import main
+
+    write_runs(tmp_path / "runs")
+    config = tmp_path / "run.yaml"
+    config.write_text(
+        "data:\n  source: records\n  records: {folder: runs}\n  rate_hz: 5.0\n"
+        "  encoder_steps: 10\n  decoder_steps: 5\n"
+        "model: {hidden_units: 8}\ntraining: {batch_size: 64, max_epochs: 2, threads: 1}\n"
+    )
+    code = main(
+        [
+            "train",
+            "--cell",
+            "gru",
+            "--skip",
+            "linear",
+            "--config",
+            str(config),
+            "--out",
+            str(tmp_path / "out"),
+            "--no-progress",
+        ]
+    )
+    out = capsys.readouterr().out
+    assert code == 0
+    header = next(line for line in out.splitlines() if line.startswith("| variable"))
+    for column in ("test GRU+linear", "test GRU", "test persistence", "test linear"):
+        assert column in header
+    assert load_checkpoint(tmp_path / "out" / "model.safetensors").config.model.skip == "linear"
