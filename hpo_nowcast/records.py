@@ -126,7 +126,9 @@ def load_records(data: DataConfig) -> list[Record]:
     else:
         assert data.records is not None
         paths = record_paths(data.records)
-        raw = [read_record(p, data.records) for p in paths]
+        named = (data.variables, data.inputs, data.targets)
+        wanted = {v for names in named for v in names or ()} if any(named) else None
+        raw = [read_record(p, data.records, wanted) for p in paths]
         available = raw[0].variables
         for record in raw[1:]:
             if set(record.variables) != set(available):
@@ -170,8 +172,12 @@ def record_paths(records: RecordsConfig) -> list[Path]:
     return [Path(f) for f in records.files]
 
 
-def read_record(path: Path, records: RecordsConfig) -> Record:
-    """Read and validate one run file; every problem is a one-line :class:`RecordError`."""
+def read_record(path: Path, records: RecordsConfig, wanted: set[str] | None = None) -> Record:
+    """Read and validate one run file; every problem is a one-line :class:`RecordError`.
+
+    ``wanted`` names the variables a config uses; other columns are ignored unchecked (a
+    column of notes does not stop a run). None keeps every column.
+    """
     frame = _read_table(path)
     header = list(frame.columns)
     renamed = [records.columns.get(c, c) for c in header]
@@ -192,8 +198,12 @@ def read_record(path: Path, records: RecordsConfig) -> Record:
     frame.columns = renamed
     if len(frame) == 0:
         raise RecordError(f"{path}: empty file (a header but no rows)")
-    numeric = {name: _numeric_column(frame[name], path, seen[name]) for name in renamed}
     time_name = records.time_column
+    numeric = {
+        name: _numeric_column(frame[name], path, seen[name])
+        for name in renamed
+        if wanted is None or name in wanted or name == time_name
+    }
     if time_name is not None and time_name in numeric:
         rate = _rate_from_time(numeric.pop(time_name), path, time_name)
         if records.sample_rate_hz is not None and abs(rate / records.sample_rate_hz - 1) > 0.01:

@@ -53,6 +53,19 @@ def test_column_mapping_errors(tmp_path):
         read_record(path, RecordsConfig(files=("x",), columns={"b": "a"}))
 
 
+def test_unused_columns_are_not_checked(tmp_path):
+    path = write_csv(tmp_path / "r.csv", "time,a,notes\n0,1,calm\n0.1,2,gust\n")
+    data = DataConfig(
+        source="records", records=RecordsConfig(files=(str(path),)), rate_hz=10.0, variables=("a",)
+    )
+    (record,) = load_records(data)
+    assert record.variables == ("a",)
+    with pytest.raises(RecordError, match="column 'notes', row 2: non-numeric value 'calm'"):
+        load_records(
+            DataConfig(source="records", records=RecordsConfig(files=(str(path),)), rate_hz=10.0)
+        )
+
+
 def test_no_time_needs_a_declared_rate(tmp_path):
     path = write_csv(tmp_path / "r.csv", "a,b\n1,2\n3,4\n")
     with pytest.raises(RecordError, match="no 'time' column and no data.records.sample_rate_hz"):
