@@ -136,6 +136,8 @@ def test_resampler_removes_aliases_and_keeps_slow_signals():
 
 
 def test_hakusan_reads_with_its_config():
+    if not HAKUSAN.is_file():
+        pytest.skip(f"{HAKUSAN} is not there (the shared data folder beside the checkout)")
     record = read_record(
         HAKUSAN,
         RecordsConfig(
