@@ -154,6 +154,58 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+STUDIES = Path("studies")
+DEFAULT_SPACES = {
+    "grid": "paper-grid.yaml",
+    "tpe": "paper-space.yaml",
+    "gp": "paper-space.yaml",
+    "random": "paper-space.yaml",
+}
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    """Run or resume an Optuna study of one cell: the paper's grid or Bayesian optimization."""
+    import dataclasses
+
+    from hpo_nowcast.search import BUDGETS, load_study_definition
+    from hpo_nowcast.study import StudyPlan, default_storage_url, run_study, trials_table
+    from hpo_nowcast.windows import prepare_data
+
+    config = load_config(args.config) if args.config else RunConfig()
+    config = config.replace("model", cell=args.cell)
+    if args.sampler == "grid":
+        config = config.replace("model", skip="none")  # the paper's model, exactly
+    budget = BUDGETS[args.budget]
+    config = config.replace("data", train_stride=budget.train_stride)
+    config = config.replace("training", seed=args.seed)
+    space = Path(args.space) if args.space else STUDIES / DEFAULT_SPACES[args.sampler]
+    definition = load_study_definition(space)
+    if args.sampler != definition.sampler and args.sampler == "grid":
+        raise NowcastError(f"{space}: not a grid definition (sampler: {definition.sampler})")
+    definition = dataclasses.replace(definition, sampler=args.sampler)
+    name = args.study_name or f"{args.cell}-{args.sampler}-{args.budget}"
+    runs = STUDIES / "runs"
+    storage = args.storage or default_storage_url(runs)
+    artifacts = Path(args.artifacts) if args.artifacts else runs / name
+    plan = StudyPlan(name, config, definition, args.sampler, budget, args.seed, storage, artifacts)
+    print(f"study {name}: {args.sampler} over {space}, {budget.describe()}; storage {storage}")
+    data = prepare_data(config.data)
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)  # our log line per trial says it
+    study = run_study(plan, data, args.n_trials, args.timeout, progress=not args.no_progress)
+    table = trials_table(study)
+    if len(table):
+        blank = table.astype(object).where(table.notna(), None)
+        print(blank.to_markdown(index=False, floatfmt=".5g", missingval=""))
+    finished = [t for t in study.trials if t.state.name == "COMPLETE"]
+    if finished:
+        best = study.best_trial
+        print(f"best trial {best.number}: validation loss {best.value:.5f}, {best.params}")
+    print(f"dashboard: optuna-dashboard {storage}")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hpo-nowcast",
@@ -203,6 +255,28 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--threads", type=int, help="torch threads (torch's default)")
     train.add_argument("--out", help="output folder (default runs/train/<cell>-<time>)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    study = commands.add_parser(
+        "study", help="run or resume an Optuna study: the paper's grid, or Bayesian optimization"
+    )
+    study.add_argument("--cell", choices=CELLS, default="gru")
+    study.add_argument("--sampler", choices=("grid", "tpe", "gp", "random"), default="tpe")
+    study.add_argument("--n-trials", type=int, help="sampled trials (default 24; grid: all)")
+    study.add_argument("--timeout", type=float, help="stop starting trials after this many s")
+    study.add_argument("--storage", help="Optuna storage URL (default: studies/runs/studies.db)")
+    study.add_argument("--artifacts", help="folder for checkpoints (default studies/runs/NAME)")
+    study.add_argument("--study-name", help="default <cell>-<sampler>-<budget>")
+    study.add_argument("--config", help="data and model config, as for train")
+    study.add_argument("--space", help="study definition YAML (default: studies/...)")
+    study.add_argument(
+        "--budget",
+        choices=("quick", "paper"),
+        default="quick",
+        help="quick: 15 epochs, patience 5, every 8th training window; paper: "
+        "1000 epochs, patience 20, every window",
+    )
+    study.add_argument("--seed", type=int, default=0)
+    study.add_argument("--no-progress", action="store_true")
     return parser
 
 
@@ -210,6 +284,7 @@ _COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "data generate": cmd_data_generate,
     "data stats": cmd_data_stats,
     "train": cmd_train,
+    "study": cmd_study,
 }
 
 
@@ -224,6 +299,7 @@ def main(argv: list[str] | None = None) -> int:
         logging.getLogger(noisy).setLevel(logging.WARNING)
     warnings.filterwarnings("ignore", message=".*does not have many workers.*")
     warnings.filterwarnings("ignore", message=".*LeafSpec.*")
+    warnings.filterwarnings("ignore", message=".*experimental.*")
     try:
         key = " ".join(filter(None, (args.command, getattr(args, "data_command", None))))
         return _COMMANDS[key](args)

@@ -1,0 +1,185 @@
+"""Study definitions: search spaces, samplers, pruners and training budgets.
+
+A study definition is a committed YAML file in ``studies/`` (see ``paper-grid.yaml``,
+``paper-space.yaml``, ``wide-space.yaml``). Every sampler option we rely on is set here
+explicitly, because Optuna's defaults changed between 4.x and 5.x.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import optuna
+import yaml
+
+from hpo_nowcast.config import RunConfig
+from hpo_nowcast.errors import ConfigError
+
+#: Search dimensions a study may tune, and the config section each belongs to.
+PARAMETERS = {
+    "num_layers": "model",
+    "hidden_units": "model",
+    "dropout": "model",
+    "skip": "model",
+    "learning_rate": "training",
+}
+INTEGER_PARAMETERS = {"num_layers", "hidden_units"}
+Sampler = Literal["grid", "tpe", "gp", "random"]
+SAMPLERS: tuple[str, ...] = ("grid", "tpe", "gp", "random")
+
+
+@dataclass(frozen=True)
+class Dimension:
+    """One tuned parameter: a list of choices, or a range (log-scaled if ``log``)."""
+
+    name: str
+    choices: tuple[Any, ...] | None = None
+    low: float | None = None
+    high: float | None = None
+    log: bool = False
+
+    def suggest(self, trial: optuna.Trial) -> Any:
+        if self.choices is not None:
+            return trial.suggest_categorical(self.name, list(self.choices))
+        if self.name in INTEGER_PARAMETERS:
+            return trial.suggest_int(self.name, int(self.low), int(self.high), log=self.log)
+        return trial.suggest_float(self.name, self.low, self.high, log=self.log)
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How long each trial trains: the paper's settings, or far shorter for a first look."""
+
+    name: str
+    max_epochs: int
+    patience: int
+    train_stride: int  # step between training windows
+
+    def describe(self) -> str:
+        return (
+            f"budget {self.name}: at most {self.max_epochs} epochs per trial, early-stopping "
+            f"patience {self.patience}, every {self.train_stride}. training window"
+        )
+
+
+BUDGETS = {
+    "quick": Budget("quick", max_epochs=15, patience=5, train_stride=8),
+    "paper": Budget("paper", max_epochs=1000, patience=20, train_stride=1),
+}
+
+
+@dataclass(frozen=True)
+class StudyDefinition:
+    """What a study searches and how: space, sampler, pruner, how many checkpoints to keep."""
+
+    space: tuple[Dimension, ...]
+    sampler: Sampler = "tpe"
+    n_startup_trials: int = 8  # random trials before TPE or GP model the objective
+    pruner: Literal["none", "median", "hyperband"] = "median"
+    keep_best: int = 3  # checkpoints kept per study; the rest are deleted
+
+    def grid(self) -> list[dict[str, Any]]:
+        """Every point of a grid space, in a fixed order."""
+        if any(d.choices is None for d in self.space):
+            raise ConfigError("a grid needs 'choices' for every dimension")
+        names = [d.name for d in self.space]
+        return [
+            dict(zip(names, values, strict=True))
+            for values in itertools.product(*(d.choices for d in self.space))
+        ]
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def load_study_definition(path: str | Path) -> StudyDefinition:
+    """Read a study YAML; unknown keys and bad values name the file and the key."""
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such study file") from None
+    except yaml.YAMLError as error:
+        raise ConfigError(f"{path}: not valid YAML ({error})") from None
+    try:
+        return study_definition_from_dict(raw)
+    except ConfigError as error:
+        raise ConfigError(f"{path}: {error}") from None
+
+
+def study_definition_from_dict(raw: dict[str, Any]) -> StudyDefinition:
+    known = {f.name for f in dataclasses.fields(StudyDefinition)}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise ConfigError(f"unknown key '{unknown[0]}' (known: {', '.join(sorted(known))})")
+    space = raw.get("space")
+    if not isinstance(space, dict) or not space:
+        raise ConfigError("space: a mapping of parameter -> {choices: [...]} or {low, high}")
+    dimensions = []
+    for name, spec in space.items():
+        if name not in PARAMETERS:
+            raise ConfigError(
+                f"space.{name}: not a tunable parameter (tunable: {', '.join(PARAMETERS)})"
+            )
+        if not isinstance(spec, dict) or set(spec) - {"choices", "low", "high", "log"}:
+            raise ConfigError(f"space.{name}: give choices: [...] or low, high (and log)")
+        if "choices" in spec:
+            if not isinstance(spec["choices"], list) or not spec["choices"]:
+                raise ConfigError(f"space.{name}.choices: a non-empty list")
+            dimensions.append(Dimension(name, choices=tuple(spec["choices"])))
+            continue
+        low, high = spec.get("low"), spec.get("high")
+        if not all(isinstance(v, int | float) for v in (low, high)) or not low < high:
+            raise ConfigError(f"space.{name}: low and high must be numbers with low < high")
+        if name == "dropout" and low <= 0:
+            raise ConfigError("space.dropout.low: must be above 0 (the MC band needs dropout)")
+        dimensions.append(Dimension(name, low=low, high=high, log=bool(spec.get("log", False))))
+    values = {k: v for k, v in raw.items() if k != "space"}
+    definition = StudyDefinition(space=tuple(dimensions), **values)
+    if definition.sampler not in SAMPLERS:
+        raise ConfigError(f"sampler: {definition.sampler!r} is not one of {', '.join(SAMPLERS)}")
+    if definition.pruner not in ("none", "median", "hyperband"):
+        raise ConfigError(f"pruner: {definition.pruner!r} is not one of none, median, hyperband")
+    if definition.keep_best < 1 or definition.n_startup_trials < 0:
+        raise ConfigError("keep_best must be at least 1 and n_startup_trials at least 0")
+    return definition
+
+
+def make_sampler(sampler: str, n_startup_trials: int, seed: int) -> optuna.samplers.BaseSampler:
+    """The sampler with every option we rely on set explicitly (grid: see study.py)."""
+    if sampler == "tpe":
+        return optuna.samplers.TPESampler(
+            n_startup_trials=n_startup_trials,
+            n_ei_candidates=24,
+            multivariate=True,  # Optuna 5's default; pinned since 4.x defaulted to False
+            group=False,
+            constant_liar=True,  # workers running side by side do not all pick one point
+            seed=seed,
+        )
+    if sampler == "gp":
+        return optuna.samplers.GPSampler(
+            n_startup_trials=n_startup_trials, deterministic_objective=False, seed=seed
+        )
+    # random, and the grid: its points are enqueued, the sampler only fills nothing in.
+    return optuna.samplers.RandomSampler(seed=seed)
+
+
+def make_pruner(pruner: str) -> optuna.pruners.BasePruner:
+    if pruner == "median":
+        return optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=3)
+    if pruner == "hyperband":
+        return optuna.pruners.HyperbandPruner(min_resource=3, reduction_factor=3)
+    return optuna.pruners.NopPruner()
+
+
+def apply_params(config: RunConfig, params: dict[str, Any]) -> RunConfig:
+    """The run config with a trial's parameters filled in."""
+    for section in ("model", "training"):
+        changes = {k: v for k, v in params.items() if PARAMETERS[k] == section}
+        if changes:
+            config = config.replace(section, **changes)
+    return config

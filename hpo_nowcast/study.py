@@ -1,0 +1,267 @@
+"""Optuna studies: the objective, the storage, resuming, and the paper's exact grid.
+
+The embedded storage is one SQLite file for all studies (``studies/runs/studies.db``), which
+``optuna-dashboard`` opens as it is. It runs in WAL mode with a busy timeout, so concurrent
+writers wait instead of failing, and with Optuna's heartbeat, so a trial left RUNNING by a
+dead worker is failed as stale and retried (Optuna's journal file storage has no heartbeat).
+A server URL (``postgresql://...``) uses the same code.
+
+A study records a fingerprint of its data, model and training config, study definition and
+budget, and refuses to resume when any of them changed: its trials would not be comparable.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import sqlite3
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import optuna
+import pandas as pd
+
+from hpo_nowcast.checkpoint import save_checkpoint
+from hpo_nowcast.config import RunConfig
+from hpo_nowcast.errors import ConfigError
+from hpo_nowcast.metrics import nrmse
+from hpo_nowcast.model import parameter_count
+from hpo_nowcast.search import (
+    Budget,
+    StudyDefinition,
+    apply_params,
+    make_pruner,
+    make_sampler,
+)
+from hpo_nowcast.training import predict, train
+from hpo_nowcast.windows import PreparedData
+
+_logger = logging.getLogger(__name__)
+
+DEFAULT_TRIALS = 24
+_FINISHED = (
+    optuna.trial.TrialState.COMPLETE,
+    optuna.trial.TrialState.PRUNED,
+    optuna.trial.TrialState.FAIL,
+)
+HEARTBEAT_SECONDS = 30
+GRACE_SECONDS = 120
+_FINGERPRINT = "fingerprint"
+
+
+class TrialDiverged(Exception):
+    """A trial whose loss became NaN or infinite; it ends as FAIL and the study goes on."""
+
+
+@dataclass(frozen=True)
+class StudyPlan:
+    """Everything one study run needs."""
+
+    name: str
+    config: RunConfig
+    definition: StudyDefinition
+    sampler: str
+    budget: Budget
+    seed: int
+    storage_url: str
+    artifacts: Path  # per-study folder for checkpoints and reports
+
+    def fingerprint(self) -> str:
+        """A hash of what makes trials comparable (not of how many trials are asked for)."""
+        payload = {
+            "config": self.config.to_dict(),
+            "definition": self.definition.to_dict(),
+            "sampler": self.sampler,
+            "budget": self.budget.__dict__,
+        }
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def default_storage_url(runs: Path) -> str:
+    """The embedded SQLite file, created in WAL mode."""
+    runs.mkdir(parents=True, exist_ok=True)
+    path = runs / "studies.db"
+    with sqlite3.connect(path) as connection:  # WAL is a property of the file: set it once
+        connection.execute("PRAGMA journal_mode=WAL")
+    return f"sqlite:///{path}"
+
+
+def open_storage(url: str) -> optuna.storages.RDBStorage:
+    """Optuna's RDB storage with heartbeat and retry of stale trials."""
+    engine_kwargs = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {}
+    try:
+        return optuna.storages.RDBStorage(
+            url,
+            engine_kwargs=engine_kwargs,
+            heartbeat_interval=HEARTBEAT_SECONDS,
+            grace_period=GRACE_SECONDS,
+            heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(
+                max_retry=3
+            ),
+        )
+    except Exception as error:  # SQLAlchemy raises many types for a bad URL or server
+        raise ConfigError(f"storage {url}: cannot open ({error})") from None
+
+
+def open_study(plan: StudyPlan) -> optuna.Study:
+    """Create or resume the study; refuse to resume one whose fingerprint differs."""
+    study = optuna.create_study(
+        study_name=plan.name,
+        storage=open_storage(plan.storage_url),
+        sampler=make_sampler(plan.sampler, plan.definition.n_startup_trials, plan.seed),
+        pruner=make_pruner(plan.definition.pruner if plan.sampler != "grid" else "none"),
+        direction="minimize",
+        load_if_exists=True,
+    )
+    recorded = study.user_attrs.get(_FINGERPRINT)
+    if recorded is None:
+        study.set_user_attr(_FINGERPRINT, plan.fingerprint())
+        study.set_user_attr("sampler", plan.sampler)
+        study.set_user_attr("budget", plan.budget.name)
+        study.set_user_attr("definition", plan.definition.to_dict())
+    elif recorded != plan.fingerprint():
+        raise ConfigError(
+            f"study '{plan.name}' was run with another data/model config, study definition or "
+            "budget; its trials would not be comparable. Use another --study-name, or the "
+            "settings it was started with"
+        )
+    return study
+
+
+def enqueue_missing_grid_points(study: optuna.Study, definition: StudyDefinition) -> int:
+    """Enqueue each grid point no trial has visited yet; returns how many were enqueued.
+
+    Any trial with a point's parameters, whatever its state, counts as a visit: a diverged
+    trial (FAIL) is not run again; a stale one is retried by the storage's callback.
+    """
+    seen = {_key(t.params) for t in study.get_trials(deepcopy=False)}
+    seen |= {_key(t.system_attrs.get("fixed_params", {})) for t in study.get_trials(deepcopy=False)}
+    missing = [p for p in definition.grid() if _key(p) not in seen]
+    for point in missing:
+        study.enqueue_trial(point, skip_if_exists=True)
+    return len(missing)
+
+
+def _key(params: dict[str, Any]) -> tuple:
+    return tuple(sorted((k, str(v)) for k, v in params.items()))
+
+
+def objective(trial: optuna.Trial, plan: StudyPlan, data: PreparedData) -> float:
+    """Train one network with the trial's parameters; return its best validation loss."""
+    params = {d.name: d.suggest(trial) for d in plan.definition.space}
+    config = apply_params(plan.config, params).replace(
+        "training", max_epochs=plan.budget.max_epochs, patience=plan.budget.patience
+    )
+    callbacks = []
+    if plan.sampler != "grid" and plan.definition.pruner != "none":
+        from optuna_integration import PyTorchLightningPruningCallback
+
+        callbacks.append(PyTorchLightningPruningCallback(trial, monitor="val_loss"))
+    result = train(config, data, progress=False, callbacks=callbacks)
+    trial.set_user_attr("epochs", result.epochs)
+    trial.set_user_attr("train_seconds", round(result.seconds, 2))
+    trial.set_user_attr("parameters", parameter_count(result.model))
+    if not math.isfinite(result.best_val_loss):
+        trial.set_user_attr("fail_reason", "diverged: validation loss NaN or infinite")
+        raise TrialDiverged(f"trial {trial.number} diverged")
+    x, y = data.validation.tensors()
+    scores = nrmse(
+        data.to_physical(y.numpy()), data.to_physical(predict(result.model, data.validation))
+    )
+    trial.set_user_attr("val_nrmse", dict(zip(data.targets, map(float, scores), strict=True)))
+    trial.set_user_attr("val_nrmse_mean", float(np.nanmean(scores)))
+    path = plan.artifacts / "checkpoints" / f"trial-{trial.number}.safetensors"
+    save_checkpoint(
+        path,
+        result.model,
+        config,
+        data.describe(),
+        {"study": plan.name, "trial": trial.number, "params": params},
+    )
+    trial.set_user_attr("checkpoint", str(path))
+    return result.best_val_loss
+
+
+def keep_best_checkpoints(study: optuna.Study, keep: int) -> None:
+    """Delete the checkpoints of all but the ``keep`` best finished trials."""
+    done = [t for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))]
+    done.sort(key=lambda t: t.value)
+    for trial in done[keep:]:
+        path = trial.user_attrs.get("checkpoint")
+        if path and Path(path).exists():
+            Path(path).unlink()
+
+
+def run_study(
+    plan: StudyPlan,
+    data: PreparedData,
+    n_trials: int | None,
+    timeout: float | None,
+    progress: bool = True,
+) -> optuna.Study:
+    """Run (or resume) a study: the grid's missing points, or ``n_trials`` sampled trials."""
+    study = open_study(plan)
+    if plan.sampler == "grid":
+        enqueue_missing_grid_points(study, plan.definition)
+        waiting = len(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.WAITING,)))
+        n_trials = waiting if n_trials is None else min(n_trials, waiting)
+        _logger.info("grid: %d of %d points still to run", waiting, len(plan.definition.grid()))
+    else:
+        # n_trials is the study's total, so running the same command again resumes it.
+        target = DEFAULT_TRIALS if n_trials is None else n_trials
+        n_trials = max(0, target - len(study.get_trials(deepcopy=False, states=_FINISHED)))
+    if n_trials == 0:
+        return study
+    started = time.perf_counter()
+
+    def after_trial(study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
+        keep_best_checkpoints(study, plan.definition.keep_best)
+        best = study.best_value if _has_complete(study) else float("nan")
+        _logger.info(
+            "trial %d %s value=%s params=%s (best so far %.5f, %.0f s)",
+            trial.number,
+            trial.state.name,
+            trial.value,
+            trial.params,
+            best,
+            time.perf_counter() - started,
+        )
+
+    study.optimize(
+        lambda trial: objective(trial, plan, data),
+        n_trials=n_trials,
+        timeout=timeout,
+        catch=(TrialDiverged,),
+        callbacks=[after_trial],
+        show_progress_bar=progress,
+        gc_after_trial=True,
+    )
+    return study
+
+
+def _has_complete(study: optuna.Study) -> bool:
+    return bool(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)))
+
+
+def trials_table(study: optuna.Study) -> pd.DataFrame:
+    """One row per trial: parameters, state, validation loss, mean NRMSE, epochs, seconds."""
+    rows = []
+    shown = (*_FINISHED, optuna.trial.TrialState.RUNNING)
+    for t in study.get_trials(deepcopy=False, states=shown):
+        rows.append(
+            {
+                "trial": t.number,
+                "state": t.state.name,
+                **t.params,
+                "val_loss": t.value,
+                "val_nrmse_mean": t.user_attrs.get("val_nrmse_mean"),
+                "epochs": t.user_attrs.get("epochs"),
+                "seconds": t.user_attrs.get("train_seconds"),
+            }
+        )
+    return pd.DataFrame(rows)

@@ -1,0 +1,205 @@
+"""Optuna studies on tiny data and a temporary SQLite storage."""
+
+import math
+from pathlib import Path
+
+import optuna
+import pytest
+
+from hpo_nowcast import study as study_module
+from hpo_nowcast.errors import ConfigError
+from hpo_nowcast.search import BUDGETS, Budget, load_study_definition, study_definition_from_dict
+from hpo_nowcast.study import StudyPlan, default_storage_url, run_study
+from hpo_nowcast.windows import prepare_data
+
+STUDIES = Path(__file__).resolve().parents[1] / "studies"
+TINY_BUDGET = Budget("tiny", max_epochs=2, patience=2, train_stride=4)
+
+
+def plan_for(tmp_path, config, sampler, definition, name="s", seed=0):
+    return StudyPlan(
+        name,
+        config,
+        definition,
+        sampler,
+        TINY_BUDGET,
+        seed,
+        default_storage_url(tmp_path),
+        tmp_path / name,
+    )
+
+
+@pytest.fixture
+def data(runs, tiny_config):
+    return prepare_data(tiny_config.data, runs)
+
+
+def test_the_paper_grid_is_exactly_24_points():
+    definition = load_study_definition(STUDIES / "paper-grid.yaml")
+    points = definition.grid()
+    assert len(points) == 24
+    assert {(p["num_layers"], p["hidden_units"], p["dropout"]) for p in points} == {
+        (layers, units, dropout)
+        for layers in (1, 2)
+        for units in (20, 50, 100, 200)
+        for dropout in (0.1, 0.2, 0.5)
+    }
+    assert definition.pruner == "none"
+
+
+def test_study_files_load_and_the_wide_space_has_the_hybrid():
+    wide = load_study_definition(STUDIES / "wide-space.yaml")
+    names = {d.name: d for d in wide.space}
+    assert names["skip"].choices == ("none", "linear")
+    assert names["dropout"].low > 0 and names["hidden_units"].log
+    load_study_definition(STUDIES / "paper-space.yaml")
+    with pytest.raises(ConfigError, match="space.dropout.low: must be above 0"):
+        study_definition_from_dict({"space": {"dropout": {"low": 0.0, "high": 0.5}}})
+    with pytest.raises(ConfigError, match="space.heads: not a tunable parameter"):
+        study_definition_from_dict({"space": {"heads": {"choices": [1]}}})
+
+
+def test_grid_runs_each_point_once_and_resumes_without_duplicates(tmp_path, tiny_config, data):
+    definition = study_definition_from_dict(
+        {
+            "sampler": "grid",
+            "pruner": "none",
+            "keep_best": 2,
+            "space": {"hidden_units": {"choices": [4, 8]}, "dropout": {"choices": [0.1, 0.3]}},
+        }
+    )
+    plan = plan_for(tmp_path, tiny_config, "grid", definition)
+    study = run_study(plan, data, n_trials=3, timeout=None, progress=False)
+    assert len(study.trials) == 4  # 3 run, 1 still waiting
+    study = run_study(plan, data, n_trials=None, timeout=None, progress=False)
+    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert len(done) == 4 and len(study.trials) == 4
+    assert {(t.params["hidden_units"], t.params["dropout"]) for t in done} == {
+        (4, 0.1),
+        (4, 0.3),
+        (8, 0.1),
+        (8, 0.3),
+    }
+    run_study(plan, data, n_trials=None, timeout=None, progress=False)
+    assert len(optuna.load_study(study_name="s", storage=plan.storage_url).trials) == 4
+    best = done[0].user_attrs
+    assert {"epochs", "train_seconds", "parameters", "val_nrmse", "checkpoint"} <= set(best)
+    kept = list((tmp_path / "s" / "checkpoints").glob("*.safetensors"))
+    assert len(kept) == 2  # keep_best
+
+
+@pytest.mark.parametrize("sampler", ["tpe", "gp", "random"])
+def test_bayesian_and_random_samplers_run(tmp_path, tiny_config, data, sampler):
+    definition = study_definition_from_dict(
+        {
+            "sampler": sampler,
+            "n_startup_trials": 1,
+            "pruner": "median",
+            "space": {
+                "hidden_units": {"low": 4, "high": 12},
+                "dropout": {"low": 0.05, "high": 0.4},
+                "learning_rate": {"low": 1e-3, "high": 1e-2, "log": True},
+            },
+        }
+    )
+    plan = plan_for(tmp_path, tiny_config, sampler, definition, name=sampler)
+    study = run_study(plan, data, n_trials=3, timeout=None, progress=False)
+    assert len([t for t in study.trials if t.state.is_finished()]) == 3
+    if sampler == "tpe":
+        assert study.sampler._n_startup_trials == 1
+        assert study.sampler._multivariate is True and study.sampler._constant_liar is True
+    if sampler == "gp":
+        assert study.sampler._n_startup_trials == 1
+    assert len({t.params["hidden_units"] for t in study.trials}) >= 1
+    again = run_study(plan, data, n_trials=3, timeout=None, progress=False)
+    assert len(again.trials) == 3  # the total was reached: resuming adds nothing
+
+
+def test_a_diverged_trial_fails_and_the_study_goes_on(tmp_path, tiny_config, data, monkeypatch):
+    real_train = study_module.train
+    calls = []
+
+    def sometimes_diverging(config, data, **kwargs):
+        result = real_train(config, data, **kwargs)
+        calls.append(1)
+        if len(calls) == 1:
+            result.best_val_loss = math.nan
+        return result
+
+    monkeypatch.setattr(study_module, "train", sometimes_diverging)
+    definition = study_definition_from_dict(
+        {
+            "sampler": "grid",
+            "pruner": "none",
+            "space": {"hidden_units": {"choices": [4, 8]}},
+        }
+    )
+    study = run_study(
+        plan_for(tmp_path, tiny_config, "grid", definition), data, None, None, progress=False
+    )
+    states = sorted(t.state.name for t in study.trials)
+    assert states == ["COMPLETE", "FAIL"]
+    failed = next(t for t in study.trials if t.state.name == "FAIL")
+    assert failed.user_attrs["fail_reason"].startswith("diverged")
+    # Resuming does not run the diverged grid point again.
+    again = run_study(
+        plan_for(tmp_path, tiny_config, "grid", definition), data, None, None, progress=False
+    )
+    assert len(again.trials) == 2
+
+
+def test_a_changed_config_refuses_to_resume(tmp_path, tiny_config, data):
+    definition = study_definition_from_dict(
+        {
+            "sampler": "random",
+            "pruner": "none",
+            "space": {"hidden_units": {"low": 4, "high": 8}},
+        }
+    )
+    run_study(plan_for(tmp_path, tiny_config, "random", definition), data, 1, None, progress=False)
+    changed = tiny_config.replace("training", learning_rate=0.01)
+    with pytest.raises(ConfigError, match="would not be comparable"):
+        run_study(plan_for(tmp_path, changed, "random", definition), data, 2, None, progress=False)
+
+
+def test_budgets_describe_themselves():
+    assert "at most 15 epochs" in BUDGETS["quick"].describe()
+    assert BUDGETS["paper"].max_epochs == 1000 and BUDGETS["paper"].train_stride == 1
+
+
+def test_study_command_runs_and_resumes(tmp_path, monkeypatch, capsys):
+    from test_cli import write_runs
+
+    from hpo_nowcast.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    write_runs(tmp_path / "records")
+    (tmp_path / "run.yaml").write_text(
+        "data:\n  source: records\n  records: {folder: records}\n  rate_hz: 5.0\n"
+        "  encoder_steps: 10\n  decoder_steps: 5\n"
+        "model: {hidden_units: 8}\ntraining: {batch_size: 64, threads: 1}\n"
+    )
+    (tmp_path / "grid.yaml").write_text(
+        "sampler: grid\npruner: none\nspace:\n  hidden_units: {choices: [4, 8]}\n"
+    )
+    args = [
+        "study",
+        "--cell",
+        "rnn",
+        "--sampler",
+        "grid",
+        "--config",
+        "run.yaml",
+        "--space",
+        "grid.yaml",
+        "--no-progress",
+    ]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "study rnn-grid-quick: grid over grid.yaml, budget quick" in out
+    assert out.count("| COMPLETE |") == 2 and "optuna-dashboard sqlite:///" in out
+    assert (tmp_path / "studies" / "runs" / "studies.db").is_file()
+    assert main(args) == 0  # resuming: nothing left to run
+    assert capsys.readouterr().out.count("| COMPLETE |") == 2
+    assert main(args[:-3] + ["--space", "missing.yaml"]) == 2
+    assert "missing.yaml: no such study file" in capsys.readouterr().err
