@@ -193,7 +193,9 @@ def cmd_study(args: argparse.Namespace) -> int:
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)  # our log line per trial says it
-    study = run_study(plan, data, args.n_trials, args.timeout, progress=not args.no_progress)
+    study = run_study(
+        plan, data, args.n_trials, args.timeout, progress=not args.no_progress, jobs=args.jobs
+    )
     table = trials_table(study)
     if len(table):
         blank = table.astype(object).where(table.notna(), None)
@@ -276,6 +278,12 @@ def _parser() -> argparse.ArgumentParser:
         "1000 epochs, patience 20, every window",
     )
     study.add_argument("--seed", type=int, default=0)
+    study.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="worker processes of one torch thread each (1: this process)",
+    )
     study.add_argument("--no-progress", action="store_true")
     return parser
 
@@ -307,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hpo-nowcast: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("hpo-nowcast: interrupted", file=sys.stderr)
+        print("hpo-nowcast: interrupted; run the same command again to resume", file=sys.stderr)
         return 130
 
 

@@ -16,6 +16,7 @@ import hashlib
 import json
 import logging
 import math
+import multiprocessing
 import sqlite3
 import time
 from dataclasses import dataclass
@@ -25,6 +26,7 @@ from typing import Any
 import numpy as np
 import optuna
 import pandas as pd
+import torch
 
 from hpo_nowcast.checkpoint import save_checkpoint
 from hpo_nowcast.config import RunConfig
@@ -139,12 +141,26 @@ def enqueue_missing_grid_points(study: optuna.Study, definition: StudyDefinition
     Any trial with a point's parameters, whatever its state, counts as a visit: a diverged
     trial (FAIL) is not run again; a stale one is retried by the storage's callback.
     """
-    seen = {_key(t.params) for t in study.get_trials(deepcopy=False)}
-    seen |= {_key(t.system_attrs.get("fixed_params", {})) for t in study.get_trials(deepcopy=False)}
+    trials = study.get_trials(deepcopy=False)
+    seen = {_key(t.params or t.system_attrs.get("fixed_params", {})) for t in trials if _visited(t)}
     missing = [p for p in definition.grid() if _key(p) not in seen]
     for point in missing:
-        study.enqueue_trial(point, skip_if_exists=True)
+        study.enqueue_trial(point)  # skip_if_exists would also skip interrupted points
     return len(missing)
+
+
+def _done(trial: optuna.trial.FrozenTrial) -> bool:
+    """Finished for good: complete, pruned, or failed by divergence (not interrupted or stale)."""
+    state = trial.state
+    return state in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED) or (
+        state == optuna.trial.TrialState.FAIL and "fail_reason" in trial.user_attrs
+    )
+
+
+def _visited(trial: optuna.trial.FrozenTrial) -> bool:
+    """A grid point is visited by a trial that is done, running or waiting to run."""
+    waiting = (optuna.trial.TrialState.RUNNING, optuna.trial.TrialState.WAITING)
+    return _done(trial) or trial.state in waiting
 
 
 def _key(params: dict[str, Any]) -> tuple:
@@ -162,7 +178,11 @@ def objective(trial: optuna.Trial, plan: StudyPlan, data: PreparedData) -> float
         from optuna_integration import PyTorchLightningPruningCallback
 
         callbacks.append(PyTorchLightningPruningCallback(trial, monitor="val_loss"))
-    result = train(config, data, progress=False, callbacks=callbacks)
+    try:
+        result = train(config, data, progress=False, callbacks=callbacks)
+    except (KeyboardInterrupt, SystemExit):  # Lightning turns Ctrl-C into sys.exit(1)
+        trial.set_user_attr("interrupted", True)  # run again on resume, not counted as done
+        raise KeyboardInterrupt from None
     trial.set_user_attr("epochs", result.epochs)
     trial.set_user_attr("train_seconds", round(result.seconds, 2))
     trial.set_user_attr("parameters", parameter_count(result.model))
@@ -203,20 +223,73 @@ def run_study(
     n_trials: int | None,
     timeout: float | None,
     progress: bool = True,
+    jobs: int = 1,
 ) -> optuna.Study:
-    """Run (or resume) a study: the grid's missing points, or ``n_trials`` sampled trials."""
+    """Run (or resume) a study: the grid's missing points, or ``n_trials`` sampled trials.
+
+    With ``jobs`` > 1 the trials run in that many worker processes of one torch thread each,
+    on the same storage; the grid's points are enqueued first and the workers' shares add up
+    to exactly the waiting points, so none runs twice and none is sampled outside the grid.
+    """
     study = open_study(plan)
+    count = trials_to_run(study, plan, n_trials)
+    if count == 0:
+        return study
+    if jobs == 1:
+        _optimize(study, plan, data, count, timeout, progress)
+        return study
+    shares = [count // jobs + (1 if i < count % jobs else 0) for i in range(jobs)]
+    context = multiprocessing.get_context("spawn")
+    workers = [
+        context.Process(target=_worker, args=(plan, data, share, timeout, index))
+        for index, share in enumerate(shares)
+        if share
+    ]
+    for worker in workers:
+        worker.start()
+    for worker in workers:
+        worker.join()
+    failed = [w.exitcode for w in workers if w.exitcode != 0]
+    if failed:
+        raise RuntimeError(f"{len(failed)} study worker(s) failed (exit codes {failed})")
+    return optuna.load_study(study_name=plan.name, storage=open_storage(plan.storage_url))
+
+
+def trials_to_run(study: optuna.Study, plan: StudyPlan, n_trials: int | None) -> int:
+    """How many trials this run starts: the grid's waiting points, or up to the total."""
     if plan.sampler == "grid":
         enqueue_missing_grid_points(study, plan.definition)
         waiting = len(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.WAITING,)))
-        n_trials = waiting if n_trials is None else min(n_trials, waiting)
         _logger.info("grid: %d of %d points still to run", waiting, len(plan.definition.grid()))
-    else:
-        # n_trials is the study's total, so running the same command again resumes it.
-        target = DEFAULT_TRIALS if n_trials is None else n_trials
-        n_trials = max(0, target - len(study.get_trials(deepcopy=False, states=_FINISHED)))
-    if n_trials == 0:
-        return study
+        return waiting if n_trials is None else min(n_trials, waiting)
+    # n_trials is the study's total, so running the same command again resumes it.
+    target = DEFAULT_TRIALS if n_trials is None else n_trials
+    return max(0, target - sum(_done(t) for t in study.get_trials(deepcopy=False)))
+
+
+def _worker(
+    plan: StudyPlan, data: PreparedData, n_trials: int, timeout: float | None, index: int
+) -> None:
+    torch.set_num_threads(1)
+    logging.basicConfig(level=logging.INFO, format=f"worker {index} %(levelname)s: %(message)s")
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.load_study(
+        study_name=plan.name,
+        storage=open_storage(plan.storage_url),
+        sampler=make_sampler(plan.sampler, plan.definition.n_startup_trials, plan.seed + index),
+        pruner=make_pruner(plan.definition.pruner if plan.sampler != "grid" else "none"),
+    )
+    _optimize(study, plan, data, n_trials, timeout, progress=False)
+
+
+def _optimize(
+    study: optuna.Study,
+    plan: StudyPlan,
+    data: PreparedData,
+    n_trials: int,
+    timeout: float | None,
+    progress: bool,
+) -> None:
     started = time.perf_counter()
 
     def after_trial(study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
@@ -241,7 +314,6 @@ def run_study(
         show_progress_bar=progress,
         gc_after_trial=True,
     )
-    return study
 
 
 def _has_complete(study: optuna.Study) -> bool:

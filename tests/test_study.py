@@ -203,3 +203,60 @@ def test_study_command_runs_and_resumes(tmp_path, monkeypatch, capsys):
     assert capsys.readouterr().out.count("| COMPLETE |") == 2
     assert main(args[:-3] + ["--space", "missing.yaml"]) == 2
     assert "missing.yaml: no such study file" in capsys.readouterr().err
+
+
+def test_two_workers_run_the_grid_once(tmp_path, tiny_config, data):
+    definition = study_definition_from_dict(
+        {
+            "sampler": "grid",
+            "pruner": "none",
+            "space": {"hidden_units": {"choices": [4, 6, 8]}, "dropout": {"choices": [0.1, 0.3]}},
+        }
+    )
+    plan = plan_for(tmp_path, tiny_config, "grid", definition)
+    study = run_study(plan, data, None, None, progress=False, jobs=2)
+    points = [(t.params["hidden_units"], t.params["dropout"]) for t in study.trials]
+    assert len(points) == 6 and len(set(points)) == 6
+    assert all(t.state.name == "COMPLETE" for t in study.trials)
+
+
+def test_two_workers_reach_the_requested_number_of_sampled_trials(tmp_path, tiny_config, data):
+    definition = study_definition_from_dict(
+        {
+            "sampler": "tpe",
+            "n_startup_trials": 1,
+            "pruner": "none",
+            "space": {"hidden_units": {"low": 4, "high": 12}},
+        }
+    )
+    plan = plan_for(tmp_path, tiny_config, "tpe", definition, name="tpe2")
+    study = run_study(plan, data, 4, None, progress=False, jobs=2)
+    assert len([t for t in study.trials if t.state.is_finished()]) == 4
+
+
+def test_an_interrupted_trial_runs_again_on_resume(tmp_path, tiny_config, data, monkeypatch):
+    real_train = study_module.train
+    calls = []
+
+    def interrupted_once(config, data, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise SystemExit(1)  # what Lightning does on Ctrl-C
+        return real_train(config, data, **kwargs)
+
+    monkeypatch.setattr(study_module, "train", interrupted_once)
+    definition = study_definition_from_dict(
+        {
+            "sampler": "grid",
+            "pruner": "none",
+            "space": {"hidden_units": {"choices": [4, 6, 8]}},
+        }
+    )
+    plan = plan_for(tmp_path, tiny_config, "grid", definition)
+    with pytest.raises(KeyboardInterrupt):
+        run_study(plan, data, None, None, progress=False)
+    study = run_study(plan, data, None, None, progress=False)
+    done = sorted(t.params["hidden_units"] for t in study.trials if t.state.name == "COMPLETE")
+    assert done == [4, 6, 8]
+    interrupted = [t for t in study.trials if t.user_attrs.get("interrupted")]
+    assert len(interrupted) == 1 and interrupted[0].state.name == "FAIL"
