@@ -1,6 +1,7 @@
 """Optuna studies on tiny data and a temporary SQLite storage."""
 
 import math
+import time
 from pathlib import Path
 
 import optuna
@@ -260,3 +261,36 @@ def test_an_interrupted_trial_runs_again_on_resume(tmp_path, tiny_config, data, 
     assert done == [4, 6, 8]
     interrupted = [t for t in study.trials if t.user_attrs.get("interrupted")]
     assert len(interrupted) == 1 and interrupted[0].state.name == "FAIL"
+
+
+POSTGRES = "postgresql://postgres@127.0.0.1:5432/test"
+
+
+def postgres_or_skip() -> str:
+    sqlalchemy = pytest.importorskip("sqlalchemy")
+    pytest.importorskip("psycopg", reason="the postgres extra (psycopg) is not installed")
+    try:
+        with sqlalchemy.create_engine(POSTGRES).connect():
+            pass
+    except Exception as error:  # no server, or it refuses us
+        pytest.skip(f"no PostgreSQL server answers at {POSTGRES} ({type(error).__name__})")
+    return POSTGRES
+
+
+def test_postgresql_storage_runs_two_workers(tmp_path, tiny_config, data):
+    url = postgres_or_skip()
+    definition = study_definition_from_dict(
+        {
+            "sampler": "grid",
+            "pruner": "none",
+            "space": {"hidden_units": {"choices": [4, 6, 8]}},
+        }
+    )
+    name = f"pytest-{tmp_path.name}-{time.time_ns()}"
+    plan = StudyPlan(name, tiny_config, definition, "grid", TINY_BUDGET, 0, url, tmp_path / name)
+    try:
+        study = run_study(plan, data, None, None, progress=False, jobs=2)
+        assert sorted(t.params["hidden_units"] for t in study.trials) == [4, 6, 8]
+        assert all(t.state.name == "COMPLETE" for t in study.trials)
+    finally:
+        optuna.delete_study(study_name=name, storage=url)
