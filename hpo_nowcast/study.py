@@ -232,6 +232,9 @@ def run_study(
     to exactly the waiting points, so none runs twice and none is sampled outside the grid.
     """
     study = open_study(plan)
+    # Trials a dead worker left RUNNING fail as stale now, and the storage's retry callback
+    # enqueues each again before we count what is left to run.
+    optuna.storages.fail_stale_trials(study)
     count = trials_to_run(study, plan, n_trials)
     if count == 0:
         return study

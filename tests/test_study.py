@@ -294,3 +294,77 @@ def test_postgresql_storage_runs_two_workers(tmp_path, tiny_config, data):
         assert all(t.state.name == "COMPLETE" for t in study.trials)
     finally:
         optuna.delete_study(study_name=name, storage=url)
+
+
+CHILD = """
+import sys, time
+sys.path.insert(0, {tests!r})
+from pathlib import Path
+from conftest import make_runs
+from hpo_nowcast import study as study_module
+from hpo_nowcast.config import DataConfig, ModelConfig, RunConfig, TrainingConfig
+from hpo_nowcast.search import Budget, study_definition_from_dict
+from hpo_nowcast.study import StudyPlan, run_study
+from hpo_nowcast.windows import prepare_data
+
+study_module.train = lambda *args, **kwargs: time.sleep(600)  # a trial that never ends
+config = RunConfig(data=DataConfig(rate_hz=10.0, encoder_steps=8, decoder_steps=5),
+                   model=ModelConfig(hidden_units=8, dropout=0.1),
+                   training=TrainingConfig(batch_size=64, threads=1))
+definition = study_definition_from_dict(
+    {{"sampler": "grid", "pruner": "none", "space": {{"hidden_units": {{"choices": [4, 8]}}}}}})
+plan = StudyPlan("killed", config, definition, "grid", Budget("tiny", 2, 2, 4), 0,
+                 {url!r}, Path({folder!r}))
+run_study(plan, prepare_data(config.data, make_runs()), None, None, progress=False)
+"""
+
+
+def test_a_killed_worker_leaves_a_stale_trial_that_runs_again(tmp_path, monkeypatch):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from conftest import make_runs
+
+    from hpo_nowcast.config import DataConfig, ModelConfig, RunConfig, TrainingConfig
+
+    url = default_storage_url(tmp_path)
+    script = tmp_path / "child.py"
+    tests = str(Path(__file__).parent)
+    script.write_text(CHILD.format(tests=tests, url=url, folder=str(tmp_path / "killed")))
+    child = subprocess.Popen([sys.executable, str(script)])
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            try:
+                trials = optuna.load_study(study_name="killed", storage=url).trials
+            except KeyError:
+                trials = []
+            if any(t.state.name == "RUNNING" for t in trials):
+                break
+            time.sleep(0.5)
+        else:
+            pytest.fail("the child never started a trial")
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait()
+    finally:
+        if child.poll() is None:
+            child.kill()
+    monkeypatch.setattr(study_module, "HEARTBEAT_SECONDS", 1)
+    monkeypatch.setattr(study_module, "GRACE_SECONDS", 1)
+    time.sleep(2)
+    config = RunConfig(
+        data=DataConfig(rate_hz=10.0, encoder_steps=8, decoder_steps=5),
+        model=ModelConfig(hidden_units=8, dropout=0.1),
+        training=TrainingConfig(batch_size=64, threads=1),
+    )
+    definition = study_definition_from_dict(
+        {"sampler": "grid", "pruner": "none", "space": {"hidden_units": {"choices": [4, 8]}}}
+    )
+    plan = StudyPlan("killed", config, definition, "grid", TINY_BUDGET, 0, url, tmp_path / "killed")
+    study = run_study(plan, prepare_data(config.data, make_runs()), None, None, progress=False)
+    states = sorted(t.state.name for t in study.trials)
+    assert states == ["COMPLETE", "COMPLETE", "FAIL"]  # the stale one failed, its retry ran
+    done = sorted(t.params["hidden_units"] for t in study.trials if t.state.name == "COMPLETE")
+    assert done == [4, 8]
