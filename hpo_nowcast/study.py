@@ -73,9 +73,15 @@ class StudyPlan:
     storage_url: str
     artifacts: Path  # per-study folder for checkpoints and reports
 
-    def fingerprint(self) -> str:
+    def fingerprint(self, data: PreparedData) -> str:
         """A hash of what makes trials comparable (not of how many trials are asked for)."""
+        digest = hashlib.sha256()
+        for name in ("train", "validation", "test"):
+            windows = data.part(name)
+            for tensor in (windows.series_in, windows.series_out, windows.starts):
+                digest.update(tensor.numpy().tobytes())
         payload = {
+            "data": digest.hexdigest(),
             "config": self.config.to_dict(),
             "definition": self.definition.to_dict(),
             "sampler": self.sampler,
@@ -110,7 +116,7 @@ def open_storage(url: str) -> optuna.storages.RDBStorage:
         raise ConfigError(f"storage {url}: cannot open ({error})") from None
 
 
-def open_study(plan: StudyPlan) -> optuna.Study:
+def open_study(plan: StudyPlan, data: PreparedData) -> optuna.Study:
     """Create or resume the study; refuse to resume one whose fingerprint differs."""
     study = optuna.create_study(
         study_name=plan.name,
@@ -121,14 +127,15 @@ def open_study(plan: StudyPlan) -> optuna.Study:
         load_if_exists=True,
     )
     recorded = study.user_attrs.get(_FINGERPRINT)
+    fingerprint = plan.fingerprint(data)
     if recorded is None:
-        study.set_user_attr(_FINGERPRINT, plan.fingerprint())
+        study.set_user_attr(_FINGERPRINT, fingerprint)
         study.set_user_attr("sampler", plan.sampler)
         study.set_user_attr("budget", plan.budget.name)
         study.set_user_attr("definition", plan.definition.to_dict())
-    elif recorded != plan.fingerprint():
+    elif recorded != fingerprint:
         raise ConfigError(
-            f"study '{plan.name}' was run with another data/model config, study definition or "
+            f"study '{plan.name}' was run with other data, model config, study definition or "
             "budget; its trials would not be comparable. Use another --study-name, or the "
             "settings it was started with"
         )
@@ -231,7 +238,7 @@ def run_study(
     on the same storage; the grid's points are enqueued first and the workers' shares add up
     to exactly the waiting points, so none runs twice and none is sampled outside the grid.
     """
-    study = open_study(plan)
+    study = open_study(plan, data)
     # Trials a dead worker left RUNNING fail as stale now, and the storage's retry callback
     # enqueues each again before we count what is left to run.
     optuna.storages.fail_stale_trials(study)

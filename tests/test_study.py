@@ -149,7 +149,7 @@ def test_a_diverged_trial_fails_and_the_study_goes_on(tmp_path, tiny_config, dat
     assert len(again.trials) == 2
 
 
-def test_a_changed_config_refuses_to_resume(tmp_path, tiny_config, data):
+def test_a_changed_config_refuses_to_resume(tmp_path, tiny_config, data, runs):
     definition = study_definition_from_dict(
         {
             "sampler": "random",
@@ -161,6 +161,12 @@ def test_a_changed_config_refuses_to_resume(tmp_path, tiny_config, data):
     changed = tiny_config.replace("training", learning_rate=0.01)
     with pytest.raises(ConfigError, match="would not be comparable"):
         run_study(plan_for(tmp_path, changed, "random", definition), data, 2, None, progress=False)
+    runs[0].values[5, 0] += 1.0  # the same config on edited records
+    edited = prepare_data(tiny_config.data, runs)
+    with pytest.raises(ConfigError, match="with other data"):
+        run_study(
+            plan_for(tmp_path, tiny_config, "random", definition), edited, 2, None, progress=False
+        )
 
 
 def test_budgets_describe_themselves():
