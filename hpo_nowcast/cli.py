@@ -274,7 +274,7 @@ def _parser() -> argparse.ArgumentParser:
         "--budget",
         choices=("quick", "paper"),
         default="quick",
-        help="quick: 15 epochs, patience 5, every 8th training window; paper: "
+        help="quick: 12 epochs, patience 5, every 8th training window; paper: "
         "1000 epochs, patience 20, every window",
     )
     study.add_argument("--seed", type=int, default=0)

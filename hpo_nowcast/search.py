@@ -67,7 +67,7 @@ class Budget:
 
 
 BUDGETS = {
-    "quick": Budget("quick", max_epochs=15, patience=5, train_stride=8),
+    "quick": Budget("quick", max_epochs=12, patience=5, train_stride=8),
     "paper": Budget("paper", max_epochs=1000, patience=20, train_stride=1),
 }
 

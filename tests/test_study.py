@@ -170,7 +170,7 @@ def test_a_changed_config_refuses_to_resume(tmp_path, tiny_config, data, runs):
 
 
 def test_budgets_describe_themselves():
-    assert "at most 15 epochs" in BUDGETS["quick"].describe()
+    assert "at most 12 epochs" in BUDGETS["quick"].describe()
     assert BUDGETS["paper"].max_epochs == 1000 and BUDGETS["paper"].train_stride == 1
 
 
