@@ -19,6 +19,7 @@ import math
 import multiprocessing
 import sqlite3
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -282,6 +283,9 @@ def _worker(
 ) -> None:
     torch.set_num_threads(1)
     logging.basicConfig(level=logging.INFO, format=f"worker {index} %(levelname)s: %(message)s")
+    for noisy in ("lightning.pytorch", "lightning.fabric", "lightning"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore")  # a fresh (spawned) process: the CLI's filters are gone
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.load_study(
         study_name=plan.name,
