@@ -184,7 +184,7 @@ def test_study_command_runs_and_resumes(tmp_path, monkeypatch, capsys):
     (tmp_path / "run.yaml").write_text(
         "data:\n  source: records\n  records: {folder: records}\n  rate_hz: 5.0\n"
         "  encoder_steps: 10\n  decoder_steps: 5\n"
-        "model: {hidden_units: 8}\ntraining: {batch_size: 64, threads: 1}\n"
+        "model: {hidden_units: 8, skip: linear}\ntraining: {batch_size: 64, threads: 1}\n"
     )
     (tmp_path / "grid.yaml").write_text(
         "sampler: grid\npruner: none\nspace:\n  hidden_units: {choices: [4, 8]}\n"
@@ -206,6 +206,10 @@ def test_study_command_runs_and_resumes(tmp_path, monkeypatch, capsys):
     assert "study rnn-grid-quick: grid over grid.yaml, budget quick" in out
     assert out.count("| COMPLETE |") == 2 and "optuna-dashboard sqlite:///" in out
     assert (tmp_path / "studies" / "runs" / "studies.db").is_file()
+    from hpo_nowcast.checkpoint import load_checkpoint
+
+    kept = sorted((tmp_path / "studies" / "runs" / "rnn-grid-quick").rglob("*.safetensors"))
+    assert kept and load_checkpoint(kept[0]).config.model.skip == "none"  # the paper's model
     assert main(args) == 0  # resuming: nothing left to run
     assert capsys.readouterr().out.count("| COMPLETE |") == 2
     assert main(args[:-3] + ["--space", "missing.yaml"]) == 2
