@@ -27,13 +27,25 @@ def write_runs(folder: Path) -> None:
         )
 
 
+def write_records_config(
+    path: Path,
+    folder: str = "runs",
+    windows: str = "encoder_steps: 10\n  decoder_steps: 5",
+    model: str = "{hidden_units: 8}",
+    training: str = "{batch_size: 64, max_epochs: 2, threads: 1}",
+) -> Path:
+    """A run config over the CSV runs of write_runs, at 5 Hz."""
+    path.write_text(
+        f"data:\n  source: records\n  records: {{folder: {folder}}}\n  rate_hz: 5.0\n"
+        f"  {windows}\nmodel: {model}\ntraining: {training}\n"
+    )
+    return path
+
+
 def test_train_from_a_config_of_user_records(tmp_path, capsys):
     write_runs(tmp_path / "runs")
-    config = tmp_path / "run.yaml"
-    config.write_text(
-        "data:\n  source: records\n  records: {folder: runs}\n  rate_hz: 5.0\n"
-        "  encoder_seconds: 2.0\n  decoder_seconds: 1.0\n"
-        "model: {hidden_units: 8}\ntraining: {batch_size: 64, max_epochs: 2, threads: 1}\n"
+    config = write_records_config(
+        tmp_path / "run.yaml", windows="encoder_seconds: 2.0\n  decoder_seconds: 1.0"
     )
     code = main(
         [

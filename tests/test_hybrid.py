@@ -67,17 +67,12 @@ def test_hybrid_checkpoint_rebuilds_the_model(runs, hybrid_config, tmp_path):
 
 
 def test_cli_trains_the_hybrid_next_to_the_plain_model(tmp_path, capsys):
-    from test_cli import write_runs
+    from test_cli import write_records_config, write_runs
 
     from hpo_nowcast.cli import main
 
     write_runs(tmp_path / "runs")
-    config = tmp_path / "run.yaml"
-    config.write_text(
-        "data:\n  source: records\n  records: {folder: runs}\n  rate_hz: 5.0\n"
-        "  encoder_steps: 10\n  decoder_steps: 5\n"
-        "model: {hidden_units: 8}\ntraining: {batch_size: 64, max_epochs: 2, threads: 1}\n"
-    )
+    config = write_records_config(tmp_path / "run.yaml")
     code = main(
         [
             "train",

@@ -175,16 +175,17 @@ def test_budgets_describe_themselves():
 
 
 def test_study_command_runs_and_resumes(tmp_path, monkeypatch, capsys):
-    from test_cli import write_runs
+    from test_cli import write_records_config, write_runs
 
     from hpo_nowcast.cli import main
 
     monkeypatch.chdir(tmp_path)
     write_runs(tmp_path / "records")
-    (tmp_path / "run.yaml").write_text(
-        "data:\n  source: records\n  records: {folder: records}\n  rate_hz: 5.0\n"
-        "  encoder_steps: 10\n  decoder_steps: 5\n"
-        "model: {hidden_units: 8, skip: linear}\ntraining: {batch_size: 64, threads: 1}\n"
+    write_records_config(
+        tmp_path / "run.yaml",
+        folder="records",
+        model="{hidden_units: 8, skip: linear}",
+        training="{batch_size: 64, threads: 1}",
     )
     (tmp_path / "grid.yaml").write_text(
         "sampler: grid\npruner: none\nspace:\n  hidden_units: {choices: [4, 8]}\n"
