@@ -52,7 +52,7 @@ def main() -> None:
     warnings.filterwarnings("ignore")
     logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    config = RunConfig().replace("data", train_stride=BUDGETS["quick"].train_stride)
+    config = BUDGETS["quick"].apply(RunConfig())
     definition = study_definition_from_dict(
         {
             "sampler": "grid",

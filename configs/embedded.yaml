@@ -10,6 +10,7 @@ data:
   encoder_steps: 25         # the paper's T (about 18 s); or encoder_seconds
   decoder_steps: 30         # the paper's T' - T (about 20 s); or decoder_seconds
   train_stride: 1           # step between training windows
+  validation_stride: 1      # step between validation windows (test windows: every one)
   split:
     mode: chronological     # first 70 % of every run trains, next 24 % validates, last 6 % tests
     fractions: [0.70, 0.24, 0.06]

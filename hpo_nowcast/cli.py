@@ -176,7 +176,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     if args.sampler == "grid":
         config = config.replace("model", skip="none")  # the paper's model, exactly
     budget = BUDGETS[args.budget]
-    config = config.replace("data", train_stride=budget.train_stride)
+    config = budget.apply(config)
     config = config.replace("training", seed=args.seed)
     space = Path(args.space) if args.space else STUDIES / DEFAULT_SPACES[args.sampler]
     definition = load_study_definition(space)
@@ -274,8 +274,8 @@ def _parser() -> argparse.ArgumentParser:
         "--budget",
         choices=("quick", "paper"),
         default="quick",
-        help="quick: 12 epochs, patience 5, every 8th training window; paper: "
-        "1000 epochs, patience 20, every window",
+        help="quick: at most 12 epochs, patience 5, every 8th training and 4th validation "
+        "window; paper: 1000 epochs, patience 20, every window",
     )
     study.add_argument("--seed", type=int, default=0)
     study.add_argument(

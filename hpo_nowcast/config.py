@@ -94,6 +94,7 @@ class DataConfig:
     decoder_steps: int | None = None
     decoder_seconds: float | None = None
     train_stride: int = 1  # step between consecutive training windows
+    validation_stride: int = 1  # step between validation windows (the test set: always 1)
     split: SplitConfig = field(default_factory=SplitConfig)
 
     def __post_init__(self) -> None:
@@ -103,8 +104,9 @@ class DataConfig:
             raise ConfigError("data.records: only with data.source: records")
         if self.rate_hz <= 0:
             raise ConfigError("data.rate_hz: must be positive")
-        if self.train_stride < 1:
-            raise ConfigError("data.train_stride: must be at least 1")
+        for name in ("train_stride", "validation_stride"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"data.{name}: must be at least 1")
         for name in ("encoder", "decoder"):
             steps, seconds = getattr(self, f"{name}_steps"), getattr(self, f"{name}_seconds")
             if steps is not None and seconds is not None:

@@ -58,16 +58,30 @@ class Budget:
     max_epochs: int
     patience: int
     train_stride: int  # step between training windows
+    validation_stride: int = 1  # step between validation windows
 
     def describe(self) -> str:
         return (
             f"budget {self.name}: at most {self.max_epochs} epochs per trial, early-stopping "
-            f"patience {self.patience}, every {self.train_stride}. training window"
+            f"patience {self.patience}, {_every(self.train_stride, 'training')} window, "
+            f"{_every(self.validation_stride, 'validation')} window"
         )
+
+    def apply(self, config: RunConfig) -> RunConfig:
+        """The run config trained under this budget."""
+        return config.replace(
+            "data", train_stride=self.train_stride, validation_stride=self.validation_stride
+        ).replace("training", max_epochs=self.max_epochs, patience=self.patience)
+
+
+def _every(n: int, what: str) -> str:
+    return (
+        f"every {what}" if n == 1 else f"every { ({2: '2nd', 3: '3rd'}.get(n, f'{n}th')) } {what}"
+    )
 
 
 BUDGETS = {
-    "quick": Budget("quick", max_epochs=12, patience=5, train_stride=8),
+    "quick": Budget("quick", max_epochs=12, patience=5, train_stride=8, validation_stride=4),
     "paper": Budget("paper", max_epochs=1000, patience=20, train_stride=1),
 }
 

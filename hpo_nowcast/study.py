@@ -178,21 +178,24 @@ def _key(params: dict[str, Any]) -> tuple:
 def objective(trial: optuna.Trial, plan: StudyPlan, data: PreparedData) -> float:
     """Train one network with the trial's parameters; return its best validation loss."""
     params = {d.name: d.suggest(trial) for d in plan.definition.space}
-    config = apply_params(plan.config, params).replace(
-        "training", max_epochs=plan.budget.max_epochs, patience=plan.budget.patience
-    )
+    config = plan.budget.apply(apply_params(plan.config, params))
     callbacks = []
     if plan.sampler != "grid" and plan.definition.pruner != "none":
         from optuna_integration import PyTorchLightningPruningCallback
 
         callbacks.append(PyTorchLightningPruningCallback(trial, monitor="val_loss"))
+    cpu_started = time.process_time()  # all threads of this process
     try:
         result = train(config, data, progress=False, callbacks=callbacks)
+    except optuna.TrialPruned:
+        trial.set_user_attr("cpu_seconds", round(time.process_time() - cpu_started, 2))
+        raise
     except (KeyboardInterrupt, SystemExit):  # Lightning turns Ctrl-C into sys.exit(1)
         trial.set_user_attr("interrupted", True)  # run again on resume, not counted as done
         raise KeyboardInterrupt from None
     trial.set_user_attr("epochs", result.epochs)
     trial.set_user_attr("train_seconds", round(result.seconds, 2))
+    trial.set_user_attr("cpu_seconds", round(time.process_time() - cpu_started, 2))
     trial.set_user_attr("parameters", parameter_count(result.model))
     if not math.isfinite(result.best_val_loss):
         trial.set_user_attr("fail_reason", "diverged: validation loss NaN or infinite")

@@ -268,7 +268,7 @@ def prepare_data(data: DataConfig, records: list[Record] | None = None) -> Prepa
             targets,
             T,
             T2,
-            stride=data.train_stride if name == "train" else 1,
+            stride={"train": data.train_stride, "validation": data.validation_stride}.get(name, 1),
         )
         for name in PARTS
     }

@@ -14,7 +14,7 @@ def readme_commands() -> list[str]:
 
 def test_ci_runs_the_readme_test_command():
     main_job, test_command = readme_commands()
-    assert "pytest" in test_command and "hpo-nowcast train" in main_job
+    assert "pytest" in test_command and "hpo-nowcast study --cell gru" in main_job
     ci = (ROOT / ".ci" / "run").read_text().splitlines()
     assert test_command in ci
 

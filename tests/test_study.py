@@ -84,7 +84,8 @@ def test_grid_runs_each_point_once_and_resumes_without_duplicates(tmp_path, tiny
     run_study(plan, data, n_trials=None, timeout=None, progress=False)
     assert len(optuna.load_study(study_name="s", storage=plan.storage_url).trials) == 4
     best = done[0].user_attrs
-    assert {"epochs", "train_seconds", "parameters", "val_nrmse", "checkpoint"} <= set(best)
+    recorded = {"epochs", "train_seconds", "cpu_seconds", "parameters", "val_nrmse", "checkpoint"}
+    assert recorded <= set(best)
     kept = list((tmp_path / "s" / "checkpoints").glob("*.safetensors"))
     assert len(kept) == 2  # keep_best
 

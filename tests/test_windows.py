@@ -98,3 +98,12 @@ def test_too_short_runs_are_errors(runs):
 
 def test_training_stride(runs):
     assert len(prepare_data(data_config(train_stride=4), runs).train) == 3 * 67
+
+
+def test_validation_stride_leaves_the_test_windows_alone(runs):
+    full = prepare_data(data_config(), runs)
+    strided = prepare_data(data_config(validation_stride=3), runs)
+    per_run = len(full.validation) // 3  # three runs of equal length
+    assert len(strided.validation) == 3 * -(-per_run // 3)
+    assert set(strided.validation.starts.tolist()) < set(full.validation.starts.tolist())
+    assert len(strided.test) == len(full.test) and len(strided.train) == len(full.train)
