@@ -154,42 +154,29 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-STUDIES = Path("studies")
-DEFAULT_SPACES = {
-    "grid": "paper-grid.yaml",
-    "tpe": "paper-space.yaml",
-    "gp": "paper-space.yaml",
-    "random": "paper-space.yaml",
-}
-
-
 def cmd_study(args: argparse.Namespace) -> int:
     """Run or resume an Optuna study of one cell: the paper's grid or Bayesian optimization."""
-    import dataclasses
-
-    from hpo_nowcast.search import BUDGETS, load_study_definition
-    from hpo_nowcast.study import StudyPlan, default_storage_url, run_study, trials_table
+    from hpo_nowcast.study import plan_study, run_study, trials_table
     from hpo_nowcast.windows import prepare_data
 
     config = load_config(args.config) if args.config else RunConfig()
-    config = config.replace("model", cell=args.cell)
-    if args.sampler == "grid":
-        config = config.replace("model", skip="none")  # the paper's model, exactly
-    budget = BUDGETS[args.budget]
-    config = budget.apply(config)
-    config = config.replace("training", seed=args.seed)
-    space = Path(args.space) if args.space else STUDIES / DEFAULT_SPACES[args.sampler]
-    definition = load_study_definition(space)
-    if args.sampler != definition.sampler and args.sampler == "grid":
-        raise NowcastError(f"{space}: not a grid definition (sampler: {definition.sampler})")
-    definition = dataclasses.replace(definition, sampler=args.sampler)
-    name = args.study_name or f"{args.cell}-{args.sampler}-{args.budget}"
-    runs = STUDIES / "runs"
-    storage = args.storage or default_storage_url(runs)
-    artifacts = Path(args.artifacts) if args.artifacts else runs / name
-    plan = StudyPlan(name, config, definition, args.sampler, budget, args.seed, storage, artifacts)
-    print(f"study {name}: {args.sampler} over {space}, {budget.describe()}; storage {storage}")
-    data = prepare_data(config.data)
+    plan = plan_study(
+        config,
+        args.cell,
+        args.sampler,
+        args.budget,
+        args.seed,
+        space=args.space,
+        storage=args.storage,
+        name=args.study_name,
+        artifacts=args.artifacts,
+    )
+    storage = plan.storage_url
+    print(
+        f"study {plan.name}: {plan.sampler} over {plan.space}, {plan.budget.describe()}; "
+        f"storage {storage}"
+    )
+    data = prepare_data(plan.config.data)
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)  # our log line per trial says it
@@ -205,6 +192,48 @@ def cmd_study(args: argparse.Namespace) -> int:
         best = study.best_trial
         print(f"best trial {best.number}: validation loss {best.value:.5f}, {best.params}")
     print(f"dashboard: optuna-dashboard {storage}")
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    """Grid against TPE, GP and random search at one budget: table, CSV and figure."""
+    import optuna
+
+    from hpo_nowcast.compare import (
+        ComparisonPlan,
+        comparison_table,
+        plot_histories,
+        run_comparison,
+        runs_table,
+    )
+
+    config = load_config(args.config) if args.config else RunConfig()
+    plan = ComparisonPlan(
+        args.cell,
+        args.budget,
+        tuple(range(args.seeds)),
+        tuple(args.samplers),
+        tuple(args.spaces),
+        args.n_trials,
+    )
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    started = time.perf_counter()
+    histories = run_comparison(plan, config, args.storage, progress=not args.no_progress)
+    out = (
+        Path(args.out)
+        if args.out
+        else Path("studies") / "runs" / (f"compare-{args.cell}-{args.budget}")
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    table = comparison_table(histories, within=args.n_trials)
+    table.to_csv(out / "comparison.csv", index=False)
+    runs_table(histories, within=args.n_trials).to_csv(out / "runs.csv", index=False)
+    markdown = table.to_markdown(index=False)
+    (out / "comparison.md").write_text(markdown + "\n")
+    figure = plot_histories(histories, out / "history.png", within=args.n_trials)
+    print(f"{len(histories)} studies in {time.perf_counter() - started:.0f} s (this run)")
+    print(markdown)
+    print(f"wrote {out / 'comparison.csv'}, {out / 'comparison.md'}, {out / 'runs.csv'}, {figure}")
     return 0
 
 
@@ -285,6 +314,25 @@ def _parser() -> argparse.ArgumentParser:
         help="worker processes of one torch thread each (1: this process)",
     )
     study.add_argument("--no-progress", action="store_true")
+
+    compare = commands.add_parser(
+        "compare",
+        help="the paper's grid against seeded TPE, GP and random studies, in two spaces",
+    )
+    compare.add_argument("--cell", choices=CELLS, default="gru")
+    compare.add_argument("--seeds", type=int, default=3, help="seeded studies per sampler (3)")
+    compare.add_argument("--budget", choices=("quick", "paper"), default="quick")
+    compare.add_argument(
+        "--samplers", nargs="+", choices=("tpe", "gp", "random"), default=["tpe", "gp", "random"]
+    )
+    compare.add_argument(
+        "--spaces", nargs="+", choices=("paper", "wide"), default=["paper", "wide"]
+    )
+    compare.add_argument("--n-trials", type=int, default=24, help="trials per study (24)")
+    compare.add_argument("--storage", help="Optuna storage URL (default: studies/runs/studies.db)")
+    compare.add_argument("--config", help="data and model config, as for train")
+    compare.add_argument("--out", help="folder for the table and figure (studies/runs/compare-...)")
+    compare.add_argument("--no-progress", action="store_true")
     return parser
 
 
@@ -293,6 +341,7 @@ _COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "data stats": cmd_data_stats,
     "train": cmd_train,
     "study": cmd_study,
+    "compare": cmd_compare,
 }
 
 

@@ -12,6 +12,7 @@ budget, and refuses to resume when any of them changed: its trials would not be 
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -35,9 +36,11 @@ from hpo_nowcast.errors import ConfigError
 from hpo_nowcast.metrics import nrmse
 from hpo_nowcast.model import parameter_count
 from hpo_nowcast.search import (
+    BUDGETS,
     Budget,
     StudyDefinition,
     apply_params,
+    load_study_definition,
     make_pruner,
     make_sampler,
 )
@@ -47,6 +50,13 @@ from hpo_nowcast.windows import PreparedData
 _logger = logging.getLogger(__name__)
 
 DEFAULT_TRIALS = 24
+STUDIES = Path("studies")  # committed study definitions; results under studies/runs/
+DEFAULT_SPACES = {
+    "grid": "paper-grid.yaml",
+    "tpe": "paper-space.yaml",
+    "gp": "paper-space.yaml",
+    "random": "paper-space.yaml",
+}
 _FINISHED = (
     optuna.trial.TrialState.COMPLETE,
     optuna.trial.TrialState.PRUNED,
@@ -73,6 +83,7 @@ class StudyPlan:
     seed: int
     storage_url: str
     artifacts: Path  # per-study folder for checkpoints and reports
+    space: Path | None = None  # the study definition's file, where it came from one
 
     def fingerprint(self, data: PreparedData) -> str:
         """A hash of what makes trials comparable (not of how many trials are asked for)."""
@@ -89,6 +100,58 @@ class StudyPlan:
             "budget": self.budget.__dict__,
         }
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def study_name(cell: str, sampler: str, budget: str, seed: int = 0, space: str = "") -> str:
+    """``<cell>-<sampler>-<budget>``, then ``-<space>`` and ``-seed<S>`` where not default."""
+    return (
+        f"{cell}-{sampler}-{budget}"
+        + (f"-{space}" if space else "")
+        + (f"-seed{seed}" if seed else "")
+    )
+
+
+def plan_study(
+    config: RunConfig,
+    cell: str,
+    sampler: str,
+    budget: str,
+    seed: int = 0,
+    space: str | Path | None = None,
+    storage: str | None = None,
+    name: str | None = None,
+    artifacts: str | Path | None = None,
+    space_label: str = "",
+) -> StudyPlan:
+    """The plan of one study as the command line describes it, with our defaults filled in.
+
+    The grid trains the paper's model exactly (no linear skip). The study's training seed and
+    its sampler's seed are both ``seed``. Storage: the embedded SQLite file under
+    ``studies/runs/``; artifacts: ``studies/runs/<name>/``.
+    """
+    config = config.replace("model", cell=cell)
+    if sampler == "grid":
+        config = config.replace("model", skip="none")  # the paper's model, exactly
+    plan_budget = BUDGETS[budget]
+    config = plan_budget.apply(config).replace("training", seed=seed)
+    space = Path(space) if space else STUDIES / DEFAULT_SPACES[sampler]
+    definition = load_study_definition(space)
+    if sampler == "grid" and definition.sampler != "grid":
+        raise ConfigError(f"{space}: not a grid definition (sampler: {definition.sampler})")
+    definition = dataclasses.replace(definition, sampler=sampler)
+    name = name or study_name(cell, sampler, budget, seed, space_label)
+    runs = STUDIES / "runs"
+    return StudyPlan(
+        name,
+        config,
+        definition,
+        sampler,
+        plan_budget,
+        seed,
+        storage or default_storage_url(runs),
+        Path(artifacts) if artifacts else runs / name,
+        space,
+    )
 
 
 def default_storage_url(runs: Path) -> str:
