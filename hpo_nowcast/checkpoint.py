@@ -42,6 +42,11 @@ class Checkpoint:
     def scaler(self) -> MinMaxScaler:
         return MinMaxScaler.from_dict(self.data["scaler"])
 
+    @property
+    def calibration(self) -> dict[str, Any] | None:
+        """The band's variance scale (``hpo-nowcast evaluate`` writes it), or None."""
+        return self.extra.get("calibration")
+
 
 def save_checkpoint(
     path: str | Path,

@@ -191,7 +191,13 @@ def cmd_study(args: argparse.Namespace) -> int:
     if finished:
         best = study.best_trial
         print(f"best trial {best.number}: validation loss {best.value:.5f}, {best.params}")
-    print(f"dashboard: optuna-dashboard {storage}")
+    from hpo_nowcast.study import artifact_folder
+
+    print(
+        f"dashboard: optuna-dashboard {storage} --artifact-dir "
+        f"{artifact_folder(storage)}"
+        f" (or: hpo-nowcast dashboard --study {plan.name})"
+    )
     return 0
 
 
@@ -234,6 +240,232 @@ def cmd_compare(args: argparse.Namespace) -> int:
     print(f"{len(histories)} studies in {time.perf_counter() - started:.0f} s (this run)")
     print(markdown)
     print(f"wrote {out / 'comparison.csv'}, {out / 'comparison.md'}, {out / 'runs.csv'}, {figure}")
+    return 0
+
+
+def _load_study(storage_url: str, name: str):
+    import optuna
+
+    from hpo_nowcast.study import open_storage
+
+    storage = open_storage(storage_url)
+    try:
+        return optuna.load_study(study_name=name, storage=storage), storage
+    except KeyError:
+        names = ", ".join(s.study_name for s in optuna.get_all_study_summaries(storage)) or "none"
+        raise NowcastError(f"no study '{name}' in {storage_url} (studies there: {names})") from None
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """MC-dropout evaluation of a study's best trials: tables, figures, calibration, artifacts."""
+    import resource
+
+    import numpy as np
+    import optuna
+    from optuna.artifacts import FileSystemArtifactStore, get_all_artifact_meta
+    from tqdm import tqdm
+
+    from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
+    from hpo_nowcast.evaluation import evaluate_model, fraction
+    from hpo_nowcast.report import write_study_report, write_trial_report
+    from hpo_nowcast.study import STUDIES, artifact_folder, attach_to_trial, default_storage_url
+    from hpo_nowcast.training import model_label
+    from hpo_nowcast.windows import prepare_data
+
+    started = time.perf_counter()
+    storage_url = args.storage or default_storage_url(STUDIES / "runs")
+    study, storage = _load_study(storage_url, args.study)
+    complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+    if not complete:
+        raise NowcastError(f"study '{args.study}' has no complete trial yet")
+    chosen = sorted(complete, key=lambda t: t.value)[: args.top]
+    missing = [t.number for t in chosen if not Path(t.user_attrs.get("checkpoint", "")).is_file()]
+    if missing:
+        raise NowcastError(
+            f"study '{args.study}': no checkpoint file for trial(s) {missing} (a study keeps "
+            "only its keep_best best checkpoints; ask for fewer with --top)"
+        )
+    folder = Path(args.out) if args.out else STUDIES / "runs" / args.study / "report"
+    store_folder = artifact_folder(storage_url, args.artifacts)
+    store_folder.mkdir(parents=True, exist_ok=True)
+    store = FileSystemArtifactStore(store_folder)
+    prepared: dict = {}
+    evaluations = []
+    for trial in chosen:
+        checkpoint = load_checkpoint(trial.user_attrs["checkpoint"])
+        config = checkpoint.config.replace("data", train_stride=1, validation_stride=1)
+        key = repr(config.data)
+        if key not in prepared:
+            prepared[key] = prepare_data(config.data)
+        data = prepared[key]
+        recorded = checkpoint.scaler
+        if recorded.variables != data.scaler.variables or not np.allclose(
+            recorded.minimum, data.scaler.minimum
+        ):
+            raise NowcastError(
+                f"trial {trial.number}: the data differ from those it was trained on "
+                "(another scaler); evaluate it on the study's data"
+            )
+        label = f"{model_label(checkpoint.config.model)} trial {trial.number}"
+        total = (
+            -(-len(data.train) // args.train_stride)
+            + -(-len(data.validation) // args.validation_stride)
+            + len(data.test)
+        )
+        with tqdm(
+            total=total,
+            desc=f"{label}: {args.samples} MC samples",
+            unit="window",
+            disable=args.no_progress,
+        ) as bar:
+            evaluation = evaluate_model(
+                checkpoint.model,
+                data,
+                label,
+                trial.number,
+                trial.params,
+                args.samples,
+                args.seed,
+                args.train_stride,
+                args.validation_stride,
+                progress=bar.update,
+            )
+        trial_folder = folder / f"trial-{trial.number}"
+        files = write_trial_report(evaluation, trial_folder)
+        extra = {
+            **checkpoint.extra,
+            "calibration": evaluation.calibration.to_dict(),
+            "mc_samples": args.samples,
+            "study": args.study,
+            "trial": trial.number,
+        }
+        calibrated = save_checkpoint(
+            trial_folder / "model.safetensors",
+            checkpoint.model,
+            checkpoint.config,
+            checkpoint.data,
+            extra,
+        )
+        attached = {meta.filename for meta in get_all_artifact_meta(trial, storage=storage)}
+        for path in files:
+            if path.name not in attached:  # evaluating again attaches nothing twice
+                attach_to_trial(storage, trial, store, path)
+        scores = evaluation.scores
+        print(
+            f"{label}: {evaluation.seconds:.0f} s; test NRMSE (MC mean) "
+            f"{scores.loc['mean', 'nrmse']:.4f}; band coverage on test "
+            f"{fraction(scores.loc['mean', 'coverage'])} -> "
+            f"{fraction(scores.loc['mean', 'coverage_calibrated'])} calibrated "
+            f"(per variable {fraction(scores['coverage_calibrated'].drop('mean').min())} to "
+            f"{fraction(scores['coverage_calibrated'].drop('mean').max())}); "
+            f"calibrated model {calibrated}"
+        )
+        evaluations.append(evaluation)
+    reseed = _reseed(chosen, args.reseed, prepared) if args.reseed else None
+    cell = args.study.split("-", 1)
+    siblings = {}
+    if len(cell) == 2 and cell[0] in CELLS:
+        for other in CELLS:
+            path = STUDIES / "runs" / f"{other}-{cell[1]}" / "report" / "table2.csv"
+            if other != cell[0] and path.is_file():
+                siblings[f"{other}-{cell[1]}"] = path
+    peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    command = "hpo-nowcast " + " ".join(sys.argv[1:]) if sys.argv[1:] else "hpo-nowcast evaluate"
+    report = write_study_report(
+        args.study,
+        evaluations,
+        folder,
+        siblings,
+        command,
+        time.perf_counter() - started,
+        peak_mib,
+        reseed,
+    )
+    from hpo_nowcast.report import markdown, table2
+
+    print(f"NRMSE (MC mean; every {args.train_stride}th training window, every test window):")
+    print(markdown(table2(evaluations, siblings)))
+    if reseed is not None:
+        print(reseed.to_markdown(index=False, floatfmt=".5f"))
+    print(
+        f"report: {report} ({time.perf_counter() - started:.0f} s, peak memory "
+        f"{peak_mib:.0f} MiB); artifacts in {store_folder}"
+    )
+    print(f"dashboard: hpo-nowcast dashboard --study {args.study}")
+    return 0
+
+
+def _reseed(chosen, seeds: int, prepared: dict):
+    """Retrain each chosen trial with ``seeds`` other seeds at the study's budget."""
+    import numpy as np
+    import pandas as pd
+
+    from hpo_nowcast.checkpoint import load_checkpoint
+    from hpo_nowcast.training import nrmse_table, train
+    from hpo_nowcast.windows import prepare_data
+
+    rows = []
+    for trial in chosen:
+        checkpoint = load_checkpoint(trial.user_attrs["checkpoint"])
+        data = prepare_data(checkpoint.config.data)  # the study's strides
+        values = [trial.value]
+        for seed in range(1, seeds + 1):
+            config = checkpoint.config.replace(
+                "training", seed=checkpoint.config.training.seed + seed
+            )
+            print(f"trial {trial.number}: retraining with seed {config.training.seed}")
+            result = train(config, data, progress=False)
+            test = nrmse_table(result.model, data, parts=("test",))
+            values.append(result.best_val_loss)
+            rows.append(
+                {
+                    "trial": trial.number,
+                    "seed": config.training.seed,
+                    "val_loss": result.best_val_loss,
+                    "test_nrmse_mean": float(test.iloc[-1, 0]),
+                }
+            )
+        rows.append(
+            {
+                "trial": trial.number,
+                "seed": f"study + {seeds} (mean +- std)",
+                "val_loss": f"{np.mean(values):.5f} +- {np.std(values, ddof=1):.5f}",
+                "test_nrmse_mean": "",
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def cmd_dashboard(args: argparse.Namespace) -> int:
+    """Serve optuna-dashboard on the studies' storage and artifact store, on 127.0.0.1."""
+    try:
+        import optuna_dashboard
+    except ImportError:
+        raise NowcastError(
+            "optuna-dashboard is not installed: pip install -c constraints.txt -e '.[dashboard]'"
+        ) from None
+    from optuna.artifacts import FileSystemArtifactStore
+
+    from hpo_nowcast.study import STUDIES, artifact_folder, default_storage_url, open_storage
+
+    storage_url = args.storage or default_storage_url(STUDIES / "runs")
+    storage = open_storage(storage_url)
+    path = "/dashboard"
+    if args.study:
+        try:
+            path += f"/studies/{storage.get_study_id_from_name(args.study)}"
+        except KeyError:
+            raise NowcastError(f"no study '{args.study}' in {storage_url}") from None
+    folder = artifact_folder(storage_url, args.artifacts)
+    folder.mkdir(parents=True, exist_ok=True)
+    print(
+        f"dashboard: http://127.0.0.1:{args.port}{path} (storage {storage_url}, artifacts "
+        f"{folder}); Ctrl-C stops it",
+        flush=True,
+    )
+    optuna_dashboard.run_server(
+        storage, host="127.0.0.1", port=args.port, artifact_store=FileSystemArtifactStore(folder)
+    )
     return 0
 
 
@@ -333,6 +565,38 @@ def _parser() -> argparse.ArgumentParser:
     compare.add_argument("--config", help="data and model config, as for train")
     compare.add_argument("--out", help="folder for the table and figure (studies/runs/compare-...)")
     compare.add_argument("--no-progress", action="store_true")
+
+    evaluate = commands.add_parser(
+        "evaluate", help="MC-dropout evaluation of a study's best trials: report and figures"
+    )
+    evaluate.add_argument("--study", required=True, help="study name, e.g. gru-tpe-quick")
+    evaluate.add_argument("--top", type=int, default=1, help="evaluate the best K trials (1)")
+    evaluate.add_argument("--samples", type=int, default=200, help="MC realizations (200)")
+    evaluate.add_argument("--seed", type=int, default=0, help="seed of the dropout masks (0)")
+    evaluate.add_argument(
+        "--reseed", type=int, default=0, help="also retrain each trial with this many seeds"
+    )
+    evaluate.add_argument(
+        "--train-stride", type=int, default=16, help="every Nth training window (16)"
+    )
+    evaluate.add_argument(
+        "--validation-stride",
+        type=int,
+        default=4,
+        help="every Nth validation window, for the calibration (4); test: every window",
+    )
+    evaluate.add_argument("--storage", help="Optuna storage URL (default: studies/runs/studies.db)")
+    evaluate.add_argument("--artifacts", help="artifact folder (default: next to the storage)")
+    evaluate.add_argument("--out", help="report folder (default studies/runs/STUDY/report)")
+    evaluate.add_argument("--no-progress", action="store_true")
+
+    dashboard = commands.add_parser("dashboard", help="serve optuna-dashboard on 127.0.0.1")
+    dashboard.add_argument("--study", help="print the URL of this study's page")
+    dashboard.add_argument("--port", type=int, default=8080)
+    dashboard.add_argument(
+        "--storage", help="Optuna storage URL (default: studies/runs/studies.db)"
+    )
+    dashboard.add_argument("--artifacts", help="artifact folder (default: next to the storage)")
     return parser
 
 
@@ -342,6 +606,8 @@ _COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "train": cmd_train,
     "study": cmd_study,
     "compare": cmd_compare,
+    "evaluate": cmd_evaluate,
+    "dashboard": cmd_dashboard,
 }
 
 

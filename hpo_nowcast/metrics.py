@@ -30,3 +30,47 @@ def nrmse(y_true: np.ndarray, y_pred: np.ndarray) -> np.ndarray:
     residual = (y_true - y_pred) / (2 * target_sigma(y_true))  # (N, T', K)
     per_window = np.sqrt(np.mean(residual**2, axis=1))  # RMS over the horizon: (N, K)
     return per_window.mean(axis=0)
+
+
+def normalized_residuals(y_true: np.ndarray, y_pred: np.ndarray) -> np.ndarray:
+    """The paper's r = (y - f) / (2 sigma_i) for (N, T', K) arrays: (N, T', K)."""
+    return (y_true - y_pred) / (2 * target_sigma(y_true))
+
+
+def nrmse_by_step(y_true: np.ndarray, y_pred: np.ndarray) -> np.ndarray:
+    """RMS over windows of r at each predicted step: (T', K); how error grows with lead."""
+    return np.sqrt(np.mean(normalized_residuals(y_true, y_pred) ** 2, axis=0))
+
+
+def coverage(y_true: np.ndarray, mean: np.ndarray, std: np.ndarray, k: float = 2.0) -> np.ndarray:
+    """Share of true values inside mean +- k std, per variable over windows and steps: (K,)."""
+    inside = np.abs(y_true - mean) <= k * std
+    return inside.reshape(-1, inside.shape[-1]).mean(axis=0)
+
+
+def crps_gaussian(y_true: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """Mean CRPS of the Gaussian N(mean, std^2) per variable, divided by 2 sigma_i: (K,).
+
+    The closed form of Gneiting and Raftery (2007); divided like the NRMSE so variables
+    compare. It reduces to the mean absolute error (over 2 sigma_i) as std goes to zero.
+    """
+    from scipy.stats import norm
+
+    std = np.maximum(std, 1e-12 * np.maximum(np.abs(mean), 1.0))
+    z = (y_true - mean) / std
+    crps = std * (z * (2 * norm.cdf(z) - 1) + 2 * norm.pdf(z) - 1 / np.sqrt(np.pi))
+    flat = crps.reshape(-1, crps.shape[-1]).mean(axis=0)
+    return flat / (2 * target_sigma(y_true))
+
+
+def residual_moments(residuals: np.ndarray) -> dict[str, np.ndarray]:
+    """Mean, variance, skewness and kurtosis (3 for a Gaussian) per variable of (..., K)."""
+    from scipy.stats import kurtosis, skew
+
+    flat = residuals.reshape(-1, residuals.shape[-1])
+    return {
+        "mean": flat.mean(axis=0),
+        "variance": flat.var(axis=0),
+        "skewness": skew(flat, axis=0),
+        "kurtosis": kurtosis(flat, axis=0, fisher=False),
+    }

@@ -116,25 +116,8 @@ class Seq2Seq(nn.Module):
         """Predict (batch, T', K) from (batch, T, D); masks drawn here if dropout is active."""
         if masks is None and self.dropout_active:
             masks = self.draw_masks(x.shape[0])
-        states = []
-        linear = None
-        if self.skip is not None:
-            linear = self.skip(x.flatten(1)).view(-1, self.decoder_steps, self.output_size)
-        h = x
-        for i, layer in enumerate(self.encoder):
-            h, state = self._run(
-                layer, _masked(h, masks, f"encoder_input.{i}"), None, masks, f"encoder_state.{i}"
-            )
-            states.append(state)
-        z_last = h[:, -1:, :]  # (batch, 1, hidden): z_T, fed at every decoder step
-        d = z_last.expand(-1, self.decoder_steps, -1)
-        for i, layer in enumerate(self.decoder):
-            d = _masked(d, masks, f"decoder_input.{i}")
-            if i == 0 and linear is not None:
-                d = torch.cat([d, linear], dim=-1)  # (batch, T', hidden + K)
-            d, _ = self._run(layer, d, states[i], masks, f"decoder_state.{i}")
-        out = self.head(_masked(d, masks, "output"))  # (batch, T', K)
-        return out if linear is None else out + linear
+        states, z_last = self._encode(x, masks)
+        return self._decode(states, z_last, self._linear(x), masks)
 
     def sample(
         self, x: torch.Tensor, samples: int, generator: torch.Generator | None = None
@@ -143,12 +126,55 @@ class Seq2Seq(nn.Module):
 
         Each realization of each window gets its own masks when dropout is active; with the
         switch off (and not training) all realizations are the same deterministic output.
+        Where no mask acts on the encoder (the default with one layer), the encoder and the
+        linear part are the same in every realization: they run once per window and only
+        the decoder runs per realization.
         """
         batch = x.shape[0]
-        repeated = x.repeat(samples, 1, 1)  # (samples * batch, T, D), realization-major
-        masks = self.draw_masks(len(repeated), generator) if self.dropout_active else None
-        out = self.forward(repeated, masks)
+        masks = self.draw_masks(samples * batch, generator) if self.dropout_active else None
+        if masks is not None and any(name.startswith("encoder_") for name in masks):
+            out = self.forward(x.repeat(samples, 1, 1), masks)  # realization-major
+        else:
+            states, z_last = self._encode(x, None)
+            linear = self._linear(x)
+            out = self._decode(
+                [_repeat_state(state, samples) for state in states],
+                z_last.repeat(samples, 1, 1),
+                None if linear is None else linear.repeat(samples, 1, 1),
+                masks,
+            )
         return out.view(samples, batch, self.decoder_steps, self.output_size)
+
+    def _linear(self, x: torch.Tensor) -> torch.Tensor | None:
+        if self.skip is None:
+            return None
+        return self.skip(x.flatten(1)).view(-1, self.decoder_steps, self.output_size)
+
+    def _encode(self, x: torch.Tensor, masks: Masks | None) -> tuple[list[State], torch.Tensor]:
+        """The encoder's final state of every layer, and z_T (batch, 1, hidden)."""
+        states, h = [], x
+        for i, layer in enumerate(self.encoder):
+            h, state = self._run(
+                layer, _masked(h, masks, f"encoder_input.{i}"), None, masks, f"encoder_state.{i}"
+            )
+            states.append(state)
+        return states, h[:, -1:, :]
+
+    def _decode(
+        self,
+        states: list[State],
+        z_last: torch.Tensor,
+        linear: torch.Tensor | None,
+        masks: Masks | None,
+    ) -> torch.Tensor:
+        d = z_last.expand(-1, self.decoder_steps, -1)  # z_T fed at every decoder step
+        for i, layer in enumerate(self.decoder):
+            d = _masked(d, masks, f"decoder_input.{i}")
+            if i == 0 and linear is not None:
+                d = torch.cat([d, linear], dim=-1)  # (batch, T', hidden + K)
+            d, _ = self._run(layer, d, states[i], masks, f"decoder_state.{i}")
+        out = self.head(_masked(d, masks, "output"))  # (batch, T', K)
+        return out if linear is None else out + linear
 
     def _run(
         self,
@@ -175,6 +201,13 @@ def _masked(h: torch.Tensor, masks: Masks | None, name: str) -> torch.Tensor:
     if masks is None or name not in masks:
         return h
     return h * masks[name][:, None, :]
+
+
+def _repeat_state(state: State, samples: int) -> State:
+    """A (layers, batch, hidden) state repeated realization-major along the batch."""
+    if isinstance(state, tuple):
+        return tuple(part.repeat(1, samples, 1) for part in state)
+    return state.repeat(1, samples, 1)
 
 
 def _mask_state(state: State, mask: torch.Tensor) -> State:

@@ -163,6 +163,37 @@ def default_storage_url(runs: Path) -> str:
     return f"sqlite:///{path}"
 
 
+def artifact_folder(storage_url: str, artifacts: str | Path | None = None) -> Path:
+    """Where a study's Optuna artifacts go: next to an SQLite file, else ``artifacts``."""
+    if artifacts:
+        return Path(artifacts)
+    if storage_url.startswith("sqlite:///"):
+        return Path(storage_url.removeprefix("sqlite:///")).parent / "artifacts"
+    return STUDIES / "runs" / "artifacts"
+
+
+def attach_to_trial(
+    storage: optuna.storages.BaseStorage,
+    trial: optuna.trial.FrozenTrial,
+    store: optuna.artifacts.FileSystemArtifactStore,
+    path: Path,
+) -> str:
+    """Upload ``path`` as an Optuna artifact of a *finished* trial; returns its id.
+
+    ``optuna.artifacts.upload_artifact`` records the artifact as a system attribute of the
+    trial, and storages refuse to change a finished trial. An evaluation comes after the
+    trial, so the check is lifted on this storage object for this one call; the record is
+    exactly the one ``upload_artifact`` writes, so the dashboard shows it on the trial's page.
+    """
+    storage.check_trial_is_updatable = lambda trial_id, state: None  # this instance only
+    try:
+        return optuna.artifacts.upload_artifact(
+            artifact_store=store, file_path=str(path), study_or_trial=trial, storage=storage
+        )
+    finally:
+        del storage.check_trial_is_updatable  # the class's check again
+
+
 def open_storage(url: str) -> optuna.storages.RDBStorage:
     """Optuna's RDB storage with heartbeat and retry of stale trials."""
     engine_kwargs = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {}

@@ -111,3 +111,19 @@ def test_masks_are_time_locked():
     steps = seen[0][0]  # (25, 10)
     assert torch.equal(steps, steps[:1].expand(25, -1))
     assert set(steps[0].tolist()) <= {0.0, 2.0}
+
+
+@pytest.mark.parametrize(
+    "cell, layers, recurrent",
+    [("gru", 1, False), ("lstm", 1, False), ("rnn", 2, False), ("gru", 1, True)],
+)
+def test_sample_equals_the_full_forward_of_every_realization(cell, layers, recurrent):
+    # With no mask on the encoder, sample() runs it once per window; the result must be
+    # what the network gives each realization run on its own.
+    model = make(cell, layers, dropout=0.3, recurrent=recurrent).eval()
+    model.mc_dropout = True
+    x = torch.randn(3, 25, 10)
+    fast = model.sample(x, samples=5, generator=torch.Generator().manual_seed(1))
+    masks = model.draw_masks(15, torch.Generator().manual_seed(1))
+    full = model(x.repeat(5, 1, 1), masks).view(5, 3, 30, 4)
+    torch.testing.assert_close(fast, full)

@@ -1,0 +1,188 @@
+"""Monte Carlo dropout evaluation, calibration, the scores against hand computations, the report."""
+
+import math
+
+import numpy as np
+import optuna
+import pytest
+
+from hpo_nowcast.config import ModelConfig
+from hpo_nowcast.evaluation import (
+    MonteCarloForecast,
+    evaluate_model,
+    fit_calibration,
+    monte_carlo_forecast,
+    windows_per_pass,
+)
+from hpo_nowcast.metrics import coverage, crps_gaussian, nrmse, nrmse_by_step, residual_moments
+from hpo_nowcast.report import table2, write_trial_report
+from hpo_nowcast.training import build_model
+from hpo_nowcast.windows import prepare_data
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture
+def data(runs, tiny_config):
+    return prepare_data(tiny_config.data, runs)
+
+
+def tiny_model(data, dropout):
+    return build_model(ModelConfig(cell="gru", hidden_units=8, dropout=dropout), data)
+
+
+def test_band_has_width_with_dropout_and_none_without(data):
+    with_dropout = monte_carlo_forecast(tiny_model(data, 0.3), data.test, data, samples=200)
+    assert np.isfinite(with_dropout.mean).all() and np.isfinite(with_dropout.std).all()
+    assert (with_dropout.std > 0).all()
+    without = monte_carlo_forecast(tiny_model(data, 0.0), data.test, data, samples=200)
+    assert (without.std == 0).all()
+    assert with_dropout.truth.shape == (len(data.test), 5, 3)
+
+
+def test_chunked_passes_give_the_same_mean_as_one_pass(data, monkeypatch):
+    from hpo_nowcast import evaluation
+
+    model = tiny_model(data, 0.3)
+    one = monte_carlo_forecast(model, data.test, data, samples=50, seed=3)
+    monkeypatch.setattr(evaluation, "PASS_MEMORY_BYTES", 1)  # one window per pass
+    assert windows_per_pass(model, 50) == 1
+    many = monte_carlo_forecast(model, data.test, data, samples=50, seed=3)
+    # Other mask draws, same distribution: means agree to MC error, not bit for bit.
+    assert np.abs(one.mean - many.mean).mean() < 0.2 * one.std.mean()
+    # Same seed, same chunking: reproducible bit for bit.
+    again = monte_carlo_forecast(model, data.test, data, samples=50, seed=3)
+    np.testing.assert_array_equal(many.mean, again.mean)
+
+
+def test_scores_against_hand_computations():
+    truth = np.array([0.0, 1.0, 3.0, -2.0]).reshape(4, 1, 1)
+    mean = np.zeros_like(truth)
+    std = np.ones_like(truth)
+    assert coverage(truth, mean, std)[0] == pytest.approx(0.75)  # |3| is outside 2 sigma
+    sigma = truth.std()
+    # NRMSE: one step per window, so the RMS over steps is |r|; the mean over windows.
+    assert nrmse(truth, mean)[0] == pytest.approx(np.mean(np.abs(truth)) / (2 * sigma))
+    # CRPS of N(0, 1) at y = 0 is 2 phi(0) - 1/sqrt(pi); with no spread it is |y - f|.
+    at_mean = crps_gaussian(np.zeros((1, 1, 1)), np.zeros((1, 1, 1)), np.ones((1, 1, 1)))
+    assert math.isnan(at_mean[0])  # one value has no spread: no 2 sigma to divide by
+    two = np.array([0.0, 2.0]).reshape(2, 1, 1)
+    crps = crps_gaussian(two, np.zeros_like(two), np.ones_like(two))[0] * 2 * two.std()
+    phi0, phi2, cdf2 = 1 / math.sqrt(2 * math.pi), math.exp(-2) / math.sqrt(2 * math.pi), 0.97725
+    expected = (
+        (2 * phi0 - 1 / math.sqrt(math.pi))
+        + (2 * (2 * cdf2 - 1) + 2 * phi2 - 1 / math.sqrt(math.pi))
+    ) / 2
+    assert crps == pytest.approx(expected, rel=1e-4)
+    sharp = crps_gaussian(two, np.zeros_like(two), np.zeros_like(two))[0] * 2 * two.std()
+    assert sharp == pytest.approx(1.0)  # the mean absolute error
+    steps = nrmse_by_step(np.arange(6.0).reshape(3, 2, 1), np.zeros((3, 2, 1)))
+    sigma = np.arange(6.0).std()
+    assert steps[1, 0] == pytest.approx(np.sqrt(np.mean(np.array([1, 3, 5.0]) ** 2)) / (2 * sigma))
+    moments = residual_moments(np.random.default_rng(0).standard_normal((20000, 1)))
+    assert moments["kurtosis"][0] == pytest.approx(3.0, abs=0.1)
+
+
+def test_calibration_widens_a_too_narrow_band_to_the_target():
+    rng = np.random.default_rng(0)
+    truth = rng.standard_normal((4000, 3, 2)) * np.array([1.0, 3.0])
+    forecast = MonteCarloForecast(
+        truth, np.zeros_like(truth), np.full_like(truth, 0.5), np.arange(4000)
+    )
+    assert coverage(truth, forecast.mean, forecast.std).max() < 0.7
+    calibration = fit_calibration(forecast)
+    calibrated = forecast.calibrated_std(calibration)
+    np.testing.assert_allclose(coverage(truth, forecast.mean, calibrated), 0.95, atol=0.002)
+    assert calibration.variance_scale.shape == (3, 2)
+    # The right scale: 2 sqrt(scale) * 0.5 = 1.96 sigma, so scale = (1.96 sigma)^2.
+    np.testing.assert_allclose(np.sqrt(calibration.variance_scale[:, 1]), 1.96 * 3, rtol=0.05)
+    fresh = rng.standard_normal((4000, 3, 2)) * np.array([1.0, 3.0])
+    assert np.all(np.abs(coverage(fresh, forecast.mean, calibrated) - 0.95) < 0.02)
+
+
+def test_trial_report_writes_tables_and_valid_pngs(tmp_path, data):
+    evaluation = evaluate_model(tiny_model(data, 0.3), data, "GRU trial 0", 0, {}, samples=20)
+    files = write_trial_report(evaluation, tmp_path)
+    pngs = [f for f in files if f.suffix == ".png"]
+    assert {p.name for p in pngs} == {
+        "residual_stats.png",
+        "residual_pdf.png",
+        "examples.png",
+        "nrmse_by_step.png",
+        "coverage.png",
+    }
+    for png in pngs:
+        assert png.read_bytes()[:8] == PNG and png.stat().st_size > 5000
+    table = table2([evaluation])
+    assert [c[1] for c in table.columns] == ["GRU trial 0", "persistence", "linear"] * 2
+    assert list(table.index) == ["a", "b", "c", "mean"]
+    scores = (tmp_path / "scores.csv").read_text()
+    assert "coverage_calibrated" in scores and "crps" in scores
+
+
+def test_evaluate_command_reports_calibrates_and_attaches_artifacts(tmp_path, monkeypatch, capsys):
+    from test_cli import write_records_config, write_runs
+
+    from hpo_nowcast.checkpoint import load_checkpoint
+    from hpo_nowcast.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    write_runs(tmp_path / "records")
+    write_records_config(
+        tmp_path / "run.yaml", folder="records", training="{batch_size: 64, threads: 1}"
+    )
+    (tmp_path / "grid.yaml").write_text(
+        "sampler: grid\npruner: none\nspace:\n  hidden_units: {choices: [4, 8]}\n"
+    )
+    study = [
+        "study",
+        "--sampler",
+        "grid",
+        "--config",
+        "run.yaml",
+        "--space",
+        "grid.yaml",
+        "--no-progress",
+    ]
+    assert main(study) == 0
+    capsys.readouterr()
+    evaluate = [
+        "evaluate",
+        "--study",
+        "gru-grid-quick",
+        "--top",
+        "2",
+        "--samples",
+        "30",
+        "--no-progress",
+    ]
+    assert main(evaluate) == 0
+    out = capsys.readouterr().out
+    assert (
+        "band coverage on test" in out
+        and "report: studies/runs/gru-grid-quick/report/report.md" in out
+    )
+    report = tmp_path / "studies" / "runs" / "gru-grid-quick" / "report"
+    text = (report / "report.md").read_text()
+    assert "Table 2" in text and "examples.png" in text
+    storage = optuna.storages.RDBStorage(f"sqlite:///{tmp_path}/studies/runs/studies.db")
+    loaded = optuna.load_study(study_name="gru-grid-quick", storage=storage)
+    best = loaded.best_trial
+    metas = optuna.artifacts.get_all_artifact_meta(best, storage=storage)
+    assert "examples.png" in {m.filename for m in metas}
+    store = optuna.artifacts.FileSystemArtifactStore(tmp_path / "studies" / "runs" / "artifacts")
+    meta = next(m for m in metas if m.filename == "examples.png")
+    optuna.artifacts.download_artifact(
+        artifact_store=store, file_path=str(tmp_path / "back.png"), artifact_id=meta.artifact_id
+    )
+    assert (tmp_path / "back.png").read_bytes() == (
+        report / f"trial-{best.number}" / "examples.png"
+    ).read_bytes()
+    calibrated = load_checkpoint(report / f"trial-{best.number}" / "model.safetensors")
+    assert np.array(calibrated.calibration["variance_scale"]).shape == (5, 3)
+    # Evaluating again attaches nothing twice.
+    assert main(evaluate) == 0
+    again = optuna.artifacts.get_all_artifact_meta(best, storage=storage)
+    assert len(again) == len(metas)
+    assert main(["evaluate", "--study", "nope"]) == 2
+    assert "no study 'nope'" in capsys.readouterr().err
