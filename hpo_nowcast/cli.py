@@ -224,7 +224,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     )
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     started = time.perf_counter()
-    histories = run_comparison(plan, config, args.storage, progress=not args.no_progress)
+    histories = run_comparison(
+        plan, config, args.storage, progress=not args.no_progress, report_only=args.report_only
+    )
     out = (
         Path(args.out)
         if args.out
@@ -564,6 +566,11 @@ def _parser() -> argparse.ArgumentParser:
     compare.add_argument("--storage", help="Optuna storage URL (default: studies/runs/studies.db)")
     compare.add_argument("--config", help="data and model config, as for train")
     compare.add_argument("--out", help="folder for the table and figure (studies/runs/compare-...)")
+    compare.add_argument(
+        "--report-only",
+        action="store_true",
+        help="train nothing: the table and figure of the studies run so far",
+    )
     compare.add_argument("--no-progress", action="store_true")
 
     evaluate = commands.add_parser(

@@ -20,7 +20,8 @@ import optuna
 import pandas as pd
 
 from hpo_nowcast.config import RunConfig
-from hpo_nowcast.study import StudyPlan, plan_study, run_study
+from hpo_nowcast.errors import ConfigError
+from hpo_nowcast.study import StudyPlan, open_storage, plan_study, run_study
 from hpo_nowcast.windows import PreparedData, prepare_data
 
 #: The two spaces compared: the paper's three dimensions as ranges, and the widened one.
@@ -110,18 +111,39 @@ def run_comparison(
     progress: bool = True,
     announce: Callable[[str], None] = print,
     data: PreparedData | None = None,
+    report_only: bool = False,
 ) -> list[RunHistory]:
-    """Run or resume every study of the comparison; returns their histories, the grid first."""
+    """Run or resume every study of the comparison; returns their histories, the grid first.
+
+    With ``report_only`` nothing trains: studies not in the storage yet are left out (and
+    said so), unfinished ones count with the trials they have.
+    """
     studies = plan.studies(config, storage)
-    data = data or prepare_data(studies[0][3].config.data)  # one budget: one data set for all
+    if not report_only:
+        data = data or prepare_data(studies[0][3].config.data)  # one budget: one data set
     histories = []
     for index, (sampler, space, seed, study_plan) in enumerate(studies, start=1):
-        announce(
-            f"[{index}/{len(studies)}] {study_plan.name}: {sampler}, {space} space, seed {seed}"
-        )
-        n_trials = None if sampler == "grid" else plan.n_trials
-        study = run_study(study_plan, data, n_trials, None, progress=progress)
-        histories.append(RunHistory.of(study, sampler, space, seed))
+        head = f"[{index}/{len(studies)}] {study_plan.name}: {sampler}, {space} space, seed {seed}"
+        if report_only:
+            try:
+                study = optuna.load_study(
+                    study_name=study_plan.name, storage=open_storage(study_plan.storage_url)
+                )
+            except KeyError:
+                announce(f"{head}: not run yet, left out")
+                continue
+            history = RunHistory.of(study, sampler, space, seed)
+            expected = len(study_plan.definition.grid()) if sampler == "grid" else plan.n_trials
+            if len(history.values) < expected:
+                announce(f"{head}: unfinished, {len(history.values)} of {expected} trials")
+        else:
+            announce(head)
+            n_trials = None if sampler == "grid" else plan.n_trials
+            study = run_study(study_plan, data, n_trials, None, progress=progress)
+            history = RunHistory.of(study, sampler, space, seed)
+        histories.append(history)
+    if not any(h.sampler == "grid" for h in histories):
+        raise ConfigError("the grid study has not been run yet: run compare without --report-only")
     return histories
 
 

@@ -81,3 +81,7 @@ def test_compare_command_writes_table_runs_and_figure(tmp_path, monkeypatch, cap
     # Run again: every study is finished, so nothing trains and the table is the same.
     assert main([*args, "--n-trials", "2", "--no-progress"]) == 0
     assert pd.read_csv(folder / "comparison.csv").equals(table)
+    # Report only, with a sampler never run: it is left out, and nothing trains.
+    assert main([*args, "gp", "--n-trials", "2", "--report-only"]) == 0
+    assert "gru-gp-quick: gp, paper space, seed 0: not run yet, left out" in capsys.readouterr().out
+    assert "gp" not in set(pd.read_csv(folder / "comparison.csv")["sampler"])
