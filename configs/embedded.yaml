@@ -7,8 +7,8 @@ data:
   # variables / inputs / targets: default all ten
   #   wave, surge, sway, heave, roll, pitch, yaw, rudder, ip3, ip5
   rate_hz: 8.613333333      # 129.2 Hz / 15, as in the paper
-  encoder_steps: 25         # the paper's T (about 18 s); or encoder_seconds
-  decoder_steps: 30         # the paper's T' - T (about 20 s); or decoder_seconds
+  encoder_steps: 25         # the paper's T (2.9 s at 8.6 Hz); or encoder_seconds
+  decoder_steps: 30         # the paper's T' - T (3.5 s at 8.6 Hz); or decoder_seconds
   train_stride: 1           # step between training windows
   validation_stride: 1      # step between validation windows (test windows: every one)
   split:

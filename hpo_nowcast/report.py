@@ -80,6 +80,17 @@ def write_trial_report(evaluation: TrialEvaluation, folder: Path) -> list[Path]:
     scores.to_csv(folder / "scores.csv")
     (folder / "scores.md").write_text(markdown(scores, ".3f") + "\n")
     evaluation.steps.to_csv(folder / "nrmse_by_step.csv")
+    np.savez_compressed(  # the raw forecasts, to compute any other score from
+        folder / "forecasts.npz",
+        **{
+            f"{part}_{name}": getattr(forecast, name).astype(np.float32)
+            for part, forecast in evaluation.forecasts.items()
+            for name in ("truth", "mean", "std")
+        },
+        **{f"{part}_index": f.index for part, f in evaluation.forecasts.items()},
+        variance_scale=evaluation.calibration.variance_scale,
+        targets=np.array(evaluation.targets),
+    )
     residuals = residual_table(evaluation)
     residuals.to_csv(folder / "residual_stats.csv", index=False)
     files += [folder / n for n in ("nrmse.csv", "nrmse.md", "scores.csv", "scores.md")]

@@ -22,6 +22,13 @@ def test_embedded_example_is_the_default():
     assert config.data.rate_hz == pytest.approx(EMBEDDED_RATE_HZ)
 
 
+def test_the_20_s_config_spans_the_papers_stated_horizon():
+    data = load_config(CONFIGS / "embedded-20s.yaml").data
+    assert (data.encoder_length, data.decoder_length) == (25, 30)
+    assert 25 / data.rate_hz == pytest.approx(17.4, abs=0.1)  # "about 18 s of observation"
+    assert 30 / data.rate_hz == pytest.approx(20.9, abs=0.1)  # "approximately 20 s ahead"
+
+
 def test_hakusan_example_windows_in_seconds():
     config = load_config(CONFIGS / "hakusan.yaml")
     assert config.data.rate_hz == 1.0

@@ -184,5 +184,9 @@ def test_evaluate_command_reports_calibrates_and_attaches_artifacts(tmp_path, mo
     assert main(evaluate) == 0
     again = optuna.artifacts.get_all_artifact_meta(best, storage=storage)
     assert len(again) == len(metas)
+    capsys.readouterr()
+    assert main([*evaluate[:3], "--top", "1", "--samples", "10", "--reseed", "1"]) == 0
+    assert "seed 1" in capsys.readouterr().out
+    assert "## Retrained with other seeds" in (report / "report.md").read_text()
     assert main(["evaluate", "--study", "nope"]) == 2
     assert "no study 'nope'" in capsys.readouterr().err
