@@ -471,6 +471,178 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    """Export a study's best (or given) trial: self-describing, loadable without the study."""
+    import optuna
+
+    from hpo_nowcast.checkpoint import load_checkpoint
+    from hpo_nowcast.export import FORMATS, export_model, format_of, load_model
+    from hpo_nowcast.study import STUDIES, default_storage_url
+
+    storage_url = args.storage or default_storage_url(STUDIES / "runs")
+    study, _ = _load_study(storage_url, args.study)
+    if args.trial is None:
+        complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+        if not complete:
+            raise NowcastError(f"study '{args.study}' has no complete trial yet")
+        trial = min(complete, key=lambda t: t.value)
+    else:
+        matching = [t for t in study.get_trials(deepcopy=False) if t.number == args.trial]
+        if not matching or matching[0].state != optuna.trial.TrialState.COMPLETE:
+            raise NowcastError(f"study '{args.study}': no complete trial {args.trial}")
+        trial = matching[0]
+    out = Path(args.out)
+    if args.format is not None and not out.name.endswith(FORMATS[args.format]):
+        out = out.with_name(out.name + FORMATS[args.format])
+    format_of(out)  # a clear error for an unknown suffix, before any work
+    calibrated = STUDIES / "runs" / args.study / "report" / f"trial-{trial.number}"
+    source = calibrated / "model.safetensors"
+    if not source.is_file():
+        source = Path(trial.user_attrs.get("checkpoint", ""))
+        if not source.is_file():
+            raise NowcastError(
+                f"trial {trial.number}: its checkpoint is gone (only the best keep_best are kept)"
+            )
+        print(
+            f"note: trial {trial.number} has not been evaluated, so the model has no band "
+            f"calibration; run: hpo-nowcast evaluate --study {args.study}"
+        )
+    checkpoint = load_checkpoint(source)
+    provenance = {
+        "study": args.study,
+        "trial": trial.number,
+        "params": trial.params,
+        "val_loss": trial.value,
+        "source": str(source),
+        "storage": storage_url,
+    }
+    path = export_model(checkpoint, out, provenance)
+    load_model(path)  # it loads on its own
+    print(
+        f"exported trial {trial.number} of {args.study} ({trial.params}) as {format_of(path)}: "
+        f"{path} ({path.stat().st_size / 1024:.0f} KiB)"
+        + ("; band calibrated" if checkpoint.calibration else "")
+    )
+    return 0
+
+
+def cmd_nowcast(args: argparse.Namespace) -> int:
+    """Replay a record through an exported model, as a live stream; write the forecasts."""
+    import numpy as np
+    import pandas as pd
+    from tqdm import tqdm
+
+    from hpo_nowcast.config import RecordsConfig
+    from hpo_nowcast.nowcaster import Nowcaster
+    from hpo_nowcast.records import read_record
+
+    nowcaster = Nowcaster.load(args.model, samples=args.samples, seed=args.seed, threads=1)
+    path = Path(args.input)
+    records = RecordsConfig(
+        files=(str(path),),
+        time_column=None if args.no_time_column else args.time_column,
+        sample_rate_hz=args.sample_rate_hz,
+    )
+    if not path.is_file():
+        raise NowcastError(f"{path}: no such input file")
+    wanted = set(nowcaster.inputs) | set(nowcaster.targets)
+    record = read_record(path, records, wanted)
+    missing = [v for v in nowcaster.inputs if v not in record.variables]
+    if missing:
+        raise NowcastError(
+            f"{path}: missing column(s) {', '.join(missing)} that the model reads "
+            f"(it has: {', '.join(record.variables)})"
+        )
+    nowcaster = Nowcaster(nowcaster.model, record.rate_hz, args.samples, args.seed)
+    values = record.values[:, [record.variables.index(v) for v in nowcaster.inputs]]
+    times = np.arange(len(values)) / record.rate_hz
+    print(
+        f"{path}: {len(values)} samples at {record.rate_hz:g} Hz -> model rate "
+        f"{nowcaster.model_rate_hz:.4g} Hz; {nowcaster.samples} MC samples per forecast"
+        + ("" if nowcaster.calibrated else "; no calibration in the model (raw MC band)")
+    )
+    started = time.perf_counter()
+    forecasts = []
+    block = max(1, int(round(record.rate_hz)))  # one second at a time, as a stream would come
+    with tqdm(total=len(values), unit="sample", disable=args.no_progress) as bar:
+        for start in range(0, len(values), block):
+            forecasts += nowcaster.push(values[start : start + block], times[start : start + block])
+            bar.update(min(block, len(values) - start))
+    seconds = time.perf_counter() - started
+    if not forecasts:
+        raise NowcastError(f"{path}: too short for one window of {nowcaster.encoder_steps} steps")
+    steps = nowcaster.decoder_steps
+    columns = {
+        "origin_s": np.repeat([f.time_s for f in forecasts], steps),
+        "time_s": np.concatenate([f.times_s for f in forecasts]),
+        "step": np.tile(np.arange(1, steps + 1), len(forecasts)),
+    }
+    for k, variable in enumerate(nowcaster.targets):
+        for name, part in (("mean", "mean"), ("lower", "lower"), ("upper", "upper")):
+            columns[f"{variable}_{name}"] = np.concatenate(
+                [getattr(f, part)[:, k] for f in forecasts]
+            )
+    frame = pd.DataFrame(columns)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    frame.to_csv(out, index=False, float_format="%.6g")
+    print(
+        f"wrote {out}: {len(forecasts)} forecasts of {steps} steps ({seconds:.1f} s, "
+        f"{1000 * seconds / len(forecasts):.1f} ms per forecast)"
+    )
+    if args.plot:
+        plot = _plot_replay(record, nowcaster, forecasts, Path(args.plot), args.plot_step)
+        print(f"plot: {plot}")
+    return 0
+
+
+def _plot_replay(record, nowcaster, forecasts, path: Path, step: int) -> Path:
+    """Forecasts made ``step`` steps ahead against the record's truth, per target."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    step = min(max(step, 1), nowcaster.decoder_steps) - 1
+    times = np.array([f.times_s[step] for f in forecasts])
+    truth_t = np.arange(len(record.values)) / record.rate_hz
+    count = len(nowcaster.targets)
+    columns = 2
+    rows = -(-count // columns)
+    figure, axes = plt.subplots(rows, columns, figsize=(14, 2.2 * rows), sharex=True, squeeze=False)
+    for axis in axes.flat[count:]:
+        axis.set_visible(False)
+    for k, (axis, variable) in enumerate(zip(axes.flat, nowcaster.targets, strict=False)):
+        mean = np.array([f.mean[step, k] for f in forecasts])
+        low = np.array([f.lower[step, k] for f in forecasts])
+        high = np.array([f.upper[step, k] for f in forecasts])
+        if variable in record.variables:
+            axis.plot(
+                truth_t,
+                record.values[:, record.variables.index(variable)],
+                color="black",
+                linewidth=0.8,
+                label="truth",
+            )
+        axis.fill_between(times, low, high, color="tab:blue", alpha=0.25, label="+-2 sigma")
+        axis.plot(times, mean, color="tab:blue", linewidth=0.9, label="forecast")
+        axis.set_ylabel(variable)
+        axis.grid(True, alpha=0.3)
+    axes.flat[0].legend(fontsize=7, loc="upper right")
+    lead = (step + 1) / nowcaster.model_rate_hz
+    figure.suptitle(
+        f"{record.name}: forecasts {step + 1} steps ({lead:.1f} s) ahead against the truth"
+    )
+    for axis in axes[-1]:
+        axis.set_xlabel("time (s)")
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+    return path
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hpo-nowcast",
@@ -597,6 +769,34 @@ def _parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--out", help="report folder (default studies/runs/STUDY/report)")
     evaluate.add_argument("--no-progress", action="store_true")
 
+    export = commands.add_parser(
+        "export", help="export a study's best (or given) trial, loadable without the study"
+    )
+    export.add_argument("--study", required=True)
+    export.add_argument("--trial", type=int, help="trial number (default: the best)")
+    export.add_argument(
+        "--format",
+        choices=("ckpt", "export", "onnx"),
+        help="ckpt: .safetensors; export: torch.export .pt2; onnx: .onnx (default: from --out)",
+    )
+    export.add_argument("--out", required=True, help="file to write")
+    export.add_argument("--storage", help="Optuna storage URL (default: studies/runs/studies.db)")
+
+    nowcast = commands.add_parser(
+        "nowcast", help="replay a record through an exported model and write its forecasts"
+    )
+    nowcast.add_argument("--model", required=True, help=".safetensors, .pt2 or .onnx")
+    nowcast.add_argument("--input", required=True, help="CSV or Parquet record, any rate")
+    nowcast.add_argument("--out", required=True, help="CSV of forecasts (one row per step)")
+    nowcast.add_argument("--plot", help="PNG of forecasts against the truth")
+    nowcast.add_argument("--plot-step", type=int, default=30, help="lead step to plot (30)")
+    nowcast.add_argument("--samples", type=int, help="MC realizations (the model's, 200)")
+    nowcast.add_argument("--seed", type=int, default=0)
+    nowcast.add_argument("--time-column", default="time")
+    nowcast.add_argument("--no-time-column", action="store_true")
+    nowcast.add_argument("--sample-rate-hz", type=float, help="rate of a file without time")
+    nowcast.add_argument("--no-progress", action="store_true")
+
     dashboard = commands.add_parser("dashboard", help="serve optuna-dashboard on 127.0.0.1")
     dashboard.add_argument("--study", help="print the URL of this study's page")
     dashboard.add_argument("--port", type=int, default=8080)
@@ -615,6 +815,8 @@ _COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "compare": cmd_compare,
     "evaluate": cmd_evaluate,
     "dashboard": cmd_dashboard,
+    "export": cmd_export,
+    "nowcast": cmd_nowcast,
 }
 
 
@@ -627,6 +829,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     for noisy in ("lightning.pytorch", "lightning.fabric", "lightning"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
+    for noisy in ("torch.onnx", "torch.export", "torch._export", "onnxscript"):
+        logging.getLogger(noisy).setLevel(logging.ERROR)  # exporter chatter, not our news
+    warnings.filterwarnings("ignore", module="torch.onnx")
+    warnings.filterwarnings("ignore", module="onnxscript")
     warnings.filterwarnings("ignore", message=".*does not have many workers.*")
     warnings.filterwarnings("ignore", message=".*LeafSpec.*")
     warnings.filterwarnings("ignore", message=".*experimental.*")

@@ -120,18 +120,24 @@ class Seq2Seq(nn.Module):
         return self._decode(states, z_last, self._linear(x), masks)
 
     def sample(
-        self, x: torch.Tensor, samples: int, generator: torch.Generator | None = None
+        self,
+        x: torch.Tensor,
+        samples: int,
+        generator: torch.Generator | None = None,
+        masks: Masks | None = None,
     ) -> torch.Tensor:
         """``samples`` realizations (samples, batch, T', K) in one batched forward pass.
 
-        Each realization of each window gets its own masks when dropout is active; with the
-        switch off (and not training) all realizations are the same deterministic output.
-        Where no mask acts on the encoder (the default with one layer), the encoder and the
-        linear part are the same in every realization: they run once per window and only
-        the decoder runs per realization.
+        Each realization of each window gets its own masks when dropout is active (or the
+        given ``masks``, realization-major: row s * batch + b); with the switch off (and not
+        training) all realizations are the same deterministic output. Where no mask acts on
+        the encoder (the default with one layer), the encoder and the linear part are the
+        same in every realization: they run once per window, and only the decoder runs per
+        realization.
         """
         batch = x.shape[0]
-        masks = self.draw_masks(samples * batch, generator) if self.dropout_active else None
+        if masks is None and self.dropout_active:
+            masks = self.draw_masks(samples * batch, generator)
         if masks is not None and any(name.startswith("encoder_") for name in masks):
             out = self.forward(x.repeat(samples, 1, 1), masks)  # realization-major
         else:
@@ -167,11 +173,17 @@ class Seq2Seq(nn.Module):
         linear: torch.Tensor | None,
         masks: Masks | None,
     ) -> torch.Tensor:
-        d = z_last.expand(-1, self.decoder_steps, -1)  # z_T fed at every decoder step
+        d = z_last  # (batch, 1, hidden): z_T, fed at every decoder step
         for i, layer in enumerate(self.decoder):
             d = _masked(d, masks, f"decoder_input.{i}")
-            if i == 0 and linear is not None:
-                d = torch.cat([d, linear], dim=-1)  # (batch, T', hidden + K)
+            if i == 0 and not self.training and not (masks and "decoder_state.0" in masks):
+                # Inference: the input projection of z_T is computed once, not per step.
+                d = _constant_input_layer(layer, d[:, 0], linear, states[0], self.decoder_steps)
+                continue
+            if i == 0:
+                d = d.expand(-1, self.decoder_steps, -1)
+                if linear is not None:
+                    d = torch.cat([d, linear], dim=-1)  # (batch, T', hidden + K)
             d, _ = self._run(layer, d, states[i], masks, f"decoder_state.{i}")
         out = self.head(_masked(d, masks, "output"))  # (batch, T', K)
         return out if linear is None else out + linear
@@ -201,6 +213,51 @@ def _masked(h: torch.Tensor, masks: Masks | None, name: str) -> torch.Tensor:
     if masks is None or name not in masks:
         return h
     return h * masks[name][:, None, :]
+
+
+def _constant_input_layer(
+    layer: nn.RNNBase,
+    z: torch.Tensor,
+    linear: torch.Tensor | None,
+    state: State,
+    steps: int,
+) -> torch.Tensor:
+    """The first decoder layer, whose input z_T is the same at every step: (batch, steps, H).
+
+    Its input projection W_ih z_T + b_ih is computed once (the hybrid adds its K per-step
+    linear-forecast inputs), so each step costs only the recurrent product W_hh h. The gate
+    equations are torch's own for ``nn.RNN``, ``nn.GRU`` (gates r, z, n) and ``nn.LSTM``
+    (i, f, g, o); tests check the layer against torch's kernels.
+    """
+    hidden = layer.hidden_size
+    w_ih, w_hh, b_ih, b_hh = (
+        layer.weight_ih_l0,
+        layer.weight_hh_l0,
+        layer.bias_ih_l0,
+        layer.bias_hh_l0,
+    )
+    projected = torch.addmm(b_ih, z, w_ih[:, :hidden].t())  # (batch, gates * H)
+    per_step = None if linear is None else linear @ w_ih[:, hidden:].t()  # (batch, T', gates*H)
+    lstm = isinstance(layer, nn.LSTM)
+    h, c = (state[0][0], state[1][0]) if lstm else (state[0], None)
+    outputs = []
+    for t in range(steps):
+        gi = projected if per_step is None else projected + per_step[:, t]
+        gh = torch.addmm(b_hh, h, w_hh.t())
+        if lstm:
+            i, f, g, o = (gi + gh).chunk(4, dim=1)
+            c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+            h = torch.sigmoid(o) * torch.tanh(c)
+        elif isinstance(layer, nn.GRU):
+            ir, iz, in_ = gi.chunk(3, dim=1)
+            hr, hz, hn = gh.chunk(3, dim=1)
+            r, update = torch.sigmoid(ir + hr), torch.sigmoid(iz + hz)
+            n = torch.tanh(in_ + r * hn)
+            h = n + update * (h - n)
+        else:
+            h = torch.tanh(gi + gh) if layer.nonlinearity == "tanh" else torch.relu(gi + gh)
+        outputs.append(h)
+    return torch.stack(outputs, dim=1)
 
 
 def _repeat_state(state: State, samples: int) -> State:

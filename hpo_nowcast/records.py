@@ -70,7 +70,7 @@ class CausalResampler:
         self._sos = signal.butter(FILTER_ORDER, cutoff, output="sos")
         ratio = input_rate_hz / output_rate_hz
         # A ratio within rounding of an integer is that integer: plain decimation, no drift.
-        self._ratio = round(ratio) if abs(ratio - round(ratio)) < 1e-6 * ratio else ratio
+        self.ratio = round(ratio) if abs(ratio - round(ratio)) < 1e-6 * ratio else ratio
         self._state: np.ndarray | None = None
         self._consumed = 0  # input samples seen so far
         self._emitted = 0  # output samples produced so far
@@ -87,7 +87,7 @@ class CausalResampler:
         filtered, self._state = signal.sosfilt(self._sos, block, axis=0, zi=self._state)
         first, end = self._consumed, self._consumed + len(block)
         self._consumed = end
-        ratio = self._ratio
+        ratio = self.ratio
         picks = []
         while True:
             index = int(np.floor(self._emitted * ratio + 1e-9))

@@ -42,7 +42,9 @@ def test_lstm_hands_h_and_c_to_the_decoder():
 
 
 def test_decoder_is_fed_z_T_at_every_step():
-    model = make("gru", 1).eval()
+    # Training mode runs torch's decoder layer, so a hook sees its input (inference computes
+    # the same layer step by step: test_inference_decoder_matches_torchs_kernels).
+    model = make("gru", 1, dropout=0.0).train()
     fed = []
     model.decoder[0].register_forward_hook(lambda m, inputs, out: fed.append(inputs[0]))
     x = torch.randn(2, 25, 10)
@@ -87,8 +89,7 @@ def test_explicit_masks_reproduce_a_realization(recurrent):
 
 
 def test_observations_are_not_masked_by_default():
-    model = make(dropout=0.5).eval()
-    model.mc_dropout = True
+    model = make(dropout=0.5).train()  # torch's decoder layer, so the hook sees its input
     assert "encoder_input.0" not in model.draw_masks(1)
     seen, fed = [], []
     model.encoder[0].register_forward_hook(lambda m, inputs, out: seen.append(inputs[0]))
@@ -127,3 +128,23 @@ def test_sample_equals_the_full_forward_of_every_realization(cell, layers, recur
     masks = model.draw_masks(15, torch.Generator().manual_seed(1))
     full = model(x.repeat(5, 1, 1), masks).view(5, 3, 30, 4)
     torch.testing.assert_close(fast, full)
+
+
+@pytest.mark.parametrize("cell", CELLS)
+@pytest.mark.parametrize("hybrid", [False, True])
+def test_inference_decoder_matches_torchs_kernels(cell, hybrid):
+    # Training mode runs the decoder with torch's fused kernels; inference runs the first
+    # layer step by step with z_T's projection computed once. Both must give one output.
+    torch.manual_seed(1)
+    config = ModelConfig(
+        cell=cell, num_layers=2, hidden_units=16, dropout=0.3, skip="linear" if hybrid else "none"
+    )
+    model = Seq2Seq(input_size=10, output_size=4, encoder_steps=25, decoder_steps=30, config=config)
+    if hybrid:
+        torch.nn.init.normal_(model.head.weight)  # the hybrid's head starts at zero
+    x = torch.randn(6, 25, 10)
+    masks = model.draw_masks(6, torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        fused = model.train()(x, masks)
+        stepped = model.eval()(x, masks)
+    torch.testing.assert_close(stepped, fused, rtol=1e-5, atol=1e-5)

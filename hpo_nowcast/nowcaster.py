@@ -1,0 +1,215 @@
+"""Real-time nowcasting from an exported model alone: push samples, get forecasts with a band.
+
+>>> nowcaster = Nowcaster.load("gru.pt2", rate_hz=129.2)   # the stream's own rate
+>>> for forecast in nowcaster.push(block, times):            # block: (n, inputs), physical
+...     forecast.mean, forecast.lower, forecast.upper        # (30, targets), physical
+
+Samples go through the same causal low-pass and down-sampling as the import path
+(:class:`CausalResampler`), into a window of the encoder's length. Once it is full, each new
+model-rate sample gives a forecast of every target for the decoder's steps: the mean of
+``samples`` Monte Carlo dropout realizations and the band mean +- 2 sigma (sigma with the
+model's calibration, where it has one), in physical units, with time stamps.
+
+A NaN or infinite value, or a jump in the time stamps, is a gap: it is reported (the
+``gaps`` list and a warning), the window starts empty again, and no forecast is made until it
+has filled with new samples. A forecast never reaches across a gap.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hpo_nowcast.errors import NowcastError
+from hpo_nowcast.export import ExportedModel, load_model
+from hpo_nowcast.records import CausalResampler
+from hpo_nowcast.windows import MinMaxScaler
+
+_logger = logging.getLogger(__name__)
+GAP_FACTOR = 1.5  # a time step above 1.5 sample periods is a gap
+
+
+@dataclass(frozen=True)
+class Forecast:
+    """One nowcast: made at ``time_s`` (the latest sample used) for ``times_s``."""
+
+    time_s: float
+    times_s: np.ndarray  # (T',)
+    mean: np.ndarray  # (T', K) physical units
+    std: np.ndarray  # (T', K), calibrated where the model has a calibration
+    targets: tuple[str, ...]
+
+    @property
+    def lower(self) -> np.ndarray:
+        return self.mean - 2 * self.std
+
+    @property
+    def upper(self) -> np.ndarray:
+        return self.mean + 2 * self.std
+
+
+@dataclass(frozen=True)
+class Gap:
+    """Where a stream broke, and why."""
+
+    time_s: float
+    reason: str
+
+
+class Nowcaster:
+    """Streaming MC-dropout nowcasts from an exported model (any format of :mod:`export`)."""
+
+    def __init__(
+        self,
+        model: ExportedModel,
+        rate_hz: float | None = None,
+        samples: int | None = None,
+        seed: int = 0,
+    ) -> None:
+        meta = model.metadata
+        data = meta["data"]
+        self.model = model
+        self.inputs: tuple[str, ...] = tuple(data["inputs"])
+        self.targets: tuple[str, ...] = tuple(data["targets"])
+        self.model_rate_hz = float(data["rate_hz"])
+        self.rate_hz = float(rate_hz or self.model_rate_hz)
+        self.encoder_steps = int(data["encoder_steps"])
+        self.decoder_steps = int(data["decoder_steps"])
+        scaler = MinMaxScaler.from_dict(data["scaler"])
+        self._inputs_scaler = scaler.subset(self.inputs)
+        self._targets_scaler = scaler.subset(self.targets)
+        self._half_range = (self._targets_scaler.maximum - self._targets_scaler.minimum) / 2
+        calibration = meta.get("calibration")
+        self.calibrated = calibration is not None
+        self._std_factor = (
+            np.sqrt(np.array(calibration["variance_scale"])) if calibration else np.ones(1)
+        )
+        mc = meta["mc_dropout"]
+        self.samples = int(samples or mc["samples"])
+        if self.samples < 2:
+            raise NowcastError("samples: at least 2 Monte Carlo realizations")
+        self._keep = 1.0 - float(mc["dropout"])
+        self._rng = np.random.default_rng(seed)
+        self.gaps: list[Gap] = []
+        self._clock: float | None = None  # time of the last sample pushed
+        # One resampler for the whole stream; rebuilt after a gap.
+        CausalResampler(self.rate_hz, self.model_rate_hz, len(self.inputs))  # checks the rate
+        self._reset(None)
+
+    @classmethod
+    def load(
+        cls,
+        path: str | Path,
+        rate_hz: float | None = None,
+        samples: int | None = None,
+        seed: int = 0,
+        threads: int | None = None,
+    ) -> Nowcaster:
+        """A nowcaster for the model file at ``path`` and a stream at ``rate_hz``."""
+        return cls(load_model(path, threads), rate_hz, samples, seed)
+
+    def _reset(self, time_s: float | None) -> None:
+        self._resampler = CausalResampler(self.rate_hz, self.model_rate_hz, len(self.inputs))
+        self._window: deque[np.ndarray] = deque(maxlen=self.encoder_steps)
+        self._segment_start = time_s  # time of the segment's first input sample
+        self._segment_count = 0  # input samples in this segment
+        self._last_time: float | None = None
+        self._emitted = 0  # model-rate samples of this segment
+
+    def push(self, values: np.ndarray, times_s: np.ndarray | None = None) -> list[Forecast]:
+        """Feed samples ``(n, inputs)`` in physical units (columns in ``self.inputs`` order)
+        at ``rate_hz``; returns the forecasts they complete. ``times_s``: their time stamps
+        (default: continuing from the last sample at the stream's rate)."""
+        values = np.asarray(values, dtype=float)
+        if values.ndim == 1:
+            values = values[None]
+        if values.ndim != 2 or values.shape[1] != len(self.inputs):
+            raise NowcastError(
+                f"push: expected samples of {len(self.inputs)} inputs ({', '.join(self.inputs)}), "
+                f"got an array of shape {values.shape}"
+            )
+        if times_s is None:
+            start = 0.0 if self._clock is None else self._clock + 1 / self.rate_hz
+            times_s = start + np.arange(len(values)) / self.rate_hz
+        times_s = np.asarray(times_s, dtype=float)
+        if times_s.shape != (len(values),):
+            raise NowcastError(f"push: {len(values)} samples but {times_s.size} time stamps")
+        if len(times_s):
+            self._clock = float(times_s[-1])
+        forecasts: list[Forecast] = []
+        start = 0
+        for i in range(len(values)):
+            gap, missing = self._gap(values[i], times_s[i])
+            if gap is None:
+                self._last_time = times_s[i]
+                continue
+            forecasts += self._feed(values[start:i], times_s[start:i])
+            self.gaps.append(gap)
+            _logger.warning(
+                "stream gap at %.3f s: %s; the window starts again", gap.time_s, gap.reason
+            )
+            self._reset(None)
+            # A missing value is dropped; after a jump in time the sample starts a new window.
+            start = i + 1 if missing else i
+            self._last_time = None if missing else times_s[i]
+        forecasts += self._feed(values[start:], times_s[start:])
+        return forecasts
+
+    def _gap(self, row: np.ndarray, time_s: float) -> tuple[Gap | None, bool]:
+        """A gap at this sample, if any, and whether the sample itself is missing."""
+        bad = [v for v, x in zip(self.inputs, row, strict=True) if not np.isfinite(x)]
+        if bad:
+            return Gap(float(time_s), f"no finite value of {', '.join(bad)}"), True
+        if self._last_time is not None:
+            step = time_s - self._last_time
+            if step <= 0 or step > GAP_FACTOR / self.rate_hz:
+                expected = 1 / self.rate_hz
+                reason = f"time steps {step:+.3f} s (expected {expected:.3f} s)"
+                return Gap(float(time_s), reason), False
+        return None, False
+
+    def _feed(self, values: np.ndarray, times_s: np.ndarray) -> list[Forecast]:
+        if len(values) == 0:
+            return []
+        if self._segment_start is None:
+            self._segment_start = float(times_s[0])
+        first = self._segment_count
+        self._segment_count += len(values)
+        resampled = self._resampler.push(values)
+        ratio = 1 if self._resampler.passthrough else self._resampler.ratio
+        forecasts = []
+        for row in resampled:
+            index = int(np.floor(self._emitted * ratio + 1e-9))  # the input sample it holds
+            self._emitted += 1
+            self._window.append(self._inputs_scaler.transform(row))
+            if len(self._window) == self.encoder_steps:
+                time_s = float(times_s[min(index - first, len(times_s) - 1)])
+                forecasts.append(self.forecast(time_s))
+        return forecasts
+
+    @property
+    def ready(self) -> bool:
+        """Whether the window is full (the next model-rate sample gives a forecast)."""
+        return len(self._window) == self.encoder_steps
+
+    def forecast(self, time_s: float = 0.0) -> Forecast:
+        """The forecast from the current window (full): mean and calibrated std per step."""
+        if not self.ready:
+            raise NowcastError(
+                f"the window holds {len(self._window)} of {self.encoder_steps} samples"
+            )
+        x = np.stack(self._window)[None].astype(np.float32)
+        masks = {
+            name: (self._rng.random((self.samples, size)) < self._keep).astype(np.float32)
+            / np.float32(self._keep)
+            for name, size in self.model.mask_sizes.items()
+        }
+        draws = self.model.run(x, masks)  # (S, T', K) scaled
+        mean = self._targets_scaler.inverse(draws.mean(axis=0))
+        std = draws.std(axis=0) * self._half_range * self._std_factor
+        times = time_s + (np.arange(self.decoder_steps) + 1) / self.model_rate_hz
+        return Forecast(time_s, times, mean, std, self.targets)

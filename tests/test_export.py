@@ -1,0 +1,272 @@
+"""Export formats against the PyTorch model, the nowcaster's stream, and every bad input."""
+
+import json
+import logging
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from hpo_nowcast.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from hpo_nowcast.config import DataConfig, ModelConfig, RunConfig
+from hpo_nowcast.errors import CheckpointError, NowcastError
+from hpo_nowcast.export import export_model, load_model
+from hpo_nowcast.model import Seq2Seq
+from hpo_nowcast.nowcaster import Nowcaster
+from hpo_nowcast.records import Record, resample
+from hpo_nowcast.windows import prepare_data
+
+logging.getLogger("torch.onnx").setLevel(logging.ERROR)
+
+
+def tiny_checkpoint(cell: str, skip: str = "none", dropout: float = 0.3) -> Checkpoint:
+    torch.manual_seed(0)
+    config = RunConfig(
+        data=DataConfig(rate_hz=10.0, encoder_steps=8, decoder_steps=5),
+        model=ModelConfig(cell=cell, hidden_units=8, dropout=dropout, skip=skip),
+    )
+    model = Seq2Seq(3, 2, 8, 5, config.model).eval()
+    torch.nn.init.normal_(model.head.weight)
+    names = ["a", "b", "c"]
+    data = {
+        "variables": names,
+        "inputs": names,
+        "targets": ["a", "b"],
+        "rate_hz": 10.0,
+        "encoder_steps": 8,
+        "decoder_steps": 5,
+        "scaler": {"variables": names, "minimum": [-1.0, -2.0, 0.0], "maximum": [1.0, 2.0, 3.0]},
+    }
+    return Checkpoint(model, config, data, {})
+
+
+CASES = [
+    ("gru", "none", ".pt2"),
+    ("gru", "linear", ".onnx"),
+    ("lstm", "none", ".pt2"),
+    ("lstm", "none", ".onnx"),
+    ("rnn", "none", ".pt2"),
+]
+
+
+@pytest.mark.parametrize("cell, skip, suffix", CASES)
+def test_exported_models_match_pytorch_off_and_mask_for_mask(tmp_path, cell, skip, suffix):
+    checkpoint = tiny_checkpoint(cell, skip)
+    model = checkpoint.model
+    exported = load_model(export_model(checkpoint, tmp_path / f"model{suffix}"))
+    x = torch.randn(1, 8, 3)
+    ones = {name: np.ones((4, size), np.float32) for name, size in exported.mask_sizes.items()}
+    with torch.no_grad():
+        deterministic = model(x)[0].numpy()  # dropout off (eval, MC switch off)
+    off = exported.run(x.numpy(), ones)
+    np.testing.assert_allclose(off, np.broadcast_to(deterministic, off.shape), atol=1e-5)
+    masks = model.draw_masks(64, torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        expected = model.sample(x, 64, masks=masks)[:, 0].numpy()
+    got = exported.run(x.numpy(), {k: v.numpy() for k, v in masks.items()})
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+    assert exported.metadata["data"]["targets"] == ["a", "b"]
+
+
+def test_every_format_carries_the_metadata_and_loads_alone(tmp_path):
+    checkpoint = tiny_checkpoint("gru")
+    checkpoint.extra["calibration"] = {
+        "variance_scale": [[2.0, 3.0]] * 5,
+        "target": 0.95,
+        "fitted_on": "validation",
+    }
+    for suffix in (".safetensors", ".pt2", ".onnx"):
+        path = export_model(checkpoint, tmp_path / f"m{suffix}", {"study": "s", "trial": 4})
+        meta = load_model(path).metadata
+        assert meta["provenance"] == {"study": "s", "trial": 4}
+        assert meta["calibration"]["variance_scale"][0] == [2.0, 3.0]
+        assert meta["mc_dropout"]["dropout"] == 0.3 and meta["data"]["rate_hz"] == 10.0
+
+
+def test_foreign_and_tampered_model_files_are_refused(tmp_path):
+    (tmp_path / "noise.pt2").write_bytes(b"not a zip")
+    (tmp_path / "noise.onnx").write_bytes(b"\x00" * 64)
+    (tmp_path / "noise.safetensors").write_bytes(b"\x00" * 64)
+    for name in ("noise.pt2", "noise.onnx", "noise.safetensors"):
+        with pytest.raises(CheckpointError):
+            load_model(tmp_path / name)
+    with pytest.raises(CheckpointError, match="unknown model format"):
+        load_model(tmp_path / "model.pkl")
+    # A torch.export archive that asks for pickled weights could run code: refused.
+    path = export_model(tiny_checkpoint("gru"), tmp_path / "m.pt2")
+    tampered = tmp_path / "tampered.pt2"
+    with zipfile.ZipFile(path) as source, zipfile.ZipFile(tampered, "w") as target:
+        for item in source.infolist():
+            payload = source.read(item)
+            if item.filename.endswith("model_weights_config.json"):
+                config = json.loads(payload)
+                first = next(iter(config["config"].values()))
+                first["use_pickle"] = True
+                payload = json.dumps(config).encode()
+            target.writestr(item, payload)
+    with pytest.raises(CheckpointError, match="pickled tensors"):
+        load_model(tampered)
+    # An ONNX model of someone else (no hpo-nowcast metadata).
+    import onnx
+
+    proto = onnx.load(str(export_model(tiny_checkpoint("gru"), tmp_path / "m.onnx")))
+    del proto.metadata_props[:]
+    onnx.save(proto, str(tmp_path / "foreign.onnx"))
+    with pytest.raises(CheckpointError, match="not an hpo-nowcast model"):
+        load_model(tmp_path / "foreign.onnx")
+
+
+def test_round_trip_export_load_nowcast_on_the_embedded_data(tmp_path):
+    from hpo_nowcast import seakeeping
+
+    config = RunConfig().replace("model", hidden_units=12, dropout=0.0)
+    data = prepare_data(config.data)
+    torch.manual_seed(0)
+    model = Seq2Seq(len(data.inputs), len(data.targets), 25, 30, config.model).eval()
+    torch.nn.init.normal_(model.head.weight, std=0.3)
+    checkpoint_path = save_checkpoint(tmp_path / "m.safetensors", model, config, data.describe())
+    exported = export_model(load_checkpoint(checkpoint_path), tmp_path / "m.pt2")
+    # The first 20 s of embedded run 1, streamed at the generator's 129.2 Hz in blocks.
+    run = seakeeping.generate(seakeeping.SurrogateConfig())[0][: int(20 * 129.2)]
+    nowcaster = Nowcaster.load(exported, rate_hz=seakeeping.GENERATOR_RATE_HZ, samples=4)
+    forecasts = []
+    for start in range(0, len(run), 97):
+        forecasts += nowcaster.push(run[start : start + 97])
+    # Offline: the same causal resampling of the whole record, the same windows.
+    offline = resample(Record("run1", 129.2, seakeeping.VARIABLES, run), data.config.rate_hz)
+    scaled = data.scaler.transform(offline.values)
+    assert len(forecasts) == len(offline.values) - 25 + 1
+    for j in (0, len(forecasts) // 2, len(forecasts) - 1):
+        x = torch.tensor(scaled[j : j + 25][None], dtype=torch.float32)
+        with torch.no_grad():
+            expected = data.to_physical(model(x)[0].numpy())
+        np.testing.assert_allclose(forecasts[j].mean, expected, rtol=1e-4, atol=1e-4)
+        assert np.abs(forecasts[j].std).max() < 1e-6  # no dropout, no band
+        origin = (j + 24) * 15 / 129.2  # the input sample the 25th model-rate sample holds
+        assert forecasts[j].time_s == pytest.approx(origin, abs=1e-9)
+        assert forecasts[j].times_s[0] == pytest.approx(origin + 15 / 129.2)
+
+
+def test_a_gap_or_nan_in_a_stream_is_reported_not_forecast_through(tmp_path, caplog):
+    path = export_model(tiny_checkpoint("gru"), tmp_path / "m.safetensors")
+    nowcaster = Nowcaster.load(path, samples=8)
+    stream = np.random.default_rng(0).standard_normal((30, 3))
+    assert len(nowcaster.push(stream[:10])) == 3  # windows of 8: the 8th, 9th, 10th sample
+    stream[12, 1] = np.nan
+    with caplog.at_level(logging.WARNING):
+        forecasts = nowcaster.push(stream[10:20])
+    assert len(forecasts) == 2  # samples 10 and 11; then the window starts again
+    assert nowcaster.gaps[-1].reason == "no finite value of b"
+    assert "stream gap" in caplog.text
+    assert not nowcaster.ready  # 7 new samples after the gap: not yet a window
+    assert len(nowcaster.push(stream[20:21])) == 1  # the 8th new sample
+    jump = nowcaster.push(stream[21:23], times_s=np.array([5.0, 5.1]))
+    assert jump == [] and "time steps" in nowcaster.gaps[-1].reason
+    with pytest.raises(NowcastError, match="expected samples of 3 inputs"):
+        nowcaster.push(np.zeros((2, 4)))
+
+
+def test_nowcast_command_and_its_bad_inputs(tmp_path, capsys):
+    from hpo_nowcast.cli import main
+
+    model = export_model(tiny_checkpoint("gru"), tmp_path / "m.safetensors")
+    t = np.arange(200) / 20.0  # 20 Hz, down-sampled to the model's 10 Hz
+    values = np.column_stack([np.sin(t), np.cos(t), np.abs(np.sin(2 * t))])
+    header = "time,a,b,c"
+    np.savetxt(
+        tmp_path / "run.csv",
+        np.column_stack([t, values]),
+        delimiter=",",
+        header=header,
+        comments="",
+    )
+    args = [
+        "nowcast",
+        "--model",
+        str(model),
+        "--input",
+        str(tmp_path / "run.csv"),
+        "--out",
+        str(tmp_path / "out.csv"),
+        "--samples",
+        "8",
+        "--no-progress",
+        "--plot",
+        str(tmp_path / "plot.png"),
+    ]
+    assert main(args) == 0
+    import pandas as pd
+
+    frame = pd.read_csv(tmp_path / "out.csv")
+    assert list(frame.columns[:3]) == ["origin_s", "time_s", "step"]
+    assert {"a_mean", "a_lower", "a_upper", "b_upper"} <= set(frame.columns)
+    assert len(frame) == (100 - 8 + 1) * 5
+    assert (tmp_path / "plot.png").read_bytes()[:4] == b"\x89PNG"
+    capsys.readouterr()
+    np.savetxt(
+        tmp_path / "cols.csv",
+        np.column_stack([t, values[:, :2]]),
+        delimiter=",",
+        header="time,a,b",
+        comments="",
+    )
+    assert main([*args[:4], str(tmp_path / "cols.csv"), *args[5:]]) == 2
+    assert "missing column(s) c" in capsys.readouterr().err
+    values[50, 2] = np.nan
+    np.savetxt(
+        tmp_path / "nan.csv",
+        np.column_stack([t, values]),
+        delimiter=",",
+        header=header,
+        comments="",
+    )
+    assert main([*args[:4], str(tmp_path / "nan.csv"), *args[5:]]) == 2
+    assert "row" in capsys.readouterr().err
+    slow = np.column_stack([t[::4] * 4, values[::4]])  # 5 Hz, slower than the model's 10 Hz
+    np.savetxt(tmp_path / "slow.csv", slow, delimiter=",", header=header, comments="")
+    assert main([*args[:4], str(tmp_path / "slow.csv"), *args[5:]]) == 2
+    assert "up-sample" in capsys.readouterr().err
+    (tmp_path / "foreign.safetensors").write_bytes(b"\x00" * 32)
+    assert main([args[0], "--model", str(tmp_path / "foreign.safetensors"), *args[3:]]) == 2
+    assert "not an hpo-nowcast checkpoint" in capsys.readouterr().err
+
+
+def test_cli_export_of_a_study_trial(tmp_path, monkeypatch, capsys):
+    from test_cli import write_records_config, write_runs
+
+    from hpo_nowcast.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    write_runs(tmp_path / "records")
+    write_records_config(
+        tmp_path / "run.yaml", folder="records", training="{batch_size: 64, threads: 1}"
+    )
+    (tmp_path / "grid.yaml").write_text(
+        "sampler: grid\npruner: none\nspace:\n  hidden_units: {choices: [4]}\n"
+    )
+    assert (
+        main(
+            [
+                "study",
+                "--sampler",
+                "grid",
+                "--config",
+                "run.yaml",
+                "--space",
+                "grid.yaml",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    assert main(["evaluate", "--study", "gru-grid-quick", "--samples", "10", "--no-progress"]) == 0
+    capsys.readouterr()
+    assert main(["export", "--study", "gru-grid-quick", "--format", "export", "--out", "best"]) == 0
+    out = capsys.readouterr().out
+    assert "exported trial 0 of gru-grid-quick" in out and "band calibrated" in out
+    meta = load_model(Path("best.pt2")).metadata
+    assert meta["provenance"]["study"] == "gru-grid-quick" and meta["calibration"] is not None
+    assert main(["export", "--study", "gru-grid-quick", "--trial", "7", "--out", "x.onnx"]) == 2
+    assert "no complete trial 7" in capsys.readouterr().err
