@@ -1,0 +1,169 @@
+"""Latency of one nowcast with 200 MC-dropout realizations, on one CPU thread.
+
+For RNN, GRU and LSTM (1 layer, 100 hidden units, 10 variables, 25 -> 30 steps), measured in
+one run, side by side:
+
+- ``plain eager``: what one writes first in PyTorch: the window repeated 200 times through an
+  ``nn.GRU`` (``nn.LSTM``, ``nn.RNN``) encoder and decoder, the decoder fed z_T at all 30 steps,
+  masks multiplied in;
+- ``ours eager``: :class:`MonteCarloProgram` on the eager model (the encoder once per window,
+  z_T's input projection once, only the recurrent product per step and realization);
+- ``ours torch.export`` and ``ours onnxruntime``: the same function exported;
+- ``nowcast (...)``: :meth:`Nowcaster.forecast` end to end on the fastest format: drawing the
+  masks, scaling, the forward pass, mean and band in physical units.
+
+Next to them, the FLOP bound: the floating-point work of our algorithm divided by this
+machine's measured single-thread GEMM rate on the decoder's matrix shape.
+
+    python benchmarks/nowcast_latency.py [--repeats 300] [--samples 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from hpo_nowcast.checkpoint import Checkpoint
+from hpo_nowcast.config import RunConfig
+from hpo_nowcast.export import MonteCarloProgram, export_model, load_model
+from hpo_nowcast.model import CELL_TYPES, Seq2Seq
+from hpo_nowcast.nowcaster import Nowcaster
+
+T, T2, D, H = 25, 30, 10, 100
+GATES = {"rnn": 1, "gru": 3, "lstm": 4}
+
+
+class PlainSeq2Seq(nn.Module):
+    """The straightforward eager MC version: every realization runs the whole network."""
+
+    def __init__(self, cell: str) -> None:
+        super().__init__()
+        self.encoder = CELL_TYPES[cell](D, H, batch_first=True)
+        self.decoder = CELL_TYPES[cell](H, H, batch_first=True)
+        self.head = nn.Linear(H, D)
+
+    def forward(self, x: torch.Tensor, decoder_mask: torch.Tensor, output_mask: torch.Tensor):
+        out, state = self.encoder(x)
+        z = (out[:, -1:] * decoder_mask[:, None]).expand(-1, T2, -1)
+        d, _ = self.decoder(z, state)
+        return self.head(d * output_mask[:, None])
+
+
+def timed(function, repeats: int) -> tuple[float, float]:
+    for _ in range(max(10, repeats // 10)):
+        function()
+    seconds = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        function()
+        seconds.append(time.perf_counter() - started)
+    ms = 1000 * np.array(seconds)
+    return float(np.median(ms)), float(np.percentile(ms, 99))
+
+
+def gemm_rate(samples: int, gates: int) -> float:
+    """Single-thread GFLOP/s of the decoder's per-step product (samples x H) @ (H x gates*H)."""
+    a, b = torch.randn(samples, H), torch.randn(H, gates * H)
+    flops = 2 * samples * H * gates * H
+    for _ in range(200):
+        a @ b
+    count, started = 2000, time.perf_counter()
+    for _ in range(count):
+        a @ b
+    return flops * count / (time.perf_counter() - started) / 1e9
+
+
+def our_flops(cell: str, samples: int) -> float:
+    g = GATES[cell] * H
+    encoder = T * 2 * (D * g + H * g)  # one window
+    projection = 2 * H * g  # z_T's input projection, once per window
+    decoder = samples * T2 * 2 * H * g  # the recurrent product per step and realization
+    head = samples * T2 * 2 * H * D
+    return encoder + projection + decoder + head
+
+
+def measure(cell: str, S: int, repeats: int, folder: Path) -> list[tuple]:
+    """Rows (cell, what, median ms, p99 ms, share of the FLOP bound, file bytes) of one cell."""
+    torch.manual_seed(0)
+    config = RunConfig().replace("model", cell=cell, hidden_units=H, dropout=0.2)
+    model = Seq2Seq(D, D, T, T2, config.model).eval()
+    names = [f"v{i}" for i in range(D)]
+    data = {
+        "variables": names,
+        "inputs": names,
+        "targets": names,
+        "rate_hz": 8.6,
+        "encoder_steps": T,
+        "decoder_steps": T2,
+        "scaler": {"variables": names, "minimum": [-1.0] * D, "maximum": [1.0] * D},
+    }
+    checkpoint = Checkpoint(model, config, data, {"mc_samples": S})
+    x = torch.randn(1, T, D)
+    masks = model.draw_masks(S, torch.Generator().manual_seed(1))
+    plain = PlainSeq2Seq(cell).eval()
+    repeated = x.repeat(S, 1, 1)
+    program = MonteCarloProgram(model)
+    tensors = list(masks.values())
+    results: dict[str, tuple] = {}
+    with torch.no_grad():
+        results["plain eager"] = timed(
+            lambda: plain(repeated, masks["decoder_input.0"], masks["output"]), repeats
+        )
+        results["ours eager"] = timed(lambda: program(x, *tensors), repeats)
+    arrays = {k: v.numpy() for k, v in masks.items()}
+    window = x.numpy()
+    loaded = {}
+    for label, suffix in (("ours torch.export", ".pt2"), ("ours onnxruntime", ".onnx")):
+        path = export_model(checkpoint, folder / f"{cell}{suffix}")
+        loaded[label] = load_model(path, threads=1)
+        run = loaded[label].run
+        results[label] = (*timed(lambda run=run: run(window, arrays), repeats), path.stat().st_size)
+    fastest = min(loaded, key=lambda k: results[k][0])
+    nowcaster = Nowcaster(loaded[fastest], samples=S)
+    for row in np.random.default_rng(0).standard_normal((T, D)) * 0.5:
+        nowcaster.push(row)
+    results[f"nowcast ({fastest.removeprefix('ours ')})"] = timed(nowcaster.forecast, repeats)
+    rate = gemm_rate(S, GATES[cell])
+    bound_ms = 1000 * our_flops(cell, S) / (rate * 1e9)
+    rows = [
+        (cell, label, p50, p99, bound_ms / p50, size[0] if size else None)
+        for label, (p50, p99, *size) in results.items()
+    ]
+    rows.append((cell, f"FLOP bound ({rate:.0f} GFLOP/s GEMM)", bound_ms, None, 1.0, None))
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=300)
+    parser.add_argument("--samples", type=int, default=200)
+    parser.add_argument("--cells", nargs="+", default=["rnn", "gru", "lstm"])
+    args = parser.parse_args()
+    warnings.filterwarnings("ignore")
+    for noisy in ("torch.onnx", "torch.export", "torch._export", "onnxscript"):
+        logging.getLogger(noisy).setLevel(logging.ERROR)
+    torch.set_num_threads(1)
+    folder = Path(tempfile.mkdtemp())
+    rows = [row for cell in args.cells for row in measure(cell, args.samples, args.repeats, folder)]
+    print(
+        f"one nowcast, {args.samples} MC realizations, 1 thread, hidden {H}, 1 layer, "
+        f"{args.repeats} repeats; the sample period at 8.6 Hz is 116 ms\n"
+    )
+    print("| cell | what | median (ms) | p99 (ms) | share of FLOP bound | file |")
+    print("|---|---|---|---|---|---|")
+    for cell, label, p50, p99, share, size in rows:
+        p99_text = "" if p99 is None else f"{p99:.2f}"
+        size_text = "" if size is None else f"{size / 1024:.0f} KiB"
+        print(f"| {cell} | {label} | {p50:.2f} | {p99_text} | {share:.2f} | {size_text} |")
+
+
+if __name__ == "__main__":
+    main()
