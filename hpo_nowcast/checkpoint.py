@@ -86,19 +86,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         raise CheckpointError(
             f"{path}: not an hpo-nowcast checkpoint (not a safetensors file: {error})"
         ) from None
-    if _KEY not in header:
-        raise CheckpointError(f"{path}: not an hpo-nowcast checkpoint (no {_KEY} metadata)")
-    try:
-        metadata = json.loads(header[_KEY])
-    except json.JSONDecodeError:
-        raise CheckpointError(f"{path}: damaged metadata (not valid JSON)") from None
-    if metadata.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not an hpo-nowcast checkpoint (format mismatch)")
-    if metadata.get("version") != VERSION:
-        raise CheckpointError(
-            f"{path}: checkpoint format version {metadata.get('version')!r}; this hpo-nowcast "
-            f"reads version {VERSION}"
-        )
+    metadata = read_metadata(path, header.get(_KEY), FORMAT, VERSION, "checkpoint")
     if metadata.get("weights_sha256") != _digest(tensors):
         raise CheckpointError(
             f"{path}: the weights do not match their recorded digest (tampered or corrupted)"
@@ -118,6 +106,26 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         raise CheckpointError(f"{path}: inconsistent checkpoint ({error})") from None
     model.eval()
     return Checkpoint(model, config, data, metadata.get("extra", {}))
+
+
+def read_metadata(
+    path: Path, raw: str | None, format_name: str, version: int, kind: str
+) -> dict[str, Any]:
+    """Our JSON metadata of a file, checked for format name and version."""
+    if not raw:
+        raise CheckpointError(f"{path}: not an hpo-nowcast {kind} (no {_KEY} metadata)")
+    try:
+        metadata = json.loads(raw)
+    except json.JSONDecodeError:
+        raise CheckpointError(f"{path}: damaged metadata (not valid JSON)") from None
+    if metadata.get("format") != format_name:
+        raise CheckpointError(f"{path}: not an hpo-nowcast {kind} (format mismatch)")
+    if metadata.get("version") != version:
+        raise CheckpointError(
+            f"{path}: {kind} format version {metadata.get('version')!r}; this hpo-nowcast "
+            f"reads version {version}"
+        )
+    return metadata
 
 
 def _digest(tensors: dict[str, torch.Tensor]) -> str:

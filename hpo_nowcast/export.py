@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from hpo_nowcast.checkpoint import Checkpoint, load_checkpoint
+from hpo_nowcast.checkpoint import Checkpoint, load_checkpoint, read_metadata
 from hpo_nowcast.errors import CheckpointError
 from hpo_nowcast.model import Seq2Seq
 
@@ -202,20 +202,7 @@ def _strict_torch_artifacts():
 
 
 def _check_metadata(path: Path, raw: str | None) -> dict[str, Any]:
-    if not raw:
-        raise CheckpointError(f"{path}: not an hpo-nowcast model (no {_EXTRA} metadata)")
-    try:
-        metadata = json.loads(raw)
-    except json.JSONDecodeError:
-        raise CheckpointError(f"{path}: damaged metadata (not valid JSON)") from None
-    if metadata.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not an hpo-nowcast model (format mismatch)")
-    if metadata.get("version") != VERSION:
-        raise CheckpointError(
-            f"{path}: export format version {metadata.get('version')!r}; this hpo-nowcast "
-            f"reads version {VERSION}"
-        )
-    return metadata
+    return read_metadata(path, raw, FORMAT, VERSION, "model")
 
 
 def _refuse_pickled_payloads(path: Path) -> None:

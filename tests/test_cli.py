@@ -42,6 +42,21 @@ def write_records_config(
     return path
 
 
+def run_tiny_grid_study(folder: Path, monkeypatch, hidden: tuple[int, ...] = (4, 8)) -> str:
+    """Run, from ``folder``, the quick grid study of tiny GRUs on write_runs records."""
+    monkeypatch.chdir(folder)
+    write_runs(folder / "records")
+    write_records_config(
+        folder / "run.yaml", folder="records", training="{batch_size: 64, threads: 1}"
+    )
+    (folder / "grid.yaml").write_text(
+        f"sampler: grid\npruner: none\nspace:\n  hidden_units: {{choices: {list(hidden)}}}\n"
+    )
+    arguments = ["study", "--sampler", "grid", "--config", "run.yaml", "--space", "grid.yaml"]
+    assert main([*arguments, "--no-progress"]) == 0
+    return "gru-grid-quick"
+
+
 def test_train_from_a_config_of_user_records(tmp_path, capsys):
     write_runs(tmp_path / "runs")
     config = write_records_config(

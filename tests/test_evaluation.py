@@ -121,30 +121,12 @@ def test_trial_report_writes_tables_and_valid_pngs(tmp_path, data):
 
 
 def test_evaluate_command_reports_calibrates_and_attaches_artifacts(tmp_path, monkeypatch, capsys):
-    from test_cli import write_records_config, write_runs
+    from test_cli import run_tiny_grid_study
 
     from hpo_nowcast.checkpoint import load_checkpoint
     from hpo_nowcast.cli import main
 
-    monkeypatch.chdir(tmp_path)
-    write_runs(tmp_path / "records")
-    write_records_config(
-        tmp_path / "run.yaml", folder="records", training="{batch_size: 64, threads: 1}"
-    )
-    (tmp_path / "grid.yaml").write_text(
-        "sampler: grid\npruner: none\nspace:\n  hidden_units: {choices: [4, 8]}\n"
-    )
-    study = [
-        "study",
-        "--sampler",
-        "grid",
-        "--config",
-        "run.yaml",
-        "--space",
-        "grid.yaml",
-        "--no-progress",
-    ]
-    assert main(study) == 0
+    run_tiny_grid_study(tmp_path, monkeypatch)
     capsys.readouterr()
     evaluate = [
         "evaluate",

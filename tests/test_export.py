@@ -234,33 +234,11 @@ def test_nowcast_command_and_its_bad_inputs(tmp_path, capsys):
 
 
 def test_cli_export_of_a_study_trial(tmp_path, monkeypatch, capsys):
-    from test_cli import write_records_config, write_runs
+    from test_cli import run_tiny_grid_study
 
     from hpo_nowcast.cli import main
 
-    monkeypatch.chdir(tmp_path)
-    write_runs(tmp_path / "records")
-    write_records_config(
-        tmp_path / "run.yaml", folder="records", training="{batch_size: 64, threads: 1}"
-    )
-    (tmp_path / "grid.yaml").write_text(
-        "sampler: grid\npruner: none\nspace:\n  hidden_units: {choices: [4]}\n"
-    )
-    assert (
-        main(
-            [
-                "study",
-                "--sampler",
-                "grid",
-                "--config",
-                "run.yaml",
-                "--space",
-                "grid.yaml",
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
+    run_tiny_grid_study(tmp_path, monkeypatch, hidden=(4,))
     assert main(["evaluate", "--study", "gru-grid-quick", "--samples", "10", "--no-progress"]) == 0
     capsys.readouterr()
     assert main(["export", "--study", "gru-grid-quick", "--format", "export", "--out", "best"]) == 0
