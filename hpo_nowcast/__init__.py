@@ -14,8 +14,10 @@ from hpo_nowcast.config import (
     load_config,
 )
 from hpo_nowcast.errors import CheckpointError, ConfigError, NowcastError, RecordError
+from hpo_nowcast.export import export_model, load_model
 from hpo_nowcast.metrics import nrmse
 from hpo_nowcast.model import Seq2Seq
+from hpo_nowcast.nowcaster import Forecast, Nowcaster
 from hpo_nowcast.records import CausalResampler, Record, load_records, read_record
 from hpo_nowcast.training import TrainResult, nrmse_table, train
 from hpo_nowcast.windows import MinMaxScaler, PreparedData, prepare_data
@@ -26,9 +28,11 @@ __all__ = [
     "CheckpointError",
     "ConfigError",
     "DataConfig",
+    "Forecast",
     "MinMaxScaler",
     "ModelConfig",
     "NowcastError",
+    "Nowcaster",
     "PreparedData",
     "Record",
     "RecordError",
@@ -38,8 +42,10 @@ __all__ = [
     "SplitConfig",
     "TrainResult",
     "TrainingConfig",
+    "export_model",
     "load_checkpoint",
     "load_config",
+    "load_model",
     "load_records",
     "nrmse",
     "nrmse_table",
