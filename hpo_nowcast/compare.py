@@ -154,7 +154,8 @@ def _median_and_range(values: list[float], digits: str) -> tuple[str, str]:
     if not values:
         return "", ""
     ordered = sorted(values)
-    return show(float(np.median(ordered))), f"{show(ordered[0])} to {show(ordered[-1])}"
+    low, high = show(ordered[0]), show(ordered[-1])
+    return show(float(np.median(ordered))), low if low == high else f"{low} to {high}"
 
 
 def comparison_table(histories: list[RunHistory], within: int = 24) -> pd.DataFrame:
@@ -238,7 +239,7 @@ def plot_histories(histories: list[RunHistory], path: Path, within: int = 24) ->
                 where="post",
                 color=colors.get(history.sampler, "tab:gray"),
                 alpha=0.8,
-                label=label and f"{label} ({seeds[label]} seeds)",
+                label=label and f"{label} ({seeds[label]} seed{'s' if seeds[label] != 1 else ''})",
             )
         grid_best = grid.best_so_far()
         axis.step(
