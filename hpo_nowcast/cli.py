@@ -331,6 +331,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 args.train_stride,
                 args.validation_stride,
                 progress=bar.update,
+                calibration=args.calibration,
             )
         trial_folder = folder / f"trial-{trial.number}"
         files = write_trial_report(evaluation, trial_folder)
@@ -763,6 +764,12 @@ def _parser() -> argparse.ArgumentParser:
         type=int,
         default=4,
         help="every Nth validation window, for the calibration (4); test: every window",
+    )
+    evaluate.add_argument(
+        "--calibration",
+        choices=("per-variable", "per-step"),
+        default="per-variable",
+        help="band variance scale per variable (default) or per step and variable",
     )
     evaluate.add_argument("--storage", help="Optuna storage URL (default: studies/runs/studies.db)")
     evaluate.add_argument("--artifacts", help="artifact folder (default: next to the storage)")

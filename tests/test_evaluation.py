@@ -98,6 +98,14 @@ def test_calibration_widens_a_too_narrow_band_to_the_target():
     np.testing.assert_allclose(np.sqrt(calibration.variance_scale[:, 1]), 1.96 * 3, rtol=0.05)
     fresh = rng.standard_normal((4000, 3, 2)) * np.array([1.0, 3.0])
     assert np.all(np.abs(coverage(fresh, forecast.mean, calibrated) - 0.95) < 0.02)
+    # Per step: a spread that grows with the step gets a scale that grows with it.
+    growing = truth * np.array([1.0, 2.0, 4.0])[None, :, None]
+    wide = MonteCarloForecast(growing, forecast.mean, forecast.std, forecast.index)
+    per_step = fit_calibration(wide, kind="per-step").variance_scale[:, 0]
+    assert per_step[0] < per_step[1] < per_step[2]
+    assert np.all(
+        fit_calibration(wide).variance_scale[:, 0] == fit_calibration(wide).variance_scale[0, 0]
+    )
 
 
 def test_trial_report_writes_tables_and_valid_pngs(tmp_path, data):
