@@ -9,7 +9,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def readme_commands() -> list[str]:
     text = (ROOT / "README.md").read_text()
     quick_start = text.split("## Quick start", 1)[1].split("###", 1)[0]
-    return re.findall(r"```bash\n(.+?)\n```", quick_start)
+    return re.findall(r"```bash\n(.+?)\n```", quick_start)[:2]  # the two set-up commands
 
 
 def test_ci_runs_the_readme_test_command():
