@@ -104,6 +104,13 @@ def write_trial_report(evaluation: TrialEvaluation, folder: Path) -> list[Path]:
     return files
 
 
+def _save(plt, figure, path: Path) -> Path:
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+    return path
+
+
 def _grid(plt, count: int, width: float = 3.2, height: float = 2.5):
     columns = min(5, count)
     rows = -(-count // columns)
@@ -133,10 +140,7 @@ def plot_residual_stats(residuals: pd.DataFrame, evaluation: TrialEvaluation, pa
         axis.grid(True, axis="y", alpha=0.3)
     axes[0].legend()
     figure.suptitle(f"{evaluation.label}: residual statistics, r = (y - f) / (2 sigma)")
-    figure.tight_layout()
-    figure.savefig(path, dpi=100)
-    plt.close(figure)
-    return path
+    return _save(plt, figure, path)
 
 
 def plot_residual_pdfs(evaluation: TrialEvaluation, path: Path, points: int = 20000) -> Path:
@@ -159,10 +163,7 @@ def plot_residual_pdfs(evaluation: TrialEvaluation, path: Path, points: int = 20
         axis.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8)
     figure.suptitle(f"{evaluation.label}: residual PDFs (kernel density), r = (y - f) / (2 sigma)")
-    figure.tight_layout()
-    figure.savefig(path, dpi=100)
-    plt.close(figure)
-    return path
+    return _save(plt, figure, path)
 
 
 def example_window(forecast: MonteCarloForecast) -> int:
@@ -211,10 +212,7 @@ def plot_examples(evaluation: TrialEvaluation, path: Path, window: int | None = 
         axis.grid(True, alpha=0.3)
     axes[0].legend(fontsize=7)
     figure.suptitle(f"{evaluation.label}: nowcast of test window {w}, mean and band")
-    figure.tight_layout()
-    figure.savefig(path, dpi=100)
-    plt.close(figure)
-    return path
+    return _save(plt, figure, path)
 
 
 def plot_steps(evaluation: TrialEvaluation, path: Path) -> Path:
@@ -228,10 +226,7 @@ def plot_steps(evaluation: TrialEvaluation, path: Path) -> Path:
     axis.set_title(f"{evaluation.label}: error against prediction step")
     axis.grid(True, alpha=0.3)
     axis.legend(fontsize=7, ncol=2)
-    figure.tight_layout()
-    figure.savefig(path, dpi=100)
-    plt.close(figure)
-    return path
+    return _save(plt, figure, path)
 
 
 def plot_coverage(evaluation: TrialEvaluation, path: Path) -> Path:
@@ -247,10 +242,7 @@ def plot_coverage(evaluation: TrialEvaluation, path: Path) -> Path:
     axis.set_ylim(0, 100)
     axis.set_title(f"{evaluation.label}: band coverage on the test windows")
     axis.legend(fontsize=8, loc="lower right")
-    figure.tight_layout()
-    figure.savefig(path, dpi=100)
-    plt.close(figure)
-    return path
+    return _save(plt, figure, path)
 
 
 def table2(evaluations: list[TrialEvaluation], siblings: dict[str, Path] | None = None):
