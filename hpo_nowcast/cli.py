@@ -496,6 +496,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     if args.format is not None and not out.name.endswith(FORMATS[args.format]):
         out = out.with_name(out.name + FORMATS[args.format])
     format_of(out)  # a clear error for an unknown suffix, before any work
+    if out.exists() and not args.overwrite:
+        raise NowcastError(f"{out}: exists; choose another --out or pass --overwrite")
     calibrated = STUDIES / "runs" / args.study / "report" / f"trial-{trial.number}"
     source = calibrated / "model.safetensors"
     if not source.is_file():
@@ -537,6 +539,9 @@ def cmd_nowcast(args: argparse.Namespace) -> int:
     from hpo_nowcast.nowcaster import Nowcaster
     from hpo_nowcast.records import read_record
 
+    for existing in filter(None, (args.out, args.plot)):
+        if Path(existing).exists() and not args.overwrite:
+            raise NowcastError(f"{existing}: exists; choose another file or pass --overwrite")
     nowcaster = Nowcaster.load(args.model, samples=args.samples, seed=args.seed, threads=1)
     path = Path(args.input)
     records = RecordsConfig(
@@ -787,6 +792,7 @@ def _parser() -> argparse.ArgumentParser:
         help="ckpt: .safetensors; export: torch.export .pt2; onnx: .onnx (default: from --out)",
     )
     export.add_argument("--out", required=True, help="file to write")
+    export.add_argument("--overwrite", action="store_true", help="replace an existing file")
     export.add_argument("--storage", help="Optuna storage URL (default: studies/runs/studies.db)")
 
     nowcast = commands.add_parser(
@@ -802,6 +808,7 @@ def _parser() -> argparse.ArgumentParser:
     nowcast.add_argument("--time-column", default="time")
     nowcast.add_argument("--no-time-column", action="store_true")
     nowcast.add_argument("--sample-rate-hz", type=float, help="rate of a file without time")
+    nowcast.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     nowcast.add_argument("--no-progress", action="store_true")
 
     dashboard = commands.add_parser("dashboard", help="serve optuna-dashboard on 127.0.0.1")

@@ -205,6 +205,9 @@ def test_nowcast_command_and_its_bad_inputs(tmp_path, capsys):
     assert len(frame) == (100 - 8 + 1) * 5
     assert (tmp_path / "plot.png").read_bytes()[:4] == b"\x89PNG"
     capsys.readouterr()
+    assert main(args) == 2  # the forecasts of the first run are not overwritten
+    assert "out.csv: exists" in capsys.readouterr().err
+    args.append("--overwrite")
     np.savetxt(
         tmp_path / "cols.csv",
         np.column_stack([t, values[:, :2]]),
@@ -246,5 +249,8 @@ def test_cli_export_of_a_study_trial(tmp_path, monkeypatch, capsys):
     assert "exported trial 0 of gru-grid-quick" in out and "band calibrated" in out
     meta = load_model(Path("best.pt2")).metadata
     assert meta["provenance"]["study"] == "gru-grid-quick" and meta["calibration"] is not None
+    again = ["export", "--study", "gru-grid-quick", "--format", "export", "--out", "best"]
+    assert main(again) == 2 and "best.pt2: exists" in capsys.readouterr().err
+    assert main([*again, "--overwrite"]) == 0
     assert main(["export", "--study", "gru-grid-quick", "--trial", "7", "--out", "x.onnx"]) == 2
     assert "no complete trial 7" in capsys.readouterr().err
