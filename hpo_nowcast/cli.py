@@ -360,7 +360,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             f"{fraction(scores.loc['mean', 'coverage'])} -> "
             f"{fraction(scores.loc['mean', 'coverage_calibrated'])} calibrated "
             f"(per variable {fraction(scores['coverage_calibrated'].drop('mean').min())} to "
-            f"{fraction(scores['coverage_calibrated'].drop('mean').max())}); "
+            f"{fraction(scores['coverage_calibrated'].drop('mean').max())}); adaptive "
+            f"{fraction(scores['coverage_adaptive'].drop('mean').min())} to "
+            f"{fraction(scores['coverage_adaptive'].drop('mean').max())}; "
             f"calibrated model {calibrated}"
         )
         evaluations.append(evaluation)
@@ -559,13 +561,16 @@ def cmd_nowcast(args: argparse.Namespace) -> int:
             f"{path}: missing column(s) {', '.join(missing)} that the model reads "
             f"(it has: {', '.join(record.variables)})"
         )
-    nowcaster = Nowcaster(nowcaster.model, record.rate_hz, args.samples, args.seed)
+    nowcaster = Nowcaster(
+        nowcaster.model, record.rate_hz, args.samples, args.seed, adapt=not args.static_band
+    )
     values = record.values[:, [record.variables.index(v) for v in nowcaster.inputs]]
     times = np.arange(len(values)) / record.rate_hz
     print(
         f"{path}: {len(values)} samples at {record.rate_hz:g} Hz -> model rate "
         f"{nowcaster.model_rate_hz:.4g} Hz; {nowcaster.samples} MC samples per forecast"
         + ("" if nowcaster.calibrated else "; no calibration in the model (raw MC band)")
+        + ("; the band adapts online" if nowcaster.adaptive else "")
     )
     started = time.perf_counter()
     forecasts = []
@@ -596,6 +601,11 @@ def cmd_nowcast(args: argparse.Namespace) -> int:
         f"wrote {out}: {len(forecasts)} forecasts of {steps} steps ({seconds:.1f} s, "
         f"{1000 * seconds / len(forecasts):.1f} ms per forecast)"
     )
+    if nowcaster.verifies:
+        held = ", ".join(
+            f"{v} {100 * c:.1f}" for v, c in zip(nowcaster.targets, nowcaster.coverage, strict=True)
+        )
+        print(f"band coverage over the replay (% of truths inside +-2 sigma): {held}")
     if args.plot:
         plot = _plot_replay(record, nowcaster, forecasts, Path(args.plot), args.plot_step)
         print(f"plot: {plot}")
@@ -805,6 +815,11 @@ def _parser() -> argparse.ArgumentParser:
     nowcast.add_argument("--plot-step", type=int, default=30, help="lead step to plot (30)")
     nowcast.add_argument("--samples", type=int, help="MC realizations (the model's, 200)")
     nowcast.add_argument("--seed", type=int, default=0)
+    nowcast.add_argument(
+        "--static-band",
+        action="store_true",
+        help="keep the calibrated band fixed (default: it adapts online to the verified truths)",
+    )
     nowcast.add_argument("--time-column", default="time")
     nowcast.add_argument("--no-time-column", action="store_true")
     nowcast.add_argument("--sample-rate-hz", type=float, help="rate of a file without time")

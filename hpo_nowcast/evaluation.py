@@ -10,6 +10,14 @@ scale per predicted step and variable on the validation windows: the 95 % quanti
 |y - mean| / (2 std), squared, so that mean +- 2 sqrt(scale Var) holds 95 % of the
 validation truths. The scale is stored with the model (a checkpoint's ``calibration``) so that
 export and the nowcaster apply it.
+
+A scale fitted once cannot follow a sea that differs from the validation windows (on a fresh
+sea of the surrogate, the quick GRU's static band held 85 % of surge, against 95 % on
+validation). :class:`AdaptiveBand` corrects the width online from the forecasts already
+verified, as a real-time nowcaster can: adaptive conformal inference (Gibbs and Candes, 2021,
+"Adaptive conformal inference under distribution shift"), on the log of a width factor per
+variable. :func:`adaptive_std` replays it causally over a part's windows, so the report shows
+the band a nowcaster would have given.
 """
 
 from __future__ import annotations
@@ -32,6 +40,8 @@ from hpo_nowcast.windows import PreparedData, WindowSet
 #: Bytes one forward pass may use, roughly; sets how many windows go into one pass.
 PASS_MEMORY_BYTES = 512 * 2**20
 COVERAGE_TARGET = 0.95
+#: Step of the adaptive band's log width per model-rate step, per unit of coverage error.
+ADAPTIVE_GAIN = 0.03
 
 
 @dataclass
@@ -42,6 +52,8 @@ class MonteCarloForecast:
     mean: np.ndarray  # (N, T', K)
     std: np.ndarray  # (N, T', K), uncalibrated
     index: np.ndarray  # which windows of the part (N,)
+    start: np.ndarray | None = None  # (N,) each window's first sample in the part's series
+    segment: np.ndarray | None = None  # (N,) the segment (contiguous piece of a run) it is in
 
     def calibrated_std(self, calibration: Calibration | None) -> np.ndarray:
         return self.std if calibration is None else self.std * calibration.std_factor
@@ -55,6 +67,7 @@ class Calibration:
     target: float = COVERAGE_TARGET
     fitted_on: str = "validation"
     kind: str = "per-variable"
+    adaptive_gain: float = ADAPTIVE_GAIN  # for the nowcaster's AdaptiveBand; 0: static band
 
     @property
     def std_factor(self) -> np.ndarray:
@@ -67,6 +80,7 @@ class Calibration:
             "fitted_on": self.fitted_on,
             "kind": self.kind,
             "band": "mean +- 2 sqrt(variance_scale * Var)",
+            "adaptive_gain": self.adaptive_gain,
         }
 
     @classmethod
@@ -76,7 +90,74 @@ class Calibration:
             raw["target"],
             raw["fitted_on"],
             raw.get("kind", "per-step"),
+            raw.get("adaptive_gain", 0.0),
         )
+
+
+class AdaptiveBand:
+    """Online width factor per variable, from truths of earlier forecasts as they arrive.
+
+    Each model-rate step, the truths that step verifies (one step of each earlier forecast
+    still within its horizon) move ``log factor`` by ``gain * (share outside - (1 - target))``:
+    a band that misses widens, one that always holds narrows. Over a stream, the share of
+    truths outside the band tends to ``1 - target`` whatever the sea does (adaptive conformal
+    inference); ``gain`` sets how fast it follows (0.03: a band missing every truth widens by
+    3 % per step).
+    """
+
+    def __init__(self, variables: int, gain: float = ADAPTIVE_GAIN, target=COVERAGE_TARGET):
+        if gain < 0:
+            raise ValueError(f"adaptive gain: {gain} is negative")
+        self.gain, self.target = gain, target
+        self.log_factor = np.zeros(variables)
+
+    @property
+    def factor(self) -> np.ndarray:
+        return np.exp(self.log_factor)
+
+    def update(self, outside: np.ndarray, steps: int = 1) -> None:
+        """``outside``: (n, K), whether each truth verified over the last ``steps`` model-rate
+        steps fell outside the band its forecast gave."""
+        if len(outside):
+            share = np.asarray(outside, dtype=float).mean(axis=0)
+            self.log_factor += self.gain * steps * (share - (1 - self.target))
+
+
+def adaptive_std(
+    forecast: MonteCarloForecast, std: np.ndarray, gain: float = ADAPTIVE_GAIN
+) -> np.ndarray:
+    """The std an :class:`AdaptiveBand` gives each window, replayed causally: (N, T', K).
+
+    Windows are taken in order, as a nowcaster issues them; before window j, every step of an
+    earlier window of the same segment whose truth lies at or before window j's last observed
+    sample updates the band (a step ``h`` of window i is known ``h`` samples after it was
+    issued). Truths never cross a segment's end, and the factor carries from one segment to
+    the next, as it would over a stream with gaps. ``std``: the band before adaptation
+    (usually the calibrated one).
+    """
+    if forecast.start is None or forecast.segment is None:
+        raise ValueError("adaptive_std needs the windows' start samples and segments")
+    count, steps, variables = std.shape
+    band = AdaptiveBand(variables, gain)
+    adapted = np.empty_like(std)
+    recent: list[int] = []  # earlier windows of this segment that still have unverified steps
+    for j in range(count):
+        if j and forecast.segment[j] != forecast.segment[j - 1]:
+            recent = []
+        if recent:
+            now, before = forecast.start[j], forecast.start[j - 1]
+            outside = []
+            for i in recent:
+                lo, hi = before - forecast.start[i], min(now - forecast.start[i], steps)
+                if lo < hi:
+                    error = np.abs(forecast.truth[i, lo:hi] - forecast.mean[i, lo:hi])
+                    outside.append(error > 2 * adapted[i, lo:hi])
+            if outside:
+                band.update(np.concatenate(outside), steps=int(now - before))
+            recent = [i for i in recent if now - forecast.start[i] < steps]
+        adapted[j] = std[j] * band.factor
+        recent.append(j)
+    return adapted
 
 
 def windows_per_pass(model: Seq2Seq, samples: int) -> int:
@@ -124,6 +205,8 @@ def monte_carlo_forecast(
         mean=data.to_physical(np.concatenate(means)),
         std=np.sqrt(np.concatenate(variances)) * half_range,
         index=index,
+        start=windows.starts.numpy()[index],
+        segment=windows.segment_of[index],
     )
 
 
@@ -166,22 +249,24 @@ def baseline_predictions(
 
 
 def score_table(
-    forecast: MonteCarloForecast, calibration: Calibration | None, targets: tuple[str, ...]
+    forecast: MonteCarloForecast,
+    calibration: Calibration | None,
+    targets: tuple[str, ...],
+    adapted: np.ndarray | None = None,
 ) -> pd.DataFrame:
-    """Per variable: NRMSE, band coverage and CRPS before and after calibration."""
-    raw, calibrated = forecast.std, forecast.calibrated_std(calibration)
-    table = pd.DataFrame(
-        {
-            "nrmse": nrmse(forecast.truth, forecast.mean),
-            "coverage": coverage(forecast.truth, forecast.mean, raw),
-            "coverage_calibrated": coverage(forecast.truth, forecast.mean, calibrated),
-            "crps": crps_gaussian(forecast.truth, forecast.mean, raw),
-            "crps_calibrated": crps_gaussian(forecast.truth, forecast.mean, calibrated),
-            "band_width_mean": (4 * raw).reshape(-1, raw.shape[-1]).mean(axis=0),
-            "band_width_calibrated_mean": (4 * calibrated).reshape(-1, raw.shape[-1]).mean(0),
-        },
-        index=list(targets),
-    )
+    """Per variable: NRMSE, band coverage and CRPS of the MC band, the calibrated band and,
+    where given, the adaptive band (``adapted``: its std, from :func:`adaptive_std`)."""
+    bands = {"": forecast.std, "_calibrated": forecast.calibrated_std(calibration)}
+    if adapted is not None:
+        bands["_adaptive"] = adapted
+    columns = {"nrmse": nrmse(forecast.truth, forecast.mean)}
+    for suffix, std in bands.items():
+        columns[f"coverage{suffix}"] = coverage(forecast.truth, forecast.mean, std)
+    for suffix, std in bands.items():
+        columns[f"crps{suffix}"] = crps_gaussian(forecast.truth, forecast.mean, std)
+    for suffix, std in bands.items():
+        columns[f"band_width{suffix}_mean"] = (4 * std).reshape(-1, std.shape[-1]).mean(axis=0)
+    table = pd.DataFrame(columns, index=list(targets))
     table.loc["mean"] = table.mean(axis=0)
     return table
 
@@ -222,6 +307,7 @@ class TrialEvaluation:
     baselines: dict[str, dict[str, np.ndarray | None]]  # part -> name -> (N, T', K)
     calibration: Calibration
     observed_test: np.ndarray  # (N, T, D) physical inputs of the test windows
+    adapted_test_std: np.ndarray  # (N, T', K) the adaptive band's std on the test windows
     scores: pd.DataFrame  # test scores per variable (score_table)
     validation_scores: pd.DataFrame
     steps: pd.DataFrame  # test NRMSE by step
@@ -260,6 +346,12 @@ def evaluate_model(
         for i, part in enumerate(("train", "validation", "test"))
     }
     fitted = fit_calibration(forecasts["validation"], kind=calibration)
+    adapted = {
+        part: adaptive_std(
+            forecasts[part], forecasts[part].calibrated_std(fitted), fitted.adaptive_gain
+        )
+        for part in ("validation", "test")
+    }
     linear = LinearBaseline().fit(data.train)
     baselines = {
         part: baseline_predictions(data, data.part(part), indices[part], linear)
@@ -278,8 +370,11 @@ def evaluate_model(
         baselines=baselines,
         calibration=fitted,
         observed_test=observed,
-        scores=score_table(forecasts["test"], fitted, data.targets),
-        validation_scores=score_table(forecasts["validation"], fitted, data.targets),
+        adapted_test_std=adapted["test"],
+        scores=score_table(forecasts["test"], fitted, data.targets, adapted["test"]),
+        validation_scores=score_table(
+            forecasts["validation"], fitted, data.targets, adapted["validation"]
+        ),
         steps=step_table(forecasts["test"], data.targets, data.config.rate_hz),
         seconds=time.perf_counter() - started,
     )

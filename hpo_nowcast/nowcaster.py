@@ -10,6 +10,12 @@ model-rate sample gives a forecast of every target for the decoder's steps: the 
 ``samples`` Monte Carlo dropout realizations and the band mean +- 2 sigma (sigma with the
 model's calibration, where it has one), in physical units, with time stamps.
 
+With a calibrated model whose targets are among its inputs, the band also adapts online
+(:class:`~hpo_nowcast.evaluation.AdaptiveBand`): each new model-rate sample is the truth of
+one step of each of the last forecasts, and their misses widen or narrow the band so that it
+keeps holding 95 % of the truths when the sea differs from the validation data
+(``adapt=False`` keeps the static band; ``band_factor`` is the factor now).
+
 A NaN or infinite value, or a jump in the time stamps, is a gap: it is reported (the
 ``gaps`` list and a warning), the window starts empty again, and no forecast is made until it
 has filled with new samples. A forecast never reaches across a gap.
@@ -25,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from hpo_nowcast.errors import NowcastError
+from hpo_nowcast.evaluation import AdaptiveBand
 from hpo_nowcast.export import ExportedModel, load_model
 from hpo_nowcast.records import CausalResampler
 from hpo_nowcast.windows import MinMaxScaler
@@ -69,6 +76,7 @@ class Nowcaster:
         rate_hz: float | None = None,
         samples: int | None = None,
         seed: int = 0,
+        adapt: bool = True,
     ) -> None:
         meta = model.metadata
         data = meta["data"]
@@ -88,6 +96,15 @@ class Nowcaster:
         self._std_factor = (
             np.sqrt(np.array(calibration["variance_scale"])) if calibration else np.ones(1)
         )
+        gain = float(calibration.get("adaptive_gain", 0.0)) if calibration else 0.0
+        verifiable = set(self.targets) <= set(self.inputs)  # truths arrive with the inputs
+        self._adaptive = (
+            AdaptiveBand(len(self.targets), gain) if adapt and gain > 0 and verifiable else None
+        )
+        self._truth_columns = [self.inputs.index(t) for t in self.targets] if verifiable else []
+        self.verifies = verifiable
+        self._inside = np.zeros(len(self.targets))  # verified truths inside their band
+        self._verified = 0  # truths verified per target
         mc = meta["mc_dropout"]
         self.samples = int(samples or mc["samples"])
         if self.samples < 2:
@@ -108,9 +125,10 @@ class Nowcaster:
         samples: int | None = None,
         seed: int = 0,
         threads: int | None = None,
+        adapt: bool = True,
     ) -> Nowcaster:
         """A nowcaster for the model file at ``path`` and a stream at ``rate_hz``."""
-        return cls(load_model(path, threads), rate_hz, samples, seed)
+        return cls(load_model(path, threads), rate_hz, samples, seed, adapt)
 
     def _reset(self, time_s: float | None) -> None:
         self._resampler = CausalResampler(self.rate_hz, self.model_rate_hz, len(self.inputs))
@@ -119,6 +137,8 @@ class Nowcaster:
         self._segment_count = 0  # input samples in this segment
         self._last_time: float | None = None
         self._emitted = 0  # model-rate samples of this segment
+        # forecasts of this segment still within their horizon, newest last: (mean, std)
+        self._pending: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.decoder_steps)
 
     def push(self, values: np.ndarray, times_s: np.ndarray | None = None) -> list[Forecast]:
         """Feed samples ``(n, inputs)`` in physical units (columns in ``self.inputs`` order)
@@ -185,11 +205,48 @@ class Nowcaster:
         for row in resampled:
             index = int(np.floor(self._emitted * ratio + 1e-9))  # the input sample it holds
             self._emitted += 1
+            self._verify(row)
             self._window.append(self._inputs_scaler.transform(row))
             if len(self._window) == self.encoder_steps:
                 time_s = float(times_s[min(index - first, len(times_s) - 1)])
-                forecasts.append(self.forecast(time_s))
+                forecast = self.forecast(time_s)
+                if self.verifies:
+                    self._pending.append((forecast.mean, forecast.std))
+                forecasts.append(forecast)
         return forecasts
+
+    def _verify(self, row: np.ndarray) -> None:
+        """The new sample is step k of the forecast made k samples ago: score the band."""
+        if not self._pending:
+            return
+        truth = row[self._truth_columns]
+        outside = np.stack(
+            [
+                np.abs(truth - mean[age]) > 2 * std[age]
+                for age, (mean, std) in enumerate(reversed(self._pending))
+            ]
+        )
+        self._inside += (~outside).sum(axis=0)
+        self._verified += len(outside)
+        if self._adaptive is not None:
+            self._adaptive.update(outside)
+
+    @property
+    def coverage(self) -> np.ndarray:
+        """Share of the truths verified so far that fell inside their band, per target
+        (NaN before any; the stream must carry the targets as inputs)."""
+        if not self._verified:
+            return np.full(len(self.targets), np.nan)
+        return self._inside / self._verified
+
+    @property
+    def band_factor(self) -> np.ndarray:
+        """The adaptive band's factor on sigma per target now (ones when it does not adapt)."""
+        return np.ones(len(self.targets)) if self._adaptive is None else self._adaptive.factor
+
+    @property
+    def adaptive(self) -> bool:
+        return self._adaptive is not None
 
     @property
     def ready(self) -> bool:
@@ -210,6 +267,6 @@ class Nowcaster:
         }
         draws = self.model.run(x, masks)  # (S, T', K) scaled
         mean = self._targets_scaler.inverse(draws.mean(axis=0))
-        std = draws.std(axis=0) * self._half_range * self._std_factor
+        std = draws.std(axis=0) * self._half_range * self._std_factor * self.band_factor
         times = time_s + (np.arange(self.decoder_steps) + 1) / self.model_rate_hz
         return Forecast(time_s, times, mean, std, self.targets)

@@ -88,7 +88,11 @@ def write_trial_report(evaluation: TrialEvaluation, folder: Path) -> list[Path]:
             for name in ("truth", "mean", "std")
         },
         **{f"{part}_index": f.index for part, f in evaluation.forecasts.items()},
+        test_std_adaptive=evaluation.adapted_test_std.astype(np.float32),
+        **{f"{part}_start": f.start for part, f in evaluation.forecasts.items()},
+        **{f"{part}_segment": f.segment for part, f in evaluation.forecasts.items()},
         variance_scale=evaluation.calibration.variance_scale,
+        adaptive_gain=evaluation.calibration.adaptive_gain,
         targets=np.array(evaluation.targets),
     )
     residuals = residual_table(evaluation)
@@ -229,14 +233,35 @@ def plot_steps(evaluation: TrialEvaluation, path: Path) -> Path:
     return _save(plt, figure, path)
 
 
+SCORE_COLUMNS = (
+    "nrmse",
+    "coverage",
+    "coverage_calibrated",
+    "coverage_adaptive",
+    "crps",
+    "crps_calibrated",
+    "crps_adaptive",
+)
+
+
 def plot_coverage(evaluation: TrialEvaluation, path: Path) -> Path:
     plt = _pyplot()
     scores = evaluation.scores.drop(index="mean")
     position = np.arange(len(scores))
     figure, axis = plt.subplots(figsize=(7, 4.2))
-    axis.bar(position - 0.2, 100 * scores["coverage"], width=0.4, label="MC dropout band")
-    axis.bar(position + 0.2, 100 * scores["coverage_calibrated"], width=0.4, label="calibrated")
-    axis.axhline(100 * evaluation.calibration.target, color="black", linestyle=":", label="target")
+    bands = {
+        "coverage": "MC dropout band",
+        "coverage_calibrated": "calibrated on validation",
+        "coverage_adaptive": "calibrated, adaptive (as the nowcaster)",
+    }
+    width = 0.8 / len(bands)
+    for number, (column, label) in enumerate(bands.items()):
+        offset = (number - (len(bands) - 1) / 2) * width
+        axis.bar(position + offset, 100 * scores[column], width=width, label=label)
+    target = 100 * evaluation.calibration.target
+    axis.axhline(target, color="black", linestyle=":", label="target 95 +- 2 %")
+    for edge in (target - 2, target + 2):
+        axis.axhline(edge, color="grey", linestyle=":", linewidth=0.6)
     axis.set_xticks(position, list(scores.index), rotation=60)
     axis.set_ylabel("test truths inside +-2 sigma (%)")
     axis.set_ylim(0, 100)
@@ -314,12 +339,11 @@ def write_study_report(
             f"## {e.label}",
             "",
             "Band coverage (share of test truths inside +-2 sigma; target 95 %) and CRPS "
-            "(divided by 2 sigma, like the NRMSE), before and after calibration:",
+            "(divided by 2 sigma, like the NRMSE): the MC-dropout band, the band calibrated "
+            "on validation, and that band adapted online from the forecasts already "
+            f"verified (gain {e.calibration.adaptive_gain:g}), as the nowcaster gives it:",
             "",
-            markdown(
-                scores[["nrmse", "coverage", "coverage_calibrated", "crps", "crps_calibrated"]],
-                ".3f",
-            ),
+            markdown(scores[[c for c in SCORE_COLUMNS if c in scores]], ".3f"),
             "",
             f"![examples]({base}/examples.png)",
             "",

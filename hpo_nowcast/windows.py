@@ -99,11 +99,12 @@ class WindowSet(Dataset):
         self.segments = segments
         self.encoder_steps, self.decoder_steps = encoder_steps, decoder_steps
         length = encoder_steps + decoder_steps
-        starts, offset, chunks = [], 0, []
-        for segment in segments:
+        starts, owners, offset, chunks = [], [], 0, []
+        for number, segment in enumerate(segments):
             count = len(segment.values) - length + 1
             if count > 0:
                 starts.append(offset + np.arange(0, count, stride))
+                owners.append(np.full(len(starts[-1]), number))
             chunks.append(scaler.transform(segment.values))
             offset += len(segment.values)
         series = np.concatenate(chunks) if chunks else np.zeros((0, len(scaler.variables)))
@@ -115,6 +116,8 @@ class WindowSet(Dataset):
             series[:, [columns.index(v) for v in targets]], dtype=torch.float32
         )
         self.starts = torch.tensor(np.concatenate(starts) if starts else [], dtype=torch.long)
+        #: which segment (index into ``segments``) each window was cut from
+        self.segment_of = np.concatenate(owners) if owners else np.zeros(0, dtype=int)
         self._enc = torch.arange(encoder_steps)
         self._dec = torch.arange(encoder_steps, length)
 
