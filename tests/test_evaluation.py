@@ -9,6 +9,7 @@ import pytest
 from hpo_nowcast.config import ModelConfig
 from hpo_nowcast.evaluation import (
     MonteCarloForecast,
+    adaptive_std,
     evaluate_model,
     fit_calibration,
     monte_carlo_forecast,
@@ -106,6 +107,51 @@ def test_calibration_widens_a_too_narrow_band_to_the_target():
     assert np.all(
         fit_calibration(wide).variance_scale[:, 0] == fit_calibration(wide).variance_scale[0, 0]
     )
+
+
+def stream_forecast(truth: np.ndarray, std: float, segments: int = 2) -> MonteCarloForecast:
+    """Consecutive windows (one sample apart) cut into ``segments`` equal segments."""
+    count = len(truth)
+    segment = np.repeat(np.arange(segments), count // segments)
+    start = np.arange(count) + 1000 * segment  # a break in time between segments
+    return MonteCarloForecast(
+        truth, np.zeros_like(truth), np.full_like(truth, std), np.arange(count), start, segment
+    )
+
+
+def test_adaptive_band_holds_the_target_where_a_static_one_does_not():
+    rng = np.random.default_rng(1)
+    # Variable 0's band is 3 times too narrow; variable 1's spread doubles halfway.
+    spread = np.ones((4000, 1, 2)) * np.array([3.0, 1.0])
+    spread[2000:, :, 1] = 2.0
+    truth = rng.standard_normal((4000, 6, 2)) * spread
+    forecast = stream_forecast(truth, std=1.0)
+    static = coverage(truth, forecast.mean, forecast.std)
+    assert static[0] < 0.55 and abs(static[1] - 0.95) > 0.05
+    adapted = adaptive_std(forecast, forecast.std)
+    np.testing.assert_allclose(coverage(truth, forecast.mean, adapted), 0.95, atol=0.01)
+    second = slice(2500, 4000)  # after the shift, once it has caught up
+    held = coverage(truth[second], forecast.mean[second], adapted[second])
+    np.testing.assert_allclose(held, 0.95, atol=0.015)
+    assert np.all(adaptive_std(forecast, forecast.std, gain=0.0) == forecast.std)
+
+
+def test_adaptive_band_uses_only_truths_already_known():
+    rng = np.random.default_rng(2)
+    truth = rng.standard_normal((200, 5, 1))
+    truth[10, 3, 0] = 0.0  # inside the band
+    forecast = stream_forecast(truth, std=0.5, segments=1)
+    before = adaptive_std(forecast, forecast.std)
+    # Window 10's step 4 (index 3) is the sample 4 after window 10 was issued: window 14's.
+    truth[10, 3, 0] = 100.0  # now outside
+    after = adaptive_std(forecast, forecast.std)
+    np.testing.assert_array_equal(after[:14], before[:14])
+    assert np.all(after[14:20] > before[14:20])
+    # Across a segment's end nothing is verified: the next segment starts from the factor.
+    split = stream_forecast(truth, std=0.5, segments=2)
+    first = adaptive_std(split, split.std)
+    np.testing.assert_array_equal(first[100], first[99])
+    assert np.all(before[100] != before[99])
 
 
 def test_trial_report_writes_tables_and_valid_pngs(tmp_path, data):

@@ -254,3 +254,41 @@ def test_cli_export_of_a_study_trial(tmp_path, monkeypatch, capsys):
     assert main([*again, "--overwrite"]) == 0
     assert main(["export", "--study", "gru-grid-quick", "--trial", "7", "--out", "x.onnx"]) == 2
     assert "no complete trial 7" in capsys.readouterr().err
+
+
+def test_the_nowcaster_band_adapts_as_the_evaluation_replays_it(tmp_path):
+    """Its adaptive band equals :func:`adaptive_std` over the same forecasts and truths."""
+    from hpo_nowcast import seakeeping
+    from hpo_nowcast.evaluation import Calibration, MonteCarloForecast, adaptive_std
+
+    config = RunConfig().replace("model", hidden_units=12, dropout=0.3)
+    data = prepare_data(config.data)
+    torch.manual_seed(0)
+    model = Seq2Seq(len(data.inputs), len(data.targets), 25, 30, config.model).eval()
+    too_narrow = Calibration(np.full((30, len(data.targets)), 0.01), adaptive_gain=0.05)
+    extra = {"calibration": too_narrow.to_dict(), "mc_samples": 8}
+    path = save_checkpoint(tmp_path / "m.safetensors", model, config, data.describe(), extra)
+    run = seakeeping.generate(seakeeping.SurrogateConfig())[0][: int(20 * 129.2)]
+    streams = {}
+    for adapt in (False, True):
+        nowcaster = Nowcaster.load(path, rate_hz=seakeeping.GENERATOR_RATE_HZ, adapt=adapt)
+        forecasts = []
+        for start in range(0, len(run), 97):
+            forecasts += nowcaster.push(run[start : start + 97])
+        streams[adapt] = nowcaster, forecasts
+    static, adaptive = streams[False], streams[True]
+    assert not static[0].adaptive and adaptive[0].adaptive
+    np.testing.assert_array_equal(static[0].band_factor, 1.0)
+    assert np.all(adaptive[0].band_factor > 1.5)  # the band was far too narrow: it widened
+    assert np.all(adaptive[0].coverage > static[0].coverage)
+    # Offline: the truths at the model's rate, the static forecasts (same masks, same seed).
+    truth_series = resample(Record("run1", 129.2, seakeeping.VARIABLES, run), 8.613333333).values
+    count = len(truth_series) - 55 + 1
+    windows = np.arange(count)
+    truth = np.stack([truth_series[j + 25 : j + 55] for j in windows])
+    mean = np.stack([f.mean for f in static[1][:count]])
+    std = np.stack([f.std for f in static[1][:count]])
+    replay = MonteCarloForecast(truth, mean, np.zeros_like(std), windows, windows, 0 * windows)
+    expected = adaptive_std(replay, std, gain=0.05)
+    online = np.stack([f.std for f in adaptive[1][:count]])
+    np.testing.assert_allclose(online, expected, rtol=1e-9)
