@@ -248,7 +248,7 @@ def plot_coverage(evaluation: TrialEvaluation, path: Path) -> Path:
     plt = _pyplot()
     scores = evaluation.scores.drop(index="mean")
     position = np.arange(len(scores))
-    figure, axis = plt.subplots(figsize=(7, 4.2))
+    figure, axis = plt.subplots(figsize=(7, 5))
     bands = {
         "coverage": "MC dropout band",
         "coverage_calibrated": "calibrated on validation",
@@ -266,7 +266,7 @@ def plot_coverage(evaluation: TrialEvaluation, path: Path) -> Path:
     axis.set_ylabel("test truths inside +-2 sigma (%)")
     axis.set_ylim(0, 100)
     axis.set_title(f"{evaluation.label}: band coverage on the test windows")
-    axis.legend(fontsize=8, loc="lower right")
+    axis.legend(fontsize=7, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.22))
     return _save(plt, figure, path)
 
 
