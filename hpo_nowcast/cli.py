@@ -349,9 +349,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             checkpoint.data,
             extra,
         )
-        attached = {meta.filename for meta in get_all_artifact_meta(trial, storage=storage)}
+        attached = {
+            m.filename: m.artifact_id for m in get_all_artifact_meta(trial, storage=storage)
+        }
         for path in files:
-            if path.name not in attached:  # evaluating again attaches nothing twice
+            if path.name in attached:  # evaluating again replaces the file, attaches nothing twice
+                with path.open("rb") as content:
+                    store.write(attached[path.name], content)
+            else:
                 attach_to_trial(storage, trial, store, path)
         scores = evaluation.scores
         print(

@@ -216,10 +216,17 @@ def test_evaluate_command_reports_calibrates_and_attaches_artifacts(tmp_path, mo
     ).read_bytes()
     calibrated = load_checkpoint(report / f"trial-{best.number}" / "model.safetensors")
     assert np.array(calibrated.calibration["variance_scale"]).shape == (5, 3)
-    # Evaluating again attaches nothing twice.
-    assert main(evaluate) == 0
+    # Evaluating again (other masks: other figures) attaches nothing twice and replaces the
+    # files the dashboard shows.
+    first = (tmp_path / "back.png").read_bytes()
+    assert main([*evaluate, "--seed", "7"]) == 0
     again = optuna.artifacts.get_all_artifact_meta(best, storage=storage)
     assert len(again) == len(metas)
+    optuna.artifacts.download_artifact(
+        artifact_store=store, file_path=str(tmp_path / "again.png"), artifact_id=meta.artifact_id
+    )
+    fresh = (report / f"trial-{best.number}" / "examples.png").read_bytes()
+    assert fresh != first and (tmp_path / "again.png").read_bytes() == fresh
     capsys.readouterr()
     assert main([*evaluate[:3], "--top", "1", "--samples", "10", "--reseed", "1"]) == 0
     assert "seed 1" in capsys.readouterr().out
