@@ -137,10 +137,11 @@ def main() -> None:
         rows[f"validation: adaptive, gain {gain:g}"] = coverage(
             validation.truth, validation.mean, adaptive_std(validation, valid_static, gain)
         )
+    default = adapted[ADAPTIVE_GAIN] if ADAPTIVE_GAIN in adapted else adaptive_std(test, static)
     crps = {
         "test CRPS/(2 sigma): static": crps_gaussian(test.truth, test.mean, static),
         f"test CRPS/(2 sigma): adaptive, gain {ADAPTIVE_GAIN:g}": crps_gaussian(
-            test.truth, test.mean, adapted.get(ADAPTIVE_GAIN, adaptive_std(test, static))
+            test.truth, test.mean, default
         ),
     }
     fresh = None
