@@ -168,6 +168,10 @@ def test_a_gap_or_nan_in_a_stream_is_reported_not_forecast_through(tmp_path, cap
         nowcaster.push(np.zeros((2, 4)))
 
 
+def write_csv(path: Path, columns: np.ndarray, header: str) -> None:
+    np.savetxt(path, columns, delimiter=",", header=header, comments="")
+
+
 def test_nowcast_command_and_its_bad_inputs(tmp_path, capsys):
     from hpo_nowcast.cli import main
 
@@ -175,13 +179,7 @@ def test_nowcast_command_and_its_bad_inputs(tmp_path, capsys):
     t = np.arange(200) / 20.0  # 20 Hz, down-sampled to the model's 10 Hz
     values = np.column_stack([np.sin(t), np.cos(t), np.abs(np.sin(2 * t))])
     header = "time,a,b,c"
-    np.savetxt(
-        tmp_path / "run.csv",
-        np.column_stack([t, values]),
-        delimiter=",",
-        header=header,
-        comments="",
-    )
+    write_csv(tmp_path / "run.csv", np.column_stack([t, values]), header)
     args = [
         "nowcast",
         "--model",
@@ -208,27 +206,15 @@ def test_nowcast_command_and_its_bad_inputs(tmp_path, capsys):
     assert main(args) == 2  # the forecasts of the first run are not overwritten
     assert "out.csv: exists" in capsys.readouterr().err
     args.append("--overwrite")
-    np.savetxt(
-        tmp_path / "cols.csv",
-        np.column_stack([t, values[:, :2]]),
-        delimiter=",",
-        header="time,a,b",
-        comments="",
-    )
+    write_csv(tmp_path / "cols.csv", np.column_stack([t, values[:, :2]]), "time,a,b")
     assert main([*args[:4], str(tmp_path / "cols.csv"), *args[5:]]) == 2
     assert "missing column(s) c" in capsys.readouterr().err
     values[50, 2] = np.nan
-    np.savetxt(
-        tmp_path / "nan.csv",
-        np.column_stack([t, values]),
-        delimiter=",",
-        header=header,
-        comments="",
-    )
+    write_csv(tmp_path / "nan.csv", np.column_stack([t, values]), header)
     assert main([*args[:4], str(tmp_path / "nan.csv"), *args[5:]]) == 2
     assert "row" in capsys.readouterr().err
     slow = np.column_stack([t[::4] * 4, values[::4]])  # 5 Hz, slower than the model's 10 Hz
-    np.savetxt(tmp_path / "slow.csv", slow, delimiter=",", header=header, comments="")
+    write_csv(tmp_path / "slow.csv", slow, header)
     assert main([*args[:4], str(tmp_path / "slow.csv"), *args[5:]]) == 2
     assert "up-sample" in capsys.readouterr().err
     (tmp_path / "foreign.safetensors").write_bytes(b"\x00" * 32)
