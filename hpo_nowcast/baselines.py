@@ -21,27 +21,52 @@ def persistence(
     return np.repeat(last[:, None, :], decoder_steps, axis=1)
 
 
+#: The ridge path ``auto`` searches: 0 (least squares, pseudo-inverse) and 1e-16 to 1e-1.
+RIDGE_PATH: tuple[float, ...] = (0.0, *(10.0**e for e in range(-16, 0)))
+
+
 class LinearBaseline:
     """Ridge-regularised least squares from the flattened window (T x D) to (T' x K).
 
-    Fitted in closed form on scaled training windows: W = (X'X/N + ridge I)^-1 X'Y/N, with
-    an unpenalised intercept.
+    Fitted in closed form on scaled training windows, always every one of them, with an
+    unpenalised intercept (the same as ridge on centred data). The centred float64 Gram
+    matrix X'X/N = V diag(lambda) V' is decomposed once; each ridge alpha then costs only
+    W = V diag(1 / (lambda + alpha)) V' X'Y/N, with no refit. Ridge 0 is least squares with
+    eigenvalues below the float64 round-off of the largest cut (a pseudo-inverse).
+
+    ``ridge="auto"`` chooses, per target variable, the ridge of :data:`RIDGE_PATH` with the
+    lowest validation MSE (per variable, since near-linear motions want almost none and the
+    wet/dry probes more); ``ridges`` holds the chosen values.
     """
 
-    def __init__(self, ridge: float = 1e-4) -> None:
+    def __init__(self, ridge: float | str = 1e-4) -> None:
+        if ridge != "auto" and not (isinstance(ridge, int | float) and ridge >= 0):
+            raise ValueError(f"ridge: 'auto' or a non-negative number, not {ridge!r}")
         self.ridge = ridge
+        self.ridges: np.ndarray | None = None  # (K,) the ridge each target variable got
         self.weights: np.ndarray | None = None  # (T*D + 1, T'*K)
         self.output_shape: tuple[int, int] | None = None
 
-    def fit(self, windows: WindowSet) -> LinearBaseline:
-        x, y = windows.tensors()
-        features = _with_intercept(x)
-        n = len(features)
-        gram = features.T @ features / n
-        penalty = self.ridge * np.eye(len(gram))
-        penalty[-1, -1] = 0.0
-        self.weights = np.linalg.solve(gram + penalty, features.T @ y.reshape(n, -1).numpy() / n)
-        self.output_shape = tuple(y.shape[1:])
+    def fit(self, train: WindowSet, validation: WindowSet | None = None) -> LinearBaseline:
+        x, y = train.tensors()
+        features = _flat(x)
+        targets = y.reshape(len(y), -1).double().numpy()
+        steps, count = y.shape[1:]
+        self.output_shape = (steps, count)
+        path = _RidgePath(features, targets)
+        if self.ridge == "auto":
+            if validation is None:
+                raise ValueError("ridge 'auto' is chosen on validation windows: pass them")
+            xv, yv = validation.tensors()
+            errors = path.validation_mse(_flat(xv), yv.double().numpy())  # (ridges, K)
+            self.ridges = np.array(RIDGE_PATH)[np.argmin(errors, axis=0)]
+        else:
+            self.ridges = np.full(count, float(self.ridge))
+        weights = np.empty((features.shape[1] + 1, steps * count))
+        for ridge in np.unique(self.ridges):
+            columns = np.flatnonzero(np.tile(self.ridges == ridge, steps))  # (step, K) order
+            weights[:, columns] = path.weights(ridge)[:, columns]
+        self.weights = weights
         return self
 
     def predict(self, x: torch.Tensor) -> np.ndarray:
@@ -50,7 +75,57 @@ class LinearBaseline:
             raise RuntimeError("fit the linear baseline first")
         return (_with_intercept(x) @ self.weights).reshape(len(x), *self.output_shape)
 
+    def describe(self) -> str:
+        """The ridge(s) used, for the tables that show this baseline."""
+        if self.ridges is None:
+            return f"ridge {self.ridge}"
+        values = np.unique(self.ridges)
+        chosen = "chosen on validation: " if self.ridge == "auto" else ""
+        return f"ridge {chosen}" + (
+            f"{values[0]:g}" if len(values) == 1 else ", ".join(f"{r:g}" for r in self.ridges)
+        )
+
+
+class _RidgePath:
+    """Ridge solutions for any alpha from one eigendecomposition of the centred Gram matrix."""
+
+    def __init__(self, features: np.ndarray, targets: np.ndarray) -> None:
+        n = len(features)
+        self.x_mean, self.y_mean = features.mean(axis=0), targets.mean(axis=0)
+        centred = features - self.x_mean
+        gram = centred.T @ centred / n
+        self.eigenvalues, self.eigenvectors = np.linalg.eigh(gram)
+        # V' X'Y / N, in the eigenbasis
+        self.projected = self.eigenvectors.T @ (centred.T @ (targets - self.y_mean) / n)
+        largest = max(float(self.eigenvalues[-1]), 0.0)
+        self.cut = largest * len(gram) * np.finfo(float).eps
+
+    def _inverse(self, ridge: float) -> np.ndarray:
+        shifted = self.eigenvalues + ridge
+        keep = shifted > self.cut if ridge == 0 else shifted > 0
+        return np.where(keep, 1 / np.where(keep, shifted, 1), 0.0)
+
+    def weights(self, ridge: float) -> np.ndarray:
+        """(P + 1, Q): the map's weights with its intercept last."""
+        slope = self.eigenvectors @ (self._inverse(ridge)[:, None] * self.projected)
+        return np.vstack([slope, self.y_mean - self.x_mean @ slope])
+
+    def validation_mse(self, features: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """(ridges of RIDGE_PATH, K): MSE per target variable of ``targets`` (N, T', K)."""
+        rotated = (features - self.x_mean) @ self.eigenvectors
+        count = targets.shape[2]
+        errors = np.empty((len(RIDGE_PATH), count))
+        for i, ridge in enumerate(RIDGE_PATH):
+            predicted = rotated @ (self._inverse(ridge)[:, None] * self.projected) + self.y_mean
+            residual = predicted.reshape(targets.shape) - targets
+            errors[i] = np.mean(residual**2, axis=(0, 1))
+        return errors
+
+
+def _flat(x: torch.Tensor) -> np.ndarray:
+    return x.reshape(len(x), -1).double().numpy()
+
 
 def _with_intercept(x: torch.Tensor) -> np.ndarray:
-    flat = x.reshape(len(x), -1).double().numpy()
+    flat = _flat(x)
     return np.hstack([flat, np.ones((len(flat), 1))])
