@@ -57,7 +57,8 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
         path = out / f"{record.name}.csv"
         if path.exists() and not args.overwrite:
             raise NowcastError(f"{path}: exists; pass --overwrite to replace it")
-        time_s = np.arange(len(record.values)) / record.rate_hz
+        # true times: a resampled run starts at the raw instant its first sample holds
+        time_s = record.start_s + np.arange(len(record.values)) / record.rate_hz
         header = ",".join(("time",) + record.variables)
         np.savetxt(
             path,
@@ -570,7 +571,7 @@ def cmd_nowcast(args: argparse.Namespace) -> int:
         nowcaster.model, record.rate_hz, args.samples, args.seed, adapt=not args.static_band
     )
     values = record.values[:, [record.variables.index(v) for v in nowcaster.inputs]]
-    times = np.arange(len(values)) / record.rate_hz
+    times = record.start_s + np.arange(len(values)) / record.rate_hz  # the record's clock
     print(
         f"{path}: {len(values)} samples at {record.rate_hz:g} Hz -> model rate "
         f"{nowcaster.model_rate_hz:.4g} Hz; {nowcaster.samples} MC samples per forecast"
@@ -588,7 +589,15 @@ def cmd_nowcast(args: argparse.Namespace) -> int:
     if not forecasts:
         raise NowcastError(f"{path}: too short for one window of {nowcaster.encoder_steps} steps")
     steps = nowcaster.decoder_steps
+    horizons = np.array([f.horizon_s for f in forecasts])
+    print(
+        f"effective horizon {np.median(horizons):.3f} s past the latest raw sample "
+        f"({steps} steps of {1 / nowcaster.model_rate_hz:.3f} s from the window's latest "
+        f"sample, which holds the raw signal {nowcaster.delay_s:.3f} s earlier: the "
+        "anti-aliasing filter's delay; forecast times are true times)"
+    )
     columns = {
+        "issued_s": np.repeat([f.issued_s for f in forecasts], steps),
         "origin_s": np.repeat([f.time_s for f in forecasts], steps),
         "time_s": np.concatenate([f.times_s for f in forecasts]),
         "step": np.tile(np.arange(1, steps + 1), len(forecasts)),
@@ -627,7 +636,7 @@ def _plot_replay(record, nowcaster, forecasts, path: Path, step: int) -> Path:
 
     step = min(max(step, 1), nowcaster.decoder_steps) - 1
     times = np.array([f.times_s[step] for f in forecasts])
-    truth_t = np.arange(len(record.values)) / record.rate_hz
+    truth_t = record.start_s + np.arange(len(record.values)) / record.rate_hz
     count = len(nowcaster.targets)
     columns = 2
     rows = -(-count // columns)

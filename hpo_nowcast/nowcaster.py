@@ -16,9 +16,14 @@ one step of each of the last forecasts, and their misses widen or narrow the ban
 keeps holding 95 % of the truths when the sea differs from the validation data
 (``adapt=False`` keeps the static band; ``band_factor`` is the factor now).
 
-A NaN or infinite value, or a jump in the time stamps, is a gap: it is reported (the
-``gaps`` list and a warning), the window starts empty again, and no forecast is made until it
-has filled with new samples. A forecast never reaches across a gap.
+A NaN or infinite value or time stamp, or a time step that is not the stream's (above 1.5 or
+below 1 / 1.5 sample periods at ``rate_hz``, backwards or repeated), is a gap: it is reported
+(the ``gaps`` list and a warning), the window starts empty again, and no forecast is made until
+it has filled with new samples. A forecast never reaches across a gap. A block whose typical
+step says another rate than ``rate_hz`` is an error, not a gap: the stream was declared wrong.
+
+Forecast times are true times: the raw instants forecast, the anti-aliasing filter's delay
+taken off (see :class:`Forecast`).
 """
 
 from __future__ import annotations
@@ -37,18 +42,32 @@ from hpo_nowcast.records import CausalResampler
 from hpo_nowcast.windows import MinMaxScaler
 
 _logger = logging.getLogger(__name__)
-GAP_FACTOR = 1.5  # a time step above 1.5 sample periods is a gap
+GAP_FACTOR = 1.5  # a time step above 1.5 sample periods, or below 1 / 1.5, is a gap
 
 
 @dataclass(frozen=True)
 class Forecast:
-    """One nowcast: made at ``time_s`` (the latest sample used) for ``times_s``."""
+    """One nowcast of the raw signal at ``times_s``, issued at ``issued_s``.
+
+    All times are true times in the stream's clock: ``time_s`` is the raw instant the
+    window's latest model-rate sample represents. The anti-aliasing filter delays that sample
+    (:attr:`CausalResampler.delay_s`), so ``time_s`` lies before ``issued_s``, the stamp of
+    the latest raw sample received, and the effective horizon :attr:`horizon_s` is shorter
+    than the decoder's steps by that delay.
+    """
 
     time_s: float
     times_s: np.ndarray  # (T',)
     mean: np.ndarray  # (T', K) physical units
     std: np.ndarray  # (T', K), calibrated where the model has a calibration
     targets: tuple[str, ...]
+    issued_s: float | None = None  # the latest raw sample's stamp when it was made
+
+    @property
+    def horizon_s(self) -> float:
+        """How far past the latest raw sample the last step reaches."""
+        issued = self.time_s if self.issued_s is None else self.issued_s
+        return float(self.times_s[-1] - issued)
 
     @property
     def lower(self) -> np.ndarray:
@@ -158,8 +177,10 @@ class Nowcaster:
         times_s = np.asarray(times_s, dtype=float)
         if times_s.shape != (len(values),):
             raise NowcastError(f"push: {len(values)} samples but {times_s.size} time stamps")
-        if len(times_s):
-            self._clock = float(times_s[-1])
+        self._check_rate(times_s)
+        finite = times_s[np.isfinite(times_s)]
+        if len(finite):
+            self._clock = float(finite[-1])
         forecasts: list[Forecast] = []
         start = 0
         for i in range(len(values)):
@@ -179,15 +200,30 @@ class Nowcaster:
         forecasts += self._feed(values[start:], times_s[start:])
         return forecasts
 
+    def _check_rate(self, times_s: np.ndarray) -> None:
+        """A block whose typical step is not the stream's: the stream's rate is wrong."""
+        steps = np.diff(times_s[np.isfinite(times_s)])
+        if len(steps) < 2:
+            return
+        typical = float(np.median(steps))
+        if not 1 / (GAP_FACTOR * self.rate_hz) <= typical <= GAP_FACTOR / self.rate_hz:
+            measured = f"{1 / typical:.4g} Hz" if typical > 0 else "no rate"
+            raise NowcastError(
+                f"push: the time stamps step {typical:.4g} s ({measured}), but the stream was "
+                f"declared at {self.rate_hz:.4g} Hz: pass its real rate as rate_hz"
+            )
+
     def _gap(self, row: np.ndarray, time_s: float) -> tuple[Gap | None, bool]:
         """A gap at this sample, if any, and whether the sample itself is missing."""
+        if not np.isfinite(time_s):
+            return Gap(float(self._clock or 0.0), f"time stamp {time_s}"), True
         bad = [v for v, x in zip(self.inputs, row, strict=True) if not np.isfinite(x)]
         if bad:
             return Gap(float(time_s), f"no finite value of {', '.join(bad)}"), True
         if self._last_time is not None:
             step = time_s - self._last_time
-            if step <= 0 or step > GAP_FACTOR / self.rate_hz:
-                expected = 1 / self.rate_hz
+            expected = 1 / self.rate_hz
+            if not expected / GAP_FACTOR <= step <= GAP_FACTOR * expected:
                 reason = f"time steps {step:+.3f} s (expected {expected:.3f} s)"
                 return Gap(float(time_s), reason), False
         return None, False
@@ -199,17 +235,16 @@ class Nowcaster:
             self._segment_start = float(times_s[0])
         first = self._segment_count
         self._segment_count += len(values)
-        resampled = self._resampler.push(values)
-        ratio = 1 if self._resampler.passthrough else self._resampler.ratio
+        resampled, true_times = self._resampler.push(values, times_s)
         forecasts = []
-        for row in resampled:
-            index = int(np.floor(self._emitted * ratio + 1e-9))  # the input sample it holds
+        for row, time_s in zip(resampled, true_times, strict=True):
+            # the input sample that completed this model-rate sample: the stream's "now"
+            issued = self._resampler.completed_by(self._emitted) - first
             self._emitted += 1
             self._verify(row)
             self._window.append(self._inputs_scaler.transform(row))
             if len(self._window) == self.encoder_steps:
-                time_s = float(times_s[min(index - first, len(times_s) - 1)])
-                forecast = self.forecast(time_s)
+                forecast = self.forecast(float(time_s), float(times_s[issued]))
                 if self.verifies:
                     self._pending.append((forecast.mean, forecast.std))
                 forecasts.append(forecast)
@@ -249,12 +284,20 @@ class Nowcaster:
         return self._adaptive is not None
 
     @property
+    def delay_s(self) -> float:
+        """How far the window's samples lag the raw stream: the anti-aliasing filter's delay."""
+        return self._resampler.delay_s
+
+    @property
     def ready(self) -> bool:
         """Whether the window is full (the next model-rate sample gives a forecast)."""
         return len(self._window) == self.encoder_steps
 
-    def forecast(self, time_s: float = 0.0) -> Forecast:
-        """The forecast from the current window (full): mean and calibrated std per step."""
+    def forecast(self, time_s: float = 0.0, issued_s: float | None = None) -> Forecast:
+        """The forecast from the current window (full): mean and calibrated std per step.
+
+        ``time_s``: the true time of the window's latest sample; ``issued_s``: the stamp of
+        the latest raw sample (see :class:`Forecast`)."""
         if not self.ready:
             raise NowcastError(
                 f"the window holds {len(self._window)} of {self.encoder_steps} samples"
@@ -269,4 +312,4 @@ class Nowcaster:
         mean = self._targets_scaler.inverse(draws.mean(axis=0))
         std = draws.std(axis=0) * self._half_range * self._std_factor * self.band_factor
         times = time_s + (np.arange(self.decoder_steps) + 1) / self.model_rate_hz
-        return Forecast(time_s, times, mean, std, self.targets)
+        return Forecast(time_s, times, mean, std, self.targets, issued_s)

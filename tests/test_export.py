@@ -15,7 +15,7 @@ from hpo_nowcast.errors import CheckpointError, NowcastError
 from hpo_nowcast.export import export_model, load_model
 from hpo_nowcast.model import Seq2Seq
 from hpo_nowcast.nowcaster import Nowcaster
-from hpo_nowcast.records import Record, resample
+from hpo_nowcast.records import CausalResampler, Record, resample
 from hpo_nowcast.windows import prepare_data
 
 logging.getLogger("torch.onnx").setLevel(logging.ERROR)
@@ -144,9 +144,14 @@ def test_round_trip_export_load_nowcast_on_the_embedded_data(tmp_path):
             expected = data.to_physical(model(x)[0].numpy())
         np.testing.assert_allclose(forecasts[j].mean, expected, rtol=1e-4, atol=1e-4)
         assert np.abs(forecasts[j].std).max() < 1e-6  # no dropout, no band
-        origin = (j + 24) * 15 / 129.2  # the input sample the 25th model-rate sample holds
-        assert forecasts[j].time_s == pytest.approx(origin, abs=1e-9)
-        assert forecasts[j].times_s[0] == pytest.approx(origin + 15 / 129.2)
+        # The 25th model-rate sample is input sample 15 (j + 24), delayed by the filter.
+        issued = (j + 24) * 15 / 129.2
+        assert forecasts[j].issued_s == pytest.approx(issued, abs=1e-9)
+        delay = CausalResampler(129.2, data.config.rate_hz, 1).delay_s
+        assert 0.1 < delay < 0.13
+        assert forecasts[j].time_s == pytest.approx(issued - delay, abs=1e-9)
+        assert forecasts[j].times_s[0] == pytest.approx(issued - delay + 15 / 129.2)
+        assert forecasts[j].horizon_s == pytest.approx(30 * 15 / 129.2 - delay)
 
 
 def test_a_gap_or_nan_in_a_stream_is_reported_not_forecast_through(tmp_path, caplog):
@@ -166,6 +171,22 @@ def test_a_gap_or_nan_in_a_stream_is_reported_not_forecast_through(tmp_path, cap
     assert jump == [] and "time steps" in nowcaster.gaps[-1].reason
     with pytest.raises(NowcastError, match="expected samples of 3 inputs"):
         nowcaster.push(np.zeros((2, 4)))
+
+
+def test_a_stream_at_another_rate_or_with_bad_stamps_is_flagged(tmp_path):
+    path = export_model(tiny_checkpoint("gru"), tmp_path / "m.safetensors")  # a 10 Hz model
+    fast = np.random.default_rng(0).standard_normal((100, 3))
+    # 25 Hz stamps pushed as if at the model's rate: an error naming the measured rate
+    with pytest.raises(NowcastError, match=r"0\.04 s \(25 Hz\).*declared at 10 Hz"):
+        Nowcaster.load(path, samples=4).push(fast, np.arange(100) / 25.0)
+    nowcaster = Nowcaster.load(path, samples=4)
+    times = np.arange(30) / 10.0
+    times[12] = np.nan  # a missing stamp: the sample is dropped, the window starts again
+    times[20] = times[19] + 0.04  # one step shorter than 1 / 1.5 sample periods
+    nowcaster.push(fast[:30], times)
+    reasons = [gap.reason for gap in nowcaster.gaps]
+    assert reasons[0] == "time stamp nan" and "time steps +0.040 s" in reasons[1]
+    assert len(reasons) == 3  # and the long step (0.16 s) back to the regular clock
 
 
 def write_csv(path: Path, columns: np.ndarray, header: str) -> None:
@@ -197,8 +218,13 @@ def test_nowcast_command_and_its_bad_inputs(tmp_path, capsys):
     assert main(args) == 0
     import pandas as pd
 
+    printed = capsys.readouterr().out
+    assert "20 Hz" in printed  # the stream's rate, from the record's stamps
+    delay = CausalResampler(20.0, 10.0, 1).delay_s
+    assert f"effective horizon {0.5 - delay:.3f} s" in printed  # 5 steps of 0.1 s, delayed
     frame = pd.read_csv(tmp_path / "out.csv")
-    assert list(frame.columns[:3]) == ["origin_s", "time_s", "step"]
+    assert list(frame.columns[:4]) == ["issued_s", "origin_s", "time_s", "step"]
+    np.testing.assert_allclose(frame["origin_s"], frame["issued_s"] - delay, atol=1e-5)
     assert {"a_mean", "a_lower", "a_upper", "b_upper"} <= set(frame.columns)
     assert len(frame) == (100 - 8 + 1) * 5
     assert (tmp_path / "plot.png").read_bytes()[:4] == b"\x89PNG"

@@ -107,8 +107,8 @@ def test_resampler_is_causal():
     base = np.zeros((1500, 1))
     kicked = base.copy()
     kicked[300] = 1.0
-    out_base = CausalResampler(rate_in, rate_out, 1).push(base)
-    out_kick = CausalResampler(rate_in, rate_out, 1).push(kicked)
+    out_base, _ = CausalResampler(rate_in, rate_out, 1).push(base)
+    out_kick, _ = CausalResampler(rate_in, rate_out, 1).push(kicked)
     changed = np.flatnonzero(np.abs(out_kick - out_base)[:, 0] > 0)
     assert changed.size and changed[0] * 15 >= 300  # output k stands for input sample 15 k
 
@@ -116,12 +116,37 @@ def test_resampler_is_causal():
 def test_stream_and_replay_give_identical_outputs():
     rng = np.random.default_rng(1)
     values = rng.standard_normal((2000, 2)).cumsum(axis=0)
-    whole = CausalResampler(50.0, 8.0, 2).push(values)
-    stream = CausalResampler(50.0, 8.0, 2)
+    whole, whole_times = CausalResampler(50.0, 8.6, 2).push(values)  # non-integer ratio
+    stream = CausalResampler(50.0, 8.6, 2)
     pieces = [
         stream.push(values[i : i + n]) for i, n in zip(range(0, 2000, 7), [7] * 286, strict=True)
     ]
-    np.testing.assert_array_equal(np.concatenate(pieces), whole)
+    np.testing.assert_allclose(np.concatenate([p[0] for p in pieces]), whole, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.concatenate([p[1] for p in pieces]), whole_times, atol=1e-12)
+
+
+@pytest.mark.parametrize("rate_in", [129.2, 50.0])
+@pytest.mark.parametrize("frequency_hz", [0.05, 0.2, 0.5])
+def test_resampled_sines_match_the_raw_sine_at_their_stamped_times(rate_in, frequency_hz):
+    """The stamps are true times: the filter's delay is taken off, and the steps are even."""
+    rate_out = 129.2 / 15
+    t = 3.0 + np.arange(int(200 * rate_in)) / rate_in  # a stream that starts at 3 s
+    raw = np.sin(2 * np.pi * frequency_hz * t)
+    out, stamps = CausalResampler(rate_in, rate_out, 1).push(raw[:, None], t)
+    settled = stamps > t[0] + 10  # past the start-up transient of a signal already moving
+    error = out[settled, 0] - np.sin(2 * np.pi * frequency_hz * stamps[settled])
+    assert np.max(np.abs(error)) < 0.02
+    np.testing.assert_allclose(np.diff(stamps), 1 / rate_out, rtol=1e-9)
+
+
+def test_a_non_integer_ratio_interpolates_and_waits_at_most_one_input_period():
+    resampler = CausalResampler(50.0, 50.0 / 5.805, 1)
+    ramp = np.arange(200.0)[:, None]  # a ramp is interpolated exactly, once filtered
+    out, stamps = resampler.push(ramp)
+    # each output needs the input sample after its instant, and no later one
+    instants = np.arange(len(out)) * 5.805
+    assert np.all(np.ceil(instants - 1e-9) <= 199) and np.ceil(instants[-1] + 5.805) > 199
+    np.testing.assert_allclose(stamps + resampler.delay_s, instants / 50.0)
 
 
 def test_resampler_removes_aliases_and_keeps_slow_signals():
@@ -129,9 +154,9 @@ def test_resampler_removes_aliases_and_keeps_slow_signals():
     t = np.arange(20000) / rate_in
     slow = np.sin(2 * np.pi * 0.2 * t)
     fast = np.sin(2 * np.pi * 9.0 * t)  # would alias to 1 Hz
-    out = CausalResampler(rate_in, rate_out, 2).push(np.column_stack([slow, fast]))
+    out, _ = CausalResampler(rate_in, rate_out, 2).push(np.column_stack([slow, fast]))
     assert len(out) == 2000
-    assert np.std(out[200:, 1]) < 0.01
+    assert np.std(out[200:, 1]) < 0.03  # 28 dB down at 9 Hz (the 4th order at 4 Hz)
     assert np.std(out[200:, 0]) == pytest.approx(np.std(slow), rel=0.02)
 
 
