@@ -199,6 +199,7 @@ def split_runs(records: list[Record], split: SplitConfig) -> dict[str, list[Segm
         return parts
     by_name = {r.name: r for r in records}
     groups = (split.train_runs, split.validation_runs, split.test_runs)
+    placed: dict[str, str] = {}  # run name -> the part it went to
     for name, group in zip(PARTS, groups, strict=True):
         for run in group:
             record = by_name.get(run)
@@ -209,6 +210,13 @@ def split_runs(records: list[Record], split: SplitConfig) -> dict[str, list[Segm
                     f"data.split.{name}_runs: unknown run '{run}' "
                     f"(runs: {', '.join(by_name)}; or 1-based indices)"
                 )
+            # Checked on the resolved name: "1" and "run1" are the same run (no leakage).
+            if record.name in placed:
+                raise RecordError(
+                    f"data.split.{name}_runs: '{run}' is run {record.name}, already in "
+                    f"{placed[record.name]}_runs: a run belongs to one part"
+                )
+            placed[record.name] = name
             parts[name].append(Segment(record.name, 0, record.values))
     return parts
 

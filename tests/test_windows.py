@@ -70,6 +70,15 @@ def test_split_by_whole_runs(runs):
     assert len(data.train) == 2 * (400 - 13 + 1)
 
 
+def test_a_run_named_by_index_and_by_name_is_in_one_part_only(runs):
+    """ "1" is run1: listing it in training and run1 in test would leak run1 into test."""
+    split = SplitConfig(
+        mode="runs", train_runs=("1", "run2"), validation_runs=("run3",), test_runs=("run1",)
+    )
+    with pytest.raises(RecordError, match="'run1' is run run1, already in train_runs"):
+        split_runs(runs, split)
+
+
 def test_constant_variable_is_dropped_with_a_warning(runs, caplog):
     for record in runs:
         record.values[:, 2] = 0.0  # a probe that never got wet
