@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from hpo_nowcast.baselines import LinearBaseline
+from hpo_nowcast.baselines import LinearBaseline, linear_baseline
 from hpo_nowcast.config import RunConfig, load_config
 from hpo_nowcast.metrics import nrmse
 from hpo_nowcast.training import predict, train
@@ -58,12 +58,12 @@ def main() -> None:
     data = prepare_data(base.data)
     label = args.cell.upper()
     started = time.perf_counter()
-    linear = LinearBaseline(base.model.skip_ridge).fit(data.train)
+    linear = linear_baseline(data, base.baselines.linear_ridge)
     linear_seconds = time.perf_counter() - started
     print(
         f"{len(data.test)} test windows, {len(data.train)} training windows; at most "
         f"{args.max_epochs} epochs, patience {args.patience}; linear map fitted in "
-        f"{linear_seconds:.1f} s",
+        f"{linear_seconds:.1f} s ({linear.describe()})",
         flush=True,
     )
     scores = {"linear": [test_nrmse(linear, data)] * len(args.seeds)}

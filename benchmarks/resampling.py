@@ -29,7 +29,7 @@ import pandas as pd
 from scipy import signal
 
 from hpo_nowcast import seakeeping
-from hpo_nowcast.baselines import LinearBaseline
+from hpo_nowcast.baselines import linear_baseline
 from hpo_nowcast.cli import main as cli
 from hpo_nowcast.config import DataConfig, RecordsConfig
 from hpo_nowcast.metrics import nrmse
@@ -110,7 +110,7 @@ def filter_table() -> pd.DataFrame:
 
 def tuned_linear_test_nrmse(records: list[Record]) -> tuple[np.ndarray, str]:
     data = prepare_data(DataConfig(), records)
-    linear = LinearBaseline("auto").fit(data.train, data.validation)
+    linear = linear_baseline(data)
     x, y = data.test.tensors()
     scores = nrmse(data.to_physical(y.numpy()), data.to_physical(linear.predict(x)))
     return scores, linear.describe()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from hpo_nowcast.windows import WindowSet
+from hpo_nowcast.windows import PreparedData, WindowSet
 
 
 def persistence(
@@ -25,6 +25,12 @@ def persistence(
 RIDGE_PATH: tuple[float, ...] = (0.0, *(10.0**e for e in range(-16, 0)))
 
 
+def linear_baseline(data: PreparedData, ridge: float | str = "auto") -> LinearBaseline:
+    """The linear map of prepared data, fitted on every training window whatever the
+    study's stride (it is cheap), its ridge chosen on every validation window."""
+    return LinearBaseline(ridge).fit(data.train.with_stride(1), data.validation.with_stride(1))
+
+
 class LinearBaseline:
     """Ridge-regularised least squares from the flattened window (T x D) to (T' x K).
 
@@ -39,7 +45,7 @@ class LinearBaseline:
     wet/dry probes more); ``ridges`` holds the chosen values.
     """
 
-    def __init__(self, ridge: float | str = 1e-4) -> None:
+    def __init__(self, ridge: float | str = "auto") -> None:
         if ridge != "auto" and not (isinstance(ridge, int | float) and ridge >= 0):
             raise ValueError(f"ridge: 'auto' or a non-negative number, not {ridge!r}")
         self.ridge = ridge

@@ -64,13 +64,19 @@ def save_checkpoint(
         "version": VERSION,
         "config": config.to_dict(),
         "data": data,
-        "extra": extra or {},
+        "extra": {**_linear_ridges(model), **(extra or {})},
         "weights_sha256": _digest(tensors),
     }
     temporary = path.with_name(path.name + ".tmp")
     save_file(tensors, str(temporary), metadata={_KEY: json.dumps(metadata)})
     os.replace(temporary, path)
     return path
+
+
+def _linear_ridges(model: Seq2Seq) -> dict[str, Any]:
+    """The ridge(s) a hybrid's linear part was started from (chosen on validation)."""
+    ridges = getattr(model, "linear_ridges", None)
+    return {} if ridges is None else {"skip_ridges": list(ridges)}
 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:

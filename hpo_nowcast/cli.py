@@ -25,7 +25,7 @@ def _run_config(args: argparse.Namespace) -> RunConfig:
     config = load_config(args.config) if args.config else RunConfig()
     model_changes = {
         key: getattr(args, key)
-        for key in ("cell", "skip", "skip_training")
+        for key in ("cell", "skip", "skip_training", "skip_ridge")
         if getattr(args, key, None) is not None
     }
     if model_changes:
@@ -37,7 +37,27 @@ def _run_config(args: argparse.Namespace) -> RunConfig:
     }
     if training_changes:
         config = config.replace("training", **training_changes)
+    if getattr(args, "linear_ridge", None) is not None:
+        config = config.replace("baselines", linear_ridge=args.linear_ridge)
     return config
+
+
+RIDGE_HELP = (
+    "auto (the default): chosen on the validation windows, per target variable, over 0 "
+    "(least squares) and 1e-16 to 1e-1 in decades; or a number, which fixes it"
+)
+
+
+def _ridge(text: str) -> float | str:
+    if text == "auto":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'auto' or a number, not {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError("a ridge is non-negative")
+    return value
 
 
 def cmd_data_generate(args: argparse.Namespace) -> int:
@@ -118,7 +138,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"{m.dropout}, {parameter_count(build_model(m, data))} parameters; batch "
         f"{t.batch_size}, lr {t.learning_rate:g}, at most {t.max_epochs} epochs, patience "
         f"{t.patience}, seed {t.seed}"
-        + (f"; linear part {m.skip_training}, ridge {m.skip_ridge:g}" if m.skip != "none" else "")
+        + (f"; linear part {m.skip_training}, ridge {m.skip_ridge}" if m.skip != "none" else "")
     )
     configs = {model_label(m): config}
     if m.skip != "none" and not args.no_plain:
@@ -135,7 +155,11 @@ def cmd_train(args: argparse.Namespace) -> int:
             + ("; stopped early" if result.stopped_early else "")
         )
     result = results[model_label(m)]
-    table = nrmse_table({label: r.model for label, r in results.items()}, data)
+    table = nrmse_table(
+        {label: r.model for label, r in results.items()},
+        data,
+        linear_ridge=config.baselines.linear_ridge,
+    )
     out.mkdir(parents=True, exist_ok=True)
     extra = {
         "best_val_loss": result.best_val_loss,
@@ -144,6 +168,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         "train_seconds": result.seconds,
         "seconds_per_epoch": result.seconds_per_epoch,
         "created": stamp,
+        "linear_baseline": table.attrs["linear"],
     }
     save_checkpoint(checkpoint_path, result.model, config, data.describe(), extra)
     table.to_csv(out / "nrmse.csv")
@@ -333,6 +358,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 args.validation_stride,
                 progress=bar.update,
                 calibration=args.calibration,
+                linear_ridge=checkpoint.config.baselines.linear_ridge,
             )
         trial_folder = folder / f"trial-{trial.number}"
         files = write_trial_report(evaluation, trial_folder)
@@ -711,6 +737,8 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--skip-training", choices=("frozen", "joint"), help="train the hybrid's linear part?"
     )
+    train.add_argument("--skip-ridge", type=_ridge, help=f"the hybrid's linear map: {RIDGE_HELP}")
+    train.add_argument("--linear-ridge", type=_ridge, help=f"the linear baseline: {RIDGE_HELP}")
     train.add_argument(
         "--no-plain",
         action="store_true",

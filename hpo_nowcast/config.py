@@ -23,6 +23,9 @@ EMBEDDED_RATE_HZ = 129.2 / 15
 
 Cell = Literal["rnn", "gru", "lstm"]
 CELLS: tuple[str, ...] = typing.get_args(Cell)
+#: A linear map's ridge: a number fixes it; "auto" chooses it on validation, per target
+#: variable, over 0 and 1e-16 to 1e-1 (``baselines.RIDGE_PATH``).
+Ridge = float | Literal["auto"]
 
 
 @dataclass(frozen=True)
@@ -149,11 +152,11 @@ class ModelConfig:
     observation_dropout: bool = False  # also mask the observed variables (see model.py)
     recurrent_dropout: bool = False  # also mask the state carried between steps (slower)
     skip: Literal["none", "linear"] = "none"  # hybrid: add a linear map of the window
-    skip_ridge: float = 1e-4  # ridge regularisation of the linear map's closed-form start
+    skip_ridge: Ridge = "auto"  # ridge of the linear map's closed-form start (see Ridge)
     skip_training: Literal["frozen", "joint"] = "frozen"  # train the linear map too, or not
 
     def __post_init__(self) -> None:
-        if self.skip_ridge < 0:
+        if self.skip_ridge != "auto" and self.skip_ridge < 0:
             raise ConfigError("model.skip_ridge: must be non-negative")
         if self.num_layers < 1:
             raise ConfigError("model.num_layers: must be at least 1")
@@ -185,12 +188,24 @@ class TrainingConfig:
 
 
 @dataclass(frozen=True)
+class BaselinesConfig:
+    """The reference predictors every result is shown next to."""
+
+    linear_ridge: Ridge = "auto"  # the linear map's ridge (see Ridge)
+
+    def __post_init__(self) -> None:
+        if self.linear_ridge != "auto" and self.linear_ridge < 0:
+            raise ConfigError("baselines.linear_ridge: must be non-negative")
+
+
+@dataclass(frozen=True)
 class RunConfig:
     """Everything one training run needs."""
 
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     training: TrainingConfig = field(default_factory=TrainingConfig)
+    baselines: BaselinesConfig = field(default_factory=BaselinesConfig)
 
     def replace(self, section: str, **changes: Any) -> RunConfig:
         """A copy with some fields of one section changed (validated again)."""
@@ -257,8 +272,13 @@ def _convert(hint: Any, value: Any, key: str) -> Any:
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
-        (inner,) = [a for a in args if a is not type(None)]
-        return _convert(inner, value, key)
+        inner = [a for a in args if a is not type(None)]
+        for option in inner[:-1]:  # the first that takes the value; the last one's error
+            try:
+                return _convert(option, value, key)
+            except ConfigError:
+                pass
+        return _convert(inner[-1], value, key)
     if dataclasses.is_dataclass(hint):
         return _build(hint, value, f"{key}.")
     if origin is Literal:

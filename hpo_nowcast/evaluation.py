@@ -32,7 +32,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from hpo_nowcast.baselines import LinearBaseline, persistence
+from hpo_nowcast.baselines import LinearBaseline, linear_baseline, persistence
 from hpo_nowcast.metrics import coverage, crps_gaussian, nrmse, nrmse_by_step
 from hpo_nowcast.model import Seq2Seq
 from hpo_nowcast.windows import PreparedData, WindowSet
@@ -313,6 +313,7 @@ class TrialEvaluation:
     steps: pd.DataFrame  # test NRMSE by step
     seconds: float = 0.0
     files: list[Path] = field(default_factory=list)
+    linear: str = ""  # the linear baseline's ridge(s), as LinearBaseline.describe says
 
 
 def evaluate_model(
@@ -327,6 +328,7 @@ def evaluate_model(
     validation_stride: int = 4,
     progress: Callable[[int], None] | None = None,
     calibration: str = "per-variable",
+    linear_ridge: float | str = "auto",
 ) -> TrialEvaluation:
     """MC forecasts of the training and validation windows (every ``train_stride``-th and
     ``validation_stride``-th: neighbours overlap almost entirely) and of every test window;
@@ -352,7 +354,7 @@ def evaluate_model(
         )
         for part in ("validation", "test")
     }
-    linear = LinearBaseline().fit(data.train)
+    linear = linear_baseline(data, linear_ridge)
     baselines = {
         part: baseline_predictions(data, data.part(part), indices[part], linear)
         for part in ("train", "test")
@@ -377,4 +379,5 @@ def evaluate_model(
         ),
         steps=step_table(forecasts["test"], data.targets, data.config.rate_hz),
         seconds=time.perf_counter() - started,
+        linear=linear.describe(),
     )

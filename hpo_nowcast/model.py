@@ -71,7 +71,11 @@ class Seq2Seq(nn.Module):
         self.head = nn.Linear(hidden, output_size)
         self.skip: nn.Linear | None = None
         if hybrid:
-            self.skip = nn.Linear(encoder_steps * input_size, decoder_steps * output_size)
+            # float64: the tuned map's weights reach 1e4 on near-collinear windows, and their
+            # cancellation in float32 would miss the map it was fitted as by up to 0.04.
+            self.skip = nn.Linear(
+                encoder_steps * input_size, decoder_steps * output_size, dtype=torch.float64
+            )
             # The recurrent part starts at zero, so the hybrid starts as the linear map.
             nn.init.zeros_(self.head.weight)
             nn.init.zeros_(self.head.bias)
@@ -154,7 +158,8 @@ class Seq2Seq(nn.Module):
     def _linear(self, x: torch.Tensor) -> torch.Tensor | None:
         if self.skip is None:
             return None
-        return self.skip(x.flatten(1)).view(-1, self.decoder_steps, self.output_size)
+        linear = self.skip(x.flatten(1).double()).to(x.dtype)
+        return linear.view(-1, self.decoder_steps, self.output_size)
 
     def _encode(self, x: torch.Tensor, masks: Masks | None) -> tuple[list[State], torch.Tensor]:
         """The encoder's final state of every layer, and z_T (batch, 1, hidden)."""

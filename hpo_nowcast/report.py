@@ -331,7 +331,7 @@ def write_study_report(
             + "."
         )
         lines.append("")
-    lines += [markdown(combined), ""]
+    lines += [markdown(combined), "", f"linear: the linear map, {evaluations[0].linear}", ""]
     for e in evaluations:
         base = f"trial-{e.trial}"
         scores = e.scores

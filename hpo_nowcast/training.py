@@ -20,7 +20,7 @@ import torch
 from lightning.pytorch.callbacks import Callback, EarlyStopping
 from torch import nn
 
-from hpo_nowcast.baselines import LinearBaseline, persistence
+from hpo_nowcast.baselines import LinearBaseline, linear_baseline, persistence
 from hpo_nowcast.config import ModelConfig, RunConfig, TrainingConfig
 from hpo_nowcast.metrics import nrmse
 from hpo_nowcast.model import Seq2Seq
@@ -141,10 +141,11 @@ def build_model(config: ModelConfig, data: PreparedData) -> Seq2Seq:
 
 
 def fit_linear_map(model: Seq2Seq, data: PreparedData) -> LinearBaseline:
-    """Start a hybrid's linear part from the closed-form ridge map of the training windows."""
-    baseline = LinearBaseline(model.config.skip_ridge).fit(data.train)
-    weights = torch.tensor(baseline.weights, dtype=torch.float32)  # (T*D + 1, T'*K)
+    """Start a hybrid's linear part from the tuned linear baseline (``model.skip_ridge``)."""
+    baseline = linear_baseline(data, model.config.skip_ridge)
+    weights = torch.tensor(baseline.weights)  # (T*D + 1, T'*K), float64
     model.set_linear_map(weights[:-1].T, weights[-1])
+    model.linear_ridges = baseline.ridges.tolist()  # recorded in the checkpoint
     return baseline
 
 
@@ -210,15 +211,17 @@ def nrmse_table(
     models: Seq2Seq | dict[str, Seq2Seq],
     data: PreparedData,
     parts: tuple[str, ...] = ("validation", "test"),
+    linear_ridge: float | str = "auto",
 ) -> pd.DataFrame:
     """NRMSE per target variable of the models and both baselines on the same windows.
 
     Columns are (part, predictor); the last row is the mean over variables, as in the
-    paper's Table 2. A single model is labelled by :func:`model_label`.
+    paper's Table 2. A single model is labelled by :func:`model_label`. The linear map's
+    ridge(s) are in ``frame.attrs["linear"]``.
     """
     if isinstance(models, Seq2Seq):
         models = {model_label(models.config): models}
-    linear = LinearBaseline().fit(data.train)
+    linear = linear_baseline(data, linear_ridge)
     columns, table = [], []
     for part in parts:
         windows = data.part(part)
@@ -237,6 +240,8 @@ def nrmse_table(
         np.array(table).T, index=list(data.targets), columns=pd.MultiIndex.from_tuples(columns)
     )
     frame.loc["mean"] = frame.mean(axis=0, skipna=True)
+    frame.attrs["linear"] = linear.describe()
+    frame.attrs["linear_ridges"] = linear.ridges.tolist()
     return frame
 
 
@@ -252,4 +257,6 @@ def format_table(frame: pd.DataFrame) -> str:
             else:
                 cells.append(f"{value:.4f}")
         lines.append(f"| {variable} | " + " | ".join(cells) + " |")
+    if "linear" in frame.attrs:
+        lines.append(f"\nlinear: the linear map, {frame.attrs['linear']}")
     return "\n".join(lines)

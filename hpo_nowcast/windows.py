@@ -9,6 +9,7 @@ to learn from); if that leaves no input or no target, it is an error.
 
 from __future__ import annotations
 
+import copy
 import logging
 from dataclasses import dataclass
 
@@ -99,14 +100,7 @@ class WindowSet(Dataset):
         self.segments = segments
         self.encoder_steps, self.decoder_steps = encoder_steps, decoder_steps
         length = encoder_steps + decoder_steps
-        starts, owners, offset, chunks = [], [], 0, []
-        for number, segment in enumerate(segments):
-            count = len(segment.values) - length + 1
-            if count > 0:
-                starts.append(offset + np.arange(0, count, stride))
-                owners.append(np.full(len(starts[-1]), number))
-            chunks.append(scaler.transform(segment.values))
-            offset += len(segment.values)
+        chunks = [scaler.transform(segment.values) for segment in segments]
         series = np.concatenate(chunks) if chunks else np.zeros((0, len(scaler.variables)))
         columns = list(scaler.variables)
         self.series_in = torch.tensor(
@@ -115,14 +109,21 @@ class WindowSet(Dataset):
         self.series_out = torch.tensor(
             series[:, [columns.index(v) for v in targets]], dtype=torch.float32
         )
-        self.starts = torch.tensor(np.concatenate(starts) if starts else [], dtype=torch.long)
-        #: which segment (index into ``segments``) each window was cut from
-        self.segment_of = np.concatenate(owners) if owners else np.zeros(0, dtype=int)
+        #: the first sample of each window in the concatenated series, and which segment
+        #: (index into ``segments``) it was cut from
+        self.starts, self.segment_of = _window_starts(segments, length, stride)
         self._enc = torch.arange(encoder_steps)
         self._dec = torch.arange(encoder_steps, length)
 
     def __len__(self) -> int:
         return len(self.starts)
+
+    def with_stride(self, stride: int) -> WindowSet:
+        """The same part's windows at another stride (the series are shared, not copied)."""
+        other = copy.copy(self)
+        length = self.encoder_steps + self.decoder_steps
+        other.starts, other.segment_of = _window_starts(self.segments, length, stride)
+        return other
 
     def __getitem__(self, index: int | list[int]) -> tuple[torch.Tensor, torch.Tensor]:
         """One window (x, y), or a batch of windows for a list of window numbers."""
@@ -147,6 +148,24 @@ class WindowSet(Dataset):
             sampler=BatchSampler(sampler, batch_size, drop_last=False),
             batch_size=None,  # the sampler yields whole batches; __getitem__ gathers them
         )
+
+
+def _window_starts(
+    segments: list[Segment], length: int, stride: int
+) -> tuple[torch.Tensor, np.ndarray]:
+    """Every ``stride``-th window start of each segment in the concatenated series, and the
+    segment each window belongs to."""
+    starts, owners, offset = [], [], 0
+    for number, segment in enumerate(segments):
+        count = len(segment.values) - length + 1
+        if count > 0:
+            starts.append(offset + np.arange(0, count, stride))
+            owners.append(np.full(len(starts[-1]), number))
+        offset += len(segment.values)
+    return (
+        torch.tensor(np.concatenate(starts) if starts else [], dtype=torch.long),
+        np.concatenate(owners) if owners else np.zeros(0, dtype=int),
+    )
 
 
 @dataclass

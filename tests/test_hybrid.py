@@ -4,15 +4,28 @@ import numpy as np
 import pytest
 import torch
 
-from hpo_nowcast.baselines import LinearBaseline
+from hpo_nowcast.baselines import linear_baseline
 from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
+from hpo_nowcast.config import RunConfig
 from hpo_nowcast.training import build_model, fit_linear_map, predict, train
 from hpo_nowcast.windows import prepare_data
 
 
 @pytest.fixture
 def hybrid_config(tiny_config):
-    return tiny_config.replace("model", skip="linear", skip_ridge=1e-3)
+    return tiny_config.replace("model", skip="linear")  # skip_ridge: auto
+
+
+def test_untrained_hybrid_is_the_tuned_linear_map_on_the_embedded_data():
+    """Its weights reach 1e4 at the tiny ridges chosen there: the skip runs in float64."""
+    config = RunConfig().replace("model", skip="linear", hidden_units=8)
+    data = prepare_data(config.data)
+    model = build_model(config.model, data)
+    fit_linear_map(model, data)
+    tuned = linear_baseline(data)
+    assert model.linear_ridges == tuned.ridges.tolist() and min(tuned.ridges) < 1e-8
+    x, _ = data.test.tensors()
+    np.testing.assert_allclose(predict(model, data.test), tuned.predict(x), rtol=0, atol=1e-5)
 
 
 @pytest.mark.parametrize("cell", ["rnn", "gru", "lstm"])
@@ -33,7 +46,7 @@ def test_untrained_hybrid_is_exactly_the_ridge_map(runs, hybrid_config, cell):
 def test_linear_part_is_frozen_or_trained(runs, hybrid_config, mode):
     config = hybrid_config.replace("model", skip_training=mode)
     data = prepare_data(config.data, runs)
-    start = LinearBaseline(1e-3).fit(data.train).weights
+    start = linear_baseline(data).weights
     model = train(config, data, progress=False).model
     weights = model.skip.weight.detach().numpy()
     changed = not np.allclose(weights, start[:-1].T, atol=1e-6)
@@ -49,7 +62,7 @@ def test_mc_band_comes_from_the_recurrent_residual(runs, hybrid_config):
     samples = model.sample(x[:16], samples=50)  # (50, 16, T', K)
     band = samples.std(dim=0)
     assert torch.isfinite(band).all() and (band > 0).all()  # every step and variable
-    linear = model.skip(x[:16].flatten(1)).view_as(samples[0])
+    linear = model.skip(x[:16].flatten(1).double()).float().view_as(samples[0])
     # The linear part is identical in every realization: it adds no variance.
     torch.testing.assert_close((samples - linear).std(dim=0), band)
     model.mc_dropout = False
