@@ -25,9 +25,16 @@ model:
   dropout: 0.2              # time-locked MC-dropout masks on hidden layer inputs and outputs
   observation_dropout: false  # also mask the observed variables (drops a whole history)
   recurrent_dropout: false  # also mask the recurrent state (slower)
+  skip: none                # linear: the hybrid, a linear map of the window plus the network
+  skip_ridge: auto          # the hybrid's linear map: ridge chosen on validation, or a number
+  skip_training: frozen     # frozen | joint: train the linear map with the network too
 training:
   batch_size: 512
   learning_rate: 0.001
   max_epochs: 1000
   patience: 20              # early stopping on the validation loss
   seed: 0
+  threads: null             # torch threads; null keeps torch's default
+baselines:
+  linear_ridge: auto        # the linear map every result is shown next to: its ridge chosen
+                            # on validation per target over 0 and 1e-16 .. 1e-1, or a number

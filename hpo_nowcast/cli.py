@@ -295,6 +295,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
     from hpo_nowcast.evaluation import evaluate_model, fraction
+    from hpo_nowcast.refit import best_trials, refit_study
     from hpo_nowcast.report import write_study_report, write_trial_report
     from hpo_nowcast.study import STUDIES, artifact_folder, attach_to_trial, default_storage_url
     from hpo_nowcast.training import model_label
@@ -303,16 +304,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     storage_url = args.storage or default_storage_url(STUDIES / "runs")
     study, storage = _load_study(storage_url, args.study)
-    complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
-    if not complete:
-        raise NowcastError(f"study '{args.study}' has no complete trial yet")
-    chosen = sorted(complete, key=lambda t: t.value)[: args.top]
-    missing = [t.number for t in chosen if not Path(t.user_attrs.get("checkpoint", "")).is_file()]
-    if missing:
-        raise NowcastError(
-            f"study '{args.study}': no checkpoint file for trial(s) {missing} (a study keeps "
-            "only its keep_best best checkpoints; ask for fewer with --top)"
+    chosen = best_trials(study, args.top) if args.trial is None else [_trial(study, args.trial)]
+    if args.reseed:  # the same code as hpo-nowcast refit
+        refit = refit_study(
+            study,
+            top=args.top,
+            seeds=args.reseed,
+            budget=args.refit_budget,
+            progress=not args.no_progress,
         )
+        study = optuna.load_study(study_name=args.study, storage=storage)
+    sources = {t.number: _model_source(study, t, args.refit_seed) for t in chosen}
     folder = Path(args.out) if args.out else STUDIES / "runs" / args.study / "report"
     store_folder = artifact_folder(storage_url, args.artifacts)
     store_folder.mkdir(parents=True, exist_ok=True)
@@ -320,7 +322,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     prepared: dict = {}
     evaluations = []
     for trial in chosen:
-        checkpoint = load_checkpoint(trial.user_attrs["checkpoint"])
+        source, taken = sources[trial.number]
+        print(f"evaluating trial {trial.number}: {taken}")
+        checkpoint = load_checkpoint(source)
         config = checkpoint.config.replace("data", train_stride=1, validation_stride=1)
         key = repr(config.data)
         if key not in prepared:
@@ -368,6 +372,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             "mc_samples": args.samples,
             "study": args.study,
             "trial": trial.number,
+            "source": str(source),  # export takes this calibration only for this model
         }
         calibrated = save_checkpoint(
             trial_folder / "model.safetensors",
@@ -398,7 +403,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             f"calibrated model {calibrated}"
         )
         evaluations.append(evaluation)
-    reseed = _reseed(chosen, args.reseed, prepared) if args.reseed else None
+    reseed = _refit_rows(refit.record) if args.reseed else None
     cell = args.study.split("-", 1)
     siblings = {}
     if len(cell) == 2 and cell[0] in CELLS:
@@ -432,45 +437,107 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _reseed(chosen, seeds: int, prepared: dict):
-    """Retrain each chosen trial with ``seeds`` other seeds at the study's budget."""
-    import numpy as np
+def _trial(study, number: int):
+    """A complete trial of a study by number."""
+    matching = [t for t in study.get_trials(deepcopy=False) if t.number == number]
+    if not matching or matching[0].state.name != "COMPLETE":
+        raise NowcastError(f"study '{study.study_name}': no complete trial {number}")
+    return matching[0]
+
+
+def _model_source(study, trial, seed: int | None) -> tuple[Path, str]:
+    """The model a command takes for a trial: its refit model where there is one (the seed
+    with the lowest validation loss, or ``seed``), else the trial's own checkpoint."""
+    from hpo_nowcast.refit import describe, refit_record
+
+    record = refit_record(study)
+    if record is not None and record.of_trial(trial.number):
+        run = record.choose(trial.number, seed)
+        return Path(run.checkpoint), describe(record, run)
+    if seed is not None:
+        raise NowcastError(f"trial {trial.number} has no refit models (run hpo-nowcast refit)")
+    path = Path(trial.user_attrs.get("checkpoint", ""))
+    if not path.is_file():
+        raise NowcastError(
+            f"study '{study.study_name}': no checkpoint file for trial {trial.number} (a study "
+            "keeps only its keep_best best checkpoints; ask for fewer with --top)"
+        )
+    return path, (
+        f"the trial's search-budget checkpoint {path} (no refit model; "
+        f"hpo-nowcast refit --study {study.study_name} trains the final one)"
+    )
+
+
+def _refit_rows(record):
     import pandas as pd
 
-    from hpo_nowcast.checkpoint import load_checkpoint
-    from hpo_nowcast.training import nrmse_table, train
-    from hpo_nowcast.windows import prepare_data
-
-    rows = []
-    for trial in chosen:
-        checkpoint = load_checkpoint(trial.user_attrs["checkpoint"])
-        data = prepare_data(checkpoint.config.data)  # the study's strides
-        values = [trial.value]
-        for seed in range(1, seeds + 1):
-            config = checkpoint.config.replace(
-                "training", seed=checkpoint.config.training.seed + seed
-            )
-            print(f"trial {trial.number}: retraining with seed {config.training.seed}")
-            result = train(config, data, progress=False)
-            test = nrmse_table(result.model, data, parts=("test",))
-            values.append(result.best_val_loss)
-            rows.append(
-                {
-                    "trial": trial.number,
-                    "seed": config.training.seed,
-                    "val_loss": result.best_val_loss,
-                    "test_nrmse_mean": float(test.iloc[-1, 0]),
-                }
-            )
-        rows.append(
+    return pd.DataFrame(
+        [
             {
-                "trial": trial.number,
-                "seed": f"study + {seeds} (mean +- std)",
-                "val_loss": f"{np.mean(values):.5f} +- {np.std(values, ddof=1):.5f}",
-                "test_nrmse_mean": "",
+                "trial": r.trial,
+                "seed": r.seed,
+                "epochs": r.epochs,
+                "val_loss": r.val_loss,
+                "test_nrmse_mean": r.test_nrmse_mean,
             }
-        )
-    return pd.DataFrame(rows)
+            for r in record.runs
+        ]
+    )
+
+
+def cmd_refit(args: argparse.Namespace) -> int:
+    """Retrain a study's best configurations at the full budget: the study's final model."""
+    import optuna
+
+    from hpo_nowcast.refit import describe, refit_study
+    from hpo_nowcast.study import STUDIES, default_storage_url
+
+    storage_url = args.storage or default_storage_url(STUDIES / "runs")
+    study, _ = _load_study(storage_url, args.study)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    result = refit_study(
+        study, top=args.top, seeds=args.seeds, budget=args.budget, progress=not args.no_progress
+    )
+    print(f"refit of {args.study}: {result.trained} model(s) trained now; record {result.path}")
+    for trial, table in result.tables.items():
+        seeds = table.attrs["seeds"]
+        print(f"trial {trial} ({len(seeds)} seed(s) {seeds}), test NRMSE, dropout off:")
+        print(table.to_markdown(floatfmt=".4f"))
+    print(f"linear: the linear map, {result.record.linear}")
+    print(f"final model: {describe(result.record, result.record.choose())}")
+    print(f"next: hpo-nowcast evaluate --study {args.study} (it takes the refit model)")
+    return 0
+
+
+def cmd_score(args: argparse.Namespace) -> int:
+    """Score a saved model on other records, next to the baselines fitted as it was."""
+    from hpo_nowcast.scoring import score_model
+
+    if (args.model is None) == (args.study is None):
+        raise NowcastError("score: give --model PATH or --study NAME (its final model)")
+    model = args.model
+    if args.study is not None:
+        from hpo_nowcast.refit import best_trials, refit_record
+        from hpo_nowcast.study import STUDIES, default_storage_url
+
+        study, _ = _load_study(args.storage or default_storage_url(STUDIES / "runs"), args.study)
+        record = refit_record(study)
+        trial = _trial(study, record.choose().trial) if record else best_trials(study, 1)[0]
+        model, taken = _model_source(study, trial, None)
+        print(f"scoring trial {trial.number}: {taken}")
+    records = load_config(args.config).data
+    result = score_model(model, records)
+    print(
+        f"{len(result.runs)} runs ({', '.join(result.runs)}), "
+        f"{result.windows} windows, every one scored; NRMSE, dropout off:"
+    )
+    print(result.table.to_markdown(floatfmt=".4f"))
+    print(f"linear: the linear map fitted on the model's own training data, {result.linear}")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        result.table.to_csv(args.out, float_format="%.6g")
+        print(f"wrote {args.out}")
+    return 0
 
 
 def cmd_dashboard(args: argparse.Namespace) -> int:
@@ -508,41 +575,39 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """Export a study's best (or given) trial: self-describing, loadable without the study."""
-    import optuna
 
     from hpo_nowcast.checkpoint import load_checkpoint
     from hpo_nowcast.export import FORMATS, export_model, format_of, load_model
+    from hpo_nowcast.refit import best_trials, refit_record
     from hpo_nowcast.study import STUDIES, default_storage_url
 
     storage_url = args.storage or default_storage_url(STUDIES / "runs")
     study, _ = _load_study(storage_url, args.study)
-    if args.trial is None:
-        complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
-        if not complete:
-            raise NowcastError(f"study '{args.study}' has no complete trial yet")
-        trial = min(complete, key=lambda t: t.value)
+    record = refit_record(study)
+    if args.trial is not None:
+        trial = _trial(study, args.trial)
+    elif record is not None and record.runs:  # the best refit configuration
+        trial = _trial(study, record.choose().trial)
     else:
-        matching = [t for t in study.get_trials(deepcopy=False) if t.number == args.trial]
-        if not matching or matching[0].state != optuna.trial.TrialState.COMPLETE:
-            raise NowcastError(f"study '{args.study}': no complete trial {args.trial}")
-        trial = matching[0]
+        trial = best_trials(study, 1)[0]
+    model_source, taken = _model_source(study, trial, args.seed)
     out = Path(args.out)
     if args.format is not None and not out.name.endswith(FORMATS[args.format]):
         out = out.with_name(out.name + FORMATS[args.format])
     format_of(out)  # a clear error for an unknown suffix, before any work
     if out.exists() and not args.overwrite:
         raise NowcastError(f"{out}: exists; choose another --out or pass --overwrite")
+    print(f"exporting trial {trial.number}: {taken}")
     calibrated = STUDIES / "runs" / args.study / "report" / f"trial-{trial.number}"
     source = calibrated / "model.safetensors"
-    if not source.is_file():
-        source = Path(trial.user_attrs.get("checkpoint", ""))
-        if not source.is_file():
-            raise NowcastError(
-                f"trial {trial.number}: its checkpoint is gone (only the best keep_best are kept)"
-            )
+    evaluated = source.is_file() and load_checkpoint(source).extra.get("source") == str(
+        model_source
+    )
+    if not evaluated:
+        source = model_source
         print(
-            f"note: trial {trial.number} has not been evaluated, so the model has no band "
-            f"calibration; run: hpo-nowcast evaluate --study {args.study}"
+            f"note: this model of trial {trial.number} has not been evaluated, so it has no "
+            f"band calibration; run: hpo-nowcast evaluate --study {args.study}"
         )
     checkpoint = load_checkpoint(source)
     provenance = {
@@ -808,10 +873,22 @@ def _parser() -> argparse.ArgumentParser:
     )
     evaluate.add_argument("--study", required=True, help="study name, e.g. gru-tpe-quick")
     evaluate.add_argument("--top", type=int, default=1, help="evaluate the best K trials (1)")
+    evaluate.add_argument("--trial", type=int, help="evaluate this trial instead")
+    evaluate.add_argument(
+        "--refit-seed",
+        type=int,
+        help="the refit model of this seed (default: the seed with the lowest validation loss)",
+    )
     evaluate.add_argument("--samples", type=int, default=200, help="MC realizations (200)")
     evaluate.add_argument("--seed", type=int, default=0, help="seed of the dropout masks (0)")
     evaluate.add_argument(
-        "--reseed", type=int, default=0, help="also retrain each trial with this many seeds"
+        "--reseed",
+        type=int,
+        default=0,
+        help="first refit each trial with this many seeds (as hpo-nowcast refit --seeds)",
+    )
+    evaluate.add_argument(
+        "--refit-budget", choices=("quick", "paper"), default="paper", help="of --reseed"
     )
     evaluate.add_argument(
         "--train-stride", type=int, default=16, help="every Nth training window (16)"
@@ -833,11 +910,45 @@ def _parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--out", help="report folder (default studies/runs/STUDY/report)")
     evaluate.add_argument("--no-progress", action="store_true")
 
+    refit = commands.add_parser(
+        "refit",
+        help="retrain a study's best configurations at the full budget: its final model",
+    )
+    refit.add_argument("--study", required=True, help="study name, e.g. gru-tpe-quick")
+    refit.add_argument("--top", type=int, default=1, help="the best K configurations (1)")
+    refit.add_argument("--seeds", type=int, default=1, help="seeds 0 .. S-1 of each (1)")
+    refit.add_argument(
+        "--budget",
+        choices=("quick", "paper"),
+        default="paper",
+        help="paper (default): every training window, patience 20, at most 1000 epochs",
+    )
+    refit.add_argument("--storage", help="Optuna storage URL (default: studies/runs/studies.db)")
+    refit.add_argument("--no-progress", action="store_true")
+
+    score = commands.add_parser(
+        "score", help="score a saved model on other records (a fresh sea), with the baselines"
+    )
+    score.add_argument("--model", help="a .safetensors checkpoint")
+    score.add_argument("--study", help="or a study: its final (refit) model")
+    score.add_argument(
+        "--config", required=True, help="YAML whose data section names the other records"
+    )
+    score.add_argument("--out", help="CSV of the table")
+    score.add_argument("--storage", help="Optuna storage URL (default: studies/runs/studies.db)")
+
     export = commands.add_parser(
         "export", help="export a study's best (or given) trial, loadable without the study"
     )
     export.add_argument("--study", required=True)
-    export.add_argument("--trial", type=int, help="trial number (default: the best)")
+    export.add_argument(
+        "--trial",
+        type=int,
+        help="trial number (default: the best refit configuration, else the best trial)",
+    )
+    export.add_argument(
+        "--seed", type=int, help="its refit model of this seed (default: lowest validation loss)"
+    )
     export.add_argument(
         "--format",
         choices=("ckpt", "export", "onnx"),
@@ -886,6 +997,8 @@ _COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "compare": cmd_compare,
     "evaluate": cmd_evaluate,
     "dashboard": cmd_dashboard,
+    "refit": cmd_refit,
+    "score": cmd_score,
     "export": cmd_export,
     "nowcast": cmd_nowcast,
 }

@@ -358,7 +358,7 @@ def write_study_report(
         ]
     if reseed is not None and len(reseed):
         lines += [
-            "## Retrained with other seeds",
+            "## Refit at the full budget (every seed)",
             "",
             reseed.to_markdown(index=False, floatfmt=".5f"),
             "",

@@ -228,8 +228,9 @@ def test_evaluate_command_reports_calibrates_and_attaches_artifacts(tmp_path, mo
     fresh = (report / f"trial-{best.number}" / "examples.png").read_bytes()
     assert fresh != first and (tmp_path / "again.png").read_bytes() == fresh
     capsys.readouterr()
-    assert main([*evaluate[:3], "--top", "1", "--samples", "10", "--reseed", "1"]) == 0
-    assert "seed 1" in capsys.readouterr().out
-    assert "## Retrained with other seeds" in (report / "report.md").read_text()
+    reseed = ["--top", "1", "--samples", "10", "--reseed", "2", "--refit-budget", "quick"]
+    assert main([*evaluate[:3], *reseed, "--no-progress"]) == 0
+    assert f"evaluating trial {best.number}: refit model of trial" in capsys.readouterr().out
+    assert "## Refit at the full budget" in (report / "report.md").read_text()
     assert main(["evaluate", "--study", "nope"]) == 2
     assert "no study 'nope'" in capsys.readouterr().err

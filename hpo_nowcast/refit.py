@@ -1,0 +1,267 @@
+"""A study's final model: its best trials' configurations retrained at the full budget.
+
+A study's trials train at a search budget (the quick one: 12 epochs on every 8th window), a
+proxy for ranking configurations, not a model to hand over. :func:`refit_study` retrains the
+best ``top`` configurations at the paper's budget (every training window, early-stopping
+patience 20, at most 1000 epochs) with ``seeds`` seeds each, and scores each refit model on
+the test windows next to the tuned linear map and persistence.
+
+Everything it writes lives under ``<run folder>/refit/``: one checkpoint per configuration
+and seed, a test NRMSE table per configuration, and ``refit.json``, the record of what is
+done. The study's user attribute ``refit`` names that record; later commands (``evaluate``,
+``export``) read it there, never re-derive the path. The record is written after each seed,
+so a refit killed and run again trains only the seeds not yet done.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import lightning.pytorch as pl
+import numpy as np
+import optuna
+import pandas as pd
+from tqdm import tqdm
+
+from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
+from hpo_nowcast.config import RunConfig
+from hpo_nowcast.errors import NowcastError
+from hpo_nowcast.search import BUDGETS
+from hpo_nowcast.training import nrmse_table, train
+from hpo_nowcast.windows import PreparedData, prepare_data
+
+_logger = logging.getLogger(__name__)
+
+#: The study user attribute that holds the path of the refit record.
+REFIT_ATTRIBUTE = "refit"
+
+
+@dataclass(frozen=True)
+class RefitRun:
+    """One configuration retrained with one seed."""
+
+    trial: int
+    seed: int
+    checkpoint: str
+    val_loss: float
+    epochs: int
+    seconds: float
+    test_nrmse: dict[str, float]  # per target variable, dropout off
+
+    @property
+    def test_nrmse_mean(self) -> float:
+        return float(np.nanmean(list(self.test_nrmse.values())))
+
+
+@dataclass
+class RefitRecord:
+    """What a study's refit has done so far (``refit.json``)."""
+
+    study: str
+    budget: str
+    runs: list[RefitRun] = field(default_factory=list)
+    baselines: dict[str, dict[str, float]] = field(default_factory=dict)  # name -> variable
+    linear: str = ""  # the linear map's ridge(s)
+
+    def done(self, trial: int, seed: int) -> bool:
+        return any(r.trial == trial and r.seed == seed for r in self.runs)
+
+    def of_trial(self, trial: int) -> list[RefitRun]:
+        return sorted((r for r in self.runs if r.trial == trial), key=lambda r: r.seed)
+
+    def choose(self, trial: int | None = None, seed: int | None = None) -> RefitRun:
+        """The refit model to use: the seed with the lowest validation loss of the best
+        configuration (the lowest mean validation loss over its seeds), unless given."""
+        runs = self.runs if trial is None else self.of_trial(trial)
+        if not runs:
+            raise NowcastError(f"study '{self.study}': no refit model of trial {trial}")
+        if trial is None:
+            trials = {r.trial for r in runs}
+            trial = min(trials, key=lambda t: np.mean([r.val_loss for r in self.of_trial(t)]))
+            runs = self.of_trial(trial)
+        if seed is not None:
+            runs = [r for r in runs if r.seed == seed]
+            if not runs:
+                raise NowcastError(f"study '{self.study}': trial {trial} has no refit seed {seed}")
+        return min(runs, key=lambda r: r.val_loss)
+
+    def table(self, trial: int) -> pd.DataFrame:
+        """Test NRMSE per variable: the refit model (mean and spread over seeds), the tuned
+        linear map and persistence; the last row is the mean over variables."""
+        runs = self.of_trial(trial)
+        scores = pd.DataFrame([r.test_nrmse for r in runs]).T  # variables x seeds
+        scores.loc["mean"] = scores.mean(axis=0)
+        frame = pd.DataFrame(
+            {
+                "refit mean": scores.mean(axis=1),
+                "refit std": scores.std(axis=1, ddof=1) if len(runs) > 1 else np.nan,
+                **{name: pd.Series(values) for name, values in self.baselines.items()},
+            }
+        )
+        for name in self.baselines:
+            frame.loc["mean", name] = np.nanmean(list(self.baselines[name].values()))
+        frame.attrs["seeds"] = [r.seed for r in runs]
+        return frame
+
+    def save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        temporary = path.with_name(path.name + ".tmp")
+        temporary.write_text(json.dumps(asdict(self), indent=1) + "\n")
+        os.replace(temporary, path)  # a kill never leaves half a record
+
+    @classmethod
+    def load(cls, path: Path) -> RefitRecord:
+        raw = json.loads(path.read_text())
+        raw["runs"] = [RefitRun(**run) for run in raw["runs"]]
+        return cls(**raw)
+
+
+@dataclass
+class RefitResult:
+    """What :func:`refit_study` returns: the record, its path and the tables it wrote."""
+
+    record: RefitRecord
+    path: Path
+    tables: dict[int, pd.DataFrame]  # trial -> RefitRecord.table
+    trained: int  # seeds trained by this call (the rest were done before)
+
+
+def run_folder(study: optuna.Study) -> Path:
+    """A study's run folder: where its trials' checkpoints were written."""
+    for trial in study.get_trials(deepcopy=False):
+        path = trial.user_attrs.get("checkpoint")
+        if path:
+            return Path(path).parent.parent  # <run folder>/checkpoints/trial-N.safetensors
+    raise NowcastError(f"study '{study.study_name}' has no trial with a checkpoint yet")
+
+
+def refit_record(study: optuna.Study) -> RefitRecord | None:
+    """The study's refit record, or None before any refit."""
+    path = study.user_attrs.get(REFIT_ATTRIBUTE)
+    return RefitRecord.load(Path(path)) if path and Path(path).is_file() else None
+
+
+def best_trials(study: optuna.Study, top: int) -> list[optuna.trial.FrozenTrial]:
+    """The ``top`` complete trials with the lowest validation loss."""
+    complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+    if not complete:
+        raise NowcastError(f"study '{study.study_name}' has no complete trial yet")
+    return sorted(complete, key=lambda t: t.value)[:top]
+
+
+def trial_config(trial: optuna.trial.FrozenTrial) -> RunConfig:
+    """The run config a trial trained with, read from its checkpoint."""
+    path = Path(trial.user_attrs.get("checkpoint", ""))
+    if not path.is_file():
+        raise NowcastError(
+            f"trial {trial.number}: no checkpoint file (a study keeps only its keep_best best "
+            "checkpoints; ask for fewer with --top)"
+        )
+    return load_checkpoint(path).config
+
+
+def refit_study(
+    study: optuna.Study,
+    top: int = 1,
+    seeds: int = 1,
+    budget: str = "paper",
+    progress: bool = True,
+) -> RefitResult:
+    """Retrain the best ``top`` configurations at ``budget`` with seeds 0 .. ``seeds`` - 1.
+
+    Resumable: seeds already in the record are not trained again.
+    """
+    folder = run_folder(study) / "refit"
+    path = folder / "refit.json"
+    record = RefitRecord.load(path) if path.is_file() else RefitRecord(study.study_name, budget)
+    if record.budget != budget:
+        raise NowcastError(
+            f"{path}: refit at budget '{record.budget}', not '{budget}'; delete it to start over"
+        )
+    study.set_user_attr(REFIT_ATTRIBUTE, str(path))
+    chosen = best_trials(study, top)
+    configs = {t.number: BUDGETS[budget].apply(trial_config(t)) for t in chosen}
+    pending = [(t, s) for t in configs for s in range(seeds) if not record.done(t, s)]
+    prepared: dict[str, PreparedData] = {}
+    trained = 0
+    with tqdm(total=len(pending), unit="model", desc="refit", disable=not progress) as bar:
+        for number, seed in pending:
+            config = configs[number].replace("training", seed=seed)
+            data = _data(prepared, config)
+            bar.set_description(f"refit trial {number} seed {seed}")
+            result = train(config, data, progress=False, callbacks=[_EpochPostfix(bar)])
+            table = nrmse_table(
+                result.model, data, parts=("test",), linear_ridge=config.baselines.linear_ridge
+            )
+            checkpoint = save_checkpoint(
+                folder / f"trial-{number}-seed-{seed}.safetensors",
+                result.model,
+                config,
+                data.describe(),
+                {
+                    "study": study.study_name,
+                    "trial": number,
+                    "refit_seed": seed,
+                    "budget": budget,
+                    "best_val_loss": result.best_val_loss,
+                    "epochs": result.epochs,
+                    "linear_baseline": table.attrs["linear"],
+                },
+            )
+            columns = table.drop(index="mean")
+            record.runs.append(
+                RefitRun(
+                    trial=number,
+                    seed=seed,
+                    checkpoint=str(checkpoint),
+                    val_loss=result.best_val_loss,
+                    epochs=result.epochs,
+                    seconds=round(result.seconds, 1),
+                    test_nrmse=columns.iloc[:, 0].astype(float).to_dict(),
+                )
+            )
+            record.baselines = {
+                name: columns[("test", name)].astype(float).to_dict()
+                for name in ("linear", "persistence")
+            }
+            record.linear = table.attrs["linear"]
+            record.save(path)
+            trained += 1
+            bar.update()
+    tables = {}
+    for number in configs:
+        if record.of_trial(number):
+            tables[number] = record.table(number)
+            tables[number].to_csv(folder / f"trial-{number}-test-nrmse.csv")
+    return RefitResult(record, path, tables, trained)
+
+
+def _data(prepared: dict[str, PreparedData], config: RunConfig) -> PreparedData:
+    key = repr(config.data)
+    if key not in prepared:
+        prepared[key] = prepare_data(config.data)
+    return prepared[key]
+
+
+class _EpochPostfix(pl.Callback):
+    """Shows the epoch and validation loss of the model being trained on the progress bar."""
+
+    def __init__(self, bar: tqdm) -> None:
+        self.bar = bar
+
+    def on_validation_end(self, trainer: pl.Trainer, module: pl.LightningModule) -> None:
+        loss = trainer.callback_metrics.get("val_loss")
+        if loss is not None and not trainer.sanity_checking:
+            self.bar.set_postfix(epoch=trainer.current_epoch + 1, val_loss=f"{float(loss):.5f}")
+
+
+def describe(record: RefitRecord, run: RefitRun) -> str:
+    """One line naming the refit model a command took."""
+    return (
+        f"refit model of trial {run.trial}, seed {run.seed} ({record.budget} budget, "
+        f"{run.epochs} epochs, validation loss {run.val_loss:.5f}): {run.checkpoint}"
+    )

@@ -1,0 +1,60 @@
+"""score: a saved model on other records, every window, next to its own baselines."""
+
+import numpy as np
+import pytest
+from conftest import make_runs
+from test_cli import write_records_config, write_runs
+
+from hpo_nowcast.cli import main
+from hpo_nowcast.config import load_config
+from hpo_nowcast.errors import RecordError
+from hpo_nowcast.scoring import score_model
+
+
+def test_a_model_is_scored_on_every_window_of_other_records(tmp_path, capsys):
+    write_runs(tmp_path / "runs")
+    config = write_records_config(tmp_path / "run.yaml")
+    out = tmp_path / "out"
+    assert main(["train", "--config", str(config), "--out", str(out), "--no-progress"]) == 0
+    other = tmp_path / "other"
+    other.mkdir()
+    for record in make_runs(n_runs=2, samples=600, seed=7):  # another sea, 10 Hz -> 5 Hz
+        t = np.arange(len(record.values)) / record.rate_hz
+        np.savetxt(
+            other / f"{record.name}.csv",
+            np.column_stack([t, record.values]),
+            delimiter=",",
+            header="time,a,b,c",
+            comments="",
+        )
+    records = write_records_config(tmp_path / "other.yaml", folder="other")
+    result = score_model(out / "model.safetensors", load_config(records).data)
+    assert result.runs == ("run1", "run2")
+    assert result.windows == 2 * (300 - 15 + 1)  # every window of both runs, no split
+    assert list(result.table.columns) == ["model", "linear", "persistence"]
+    assert result.table.notna().all().all() and "ridge" in result.linear
+    capsys.readouterr()
+    csv = tmp_path / "score.csv"
+    arguments = ["--model", str(out / "model.safetensors"), "--config", str(records)]
+    assert main(["score", *arguments, "--out", str(csv)]) == 0
+    assert "every one scored" in capsys.readouterr().out and csv.is_file()
+    assert main(["score", "--config", str(records)]) == 2
+    assert "--model PATH or --study NAME" in capsys.readouterr().err
+
+
+def test_other_records_must_carry_the_models_variables(tmp_path):
+    write_runs(tmp_path / "runs")
+    config = write_records_config(tmp_path / "run.yaml")
+    out = tmp_path / "out"
+    assert main(["train", "--config", str(config), "--out", str(out), "--no-progress"]) == 0
+    other = tmp_path / "two"
+    other.mkdir()
+    t = np.arange(300) / 10.0
+    np.savetxt(
+        other / "r.csv", np.column_stack([t, t, t]), delimiter=",", header="time,a,b", comments=""
+    )
+    with pytest.raises(RecordError, match="unknown variable .c."):
+        score_model(
+            out / "model.safetensors",
+            load_config(write_records_config(tmp_path / "two.yaml", folder="two")).data,
+        )
