@@ -2,12 +2,23 @@
 
 The embedded storage is one SQLite file for all studies (``studies/runs/studies.db``), which
 ``optuna-dashboard`` opens as it is. It runs in WAL mode with a busy timeout, so concurrent
-writers wait instead of failing, and with Optuna's heartbeat, so a trial left RUNNING by a
-dead worker is failed as stale and retried (Optuna's journal file storage has no heartbeat).
-A server URL (``postgresql://...``) uses the same code.
+writers wait instead of failing, with transactions that take the write lock as they begin,
+so two processes never take the same enqueued trial, and with Optuna's heartbeat, so a trial
+left RUNNING by a dead worker is failed as stale and retried (Optuna's journal file storage
+has no heartbeat). A server URL (``postgresql://...``) uses the same code.
+
+A grid point runs exactly once, however many processes join the study and whenever they do.
+Each process enqueues the points no trial has visited and runs until none is waiting. A grid
+trial runs its point only if no other trial has done that point and no other live copy of it
+(waiting or running) has a lower number; otherwise it ends at once as PRUNED, marked
+``skipped``, and counts for nothing. Trial numbers never change and a finished trial never
+becomes live again, so of two copies enqueued by two processes exactly one runs; another
+only after that run failed without counting (interrupted, or stale and so retried).
 
 A study records a fingerprint of its data, model and training config, study definition and
 budget, and refuses to resume when any of them changed: its trials would not be comparable.
+What changes no trial's result is left out: where the records lie (their content counts),
+the torch thread count, how many checkpoints are kept, the baselines' settings.
 """
 
 from __future__ import annotations
@@ -28,6 +39,7 @@ from typing import Any
 import numpy as np
 import optuna
 import pandas as pd
+import sqlalchemy
 import torch
 
 from hpo_nowcast.checkpoint import save_checkpoint
@@ -64,7 +76,11 @@ _FINISHED = (
 )
 HEARTBEAT_SECONDS = 30
 GRACE_SECONDS = 120
+STALE_RETRIES = 3  # runs of a point again after its worker died; then the point is given up
 _FINGERPRINT = "fingerprint"
+_SKIPPED = "skipped"  # user attr of a grid trial that ran nothing, and why
+_LIVE = (optuna.trial.TrialState.RUNNING, optuna.trial.TrialState.WAITING)
+_TRIAL_SECTIONS = ("data", "model", "training")  # the config a trial's result depends on
 
 
 class TrialDiverged(Exception):
@@ -92,10 +108,20 @@ class StudyPlan:
             windows = data.part(name)
             for tensor in (windows.series_in, windows.series_out, windows.starts):
                 digest.update(tensor.numpy().tobytes())
+        # Only what a trial's result depends on: the same records reached by another path
+        # (the digest covers their content), another thread count, other kept checkpoints
+        # or other baselines give the same trials.
+        config = {k: v for k, v in self.config.to_dict().items() if k in _TRIAL_SECTIONS}
+        if config["data"]["records"] is not None:
+            for key in ("files", "folder"):
+                del config["data"]["records"][key]
+        del config["training"]["threads"]
+        definition = self.definition.to_dict()
+        del definition["keep_best"]
         payload = {
             "data": digest.hexdigest(),
-            "config": self.config.to_dict(),
-            "definition": self.definition.to_dict(),
+            "config": config,
+            "definition": definition,
             "sampler": self.sampler,
             "budget": self.budget.__dict__,
         }
@@ -198,17 +224,41 @@ def open_storage(url: str) -> optuna.storages.RDBStorage:
     """Optuna's RDB storage with heartbeat and retry of stale trials."""
     engine_kwargs = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {}
     try:
-        return optuna.storages.RDBStorage(
+        storage = optuna.storages.RDBStorage(
             url,
             engine_kwargs=engine_kwargs,
             heartbeat_interval=HEARTBEAT_SECONDS,
             grace_period=GRACE_SECONDS,
             heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(
-                max_retry=3
+                max_retry=STALE_RETRIES
             ),
         )
     except Exception as error:  # SQLAlchemy raises many types for a bad URL or server
         raise ConfigError(f"storage {url}: cannot open ({error})") from None
+    if url.startswith("sqlite"):
+        _begin_immediate(storage.engine)
+    return storage
+
+
+def _begin_immediate(engine: sqlalchemy.Engine) -> None:
+    """Make each transaction on this SQLite engine take the write lock as it begins.
+
+    Optuna takes an enqueued trial by reading that it is WAITING and then writing RUNNING,
+    with SELECT ... FOR UPDATE to keep two processes from taking the same one. SQLite ignores
+    FOR UPDATE (Optuna's FAQ says so), so two processes could run one trial. BEGIN IMMEDIATE
+    makes the read and the write one step; readers elsewhere (the dashboard) are not blocked
+    in WAL mode. This is SQLAlchemy's recipe for pysqlite transactions.
+    """
+
+    @sqlalchemy.event.listens_for(engine, "connect")
+    def _no_implicit_begin(dbapi_connection: Any, record: Any) -> None:
+        dbapi_connection.isolation_level = None  # pysqlite would BEGIN only before a write
+
+    @sqlalchemy.event.listens_for(engine, "begin")
+    def _begin(connection: sqlalchemy.Connection) -> None:
+        connection.exec_driver_sql("BEGIN IMMEDIATE")
+
+    engine.dispose()  # connections pooled while Optuna set up the storage had no hook
 
 
 def open_study(plan: StudyPlan, data: PreparedData) -> optuna.Study:
@@ -240,11 +290,12 @@ def open_study(plan: StudyPlan, data: PreparedData) -> optuna.Study:
 def enqueue_missing_grid_points(study: optuna.Study, definition: StudyDefinition) -> int:
     """Enqueue each grid point no trial has visited yet; returns how many were enqueued.
 
-    Any trial with a point's parameters, whatever its state, counts as a visit: a diverged
-    trial (FAIL) is not run again; a stale one is retried by the storage's callback.
+    A diverged trial, or one whose worker died more often than the storage retries it, is a
+    visit: it is not run again. An interrupted trial, or a stale one before its retry (the
+    storage's callback enqueues that), is no visit; nor is a skipped one.
     """
     trials = study.get_trials(deepcopy=False)
-    seen = {_key(t.params or t.system_attrs.get("fixed_params", {})) for t in trials if _visited(t)}
+    seen = {_point(t) for t in trials if _visited(t)}
     missing = [p for p in definition.grid() if _key(p) not in seen]
     for point in missing:
         study.enqueue_trial(point)  # skip_if_exists would also skip interrupted points
@@ -252,21 +303,86 @@ def enqueue_missing_grid_points(study: optuna.Study, definition: StudyDefinition
 
 
 def _done(trial: optuna.trial.FrozenTrial) -> bool:
-    """Finished for good: complete, pruned, or failed by divergence (not interrupted or stale)."""
+    """Finished for good: complete, pruned, or failed for a reason (not interrupted or stale)."""
+    if _SKIPPED in trial.user_attrs:
+        return False
     state = trial.state
     return state in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED) or (
-        state == optuna.trial.TrialState.FAIL and "fail_reason" in trial.user_attrs
+        state == optuna.trial.TrialState.FAIL and fail_reason(trial) is not None
     )
+
+
+def fail_reason(trial: optuna.trial.FrozenTrial) -> str | None:
+    """Why a FAIL trial counts as done: divergence, or a worker that kept dying; else None.
+
+    A trial whose worker dies is failed as stale and enqueued again by the storage's callback,
+    which lists the failed runs in the ``retry_history`` system attr; after STALE_RETRIES
+    retries it enqueues nothing more, and the last run stays FAIL with no reason of ours.
+    """
+    if trial.state != optuna.trial.TrialState.FAIL:
+        return None
+    if "fail_reason" in trial.user_attrs:
+        return trial.user_attrs["fail_reason"]
+    retried = len(trial.system_attrs.get("retry_history", ()))
+    if retried >= STALE_RETRIES and not trial.user_attrs.get("interrupted"):
+        return f"stale {retried + 1} times: its worker died each time (given up)"
+    return None
 
 
 def _visited(trial: optuna.trial.FrozenTrial) -> bool:
     """A grid point is visited by a trial that is done, running or waiting to run."""
-    waiting = (optuna.trial.TrialState.RUNNING, optuna.trial.TrialState.WAITING)
-    return _done(trial) or trial.state in waiting
+    if _SKIPPED in trial.user_attrs:
+        return False
+    return _done(trial) or trial.state in _LIVE
+
+
+def _point(trial: optuna.trial.FrozenTrial) -> tuple | None:
+    """The grid point of a trial; None for a trial that was not enqueued.
+
+    The enqueued parameters come first: a running trial's ``params`` fill in one by one.
+    """
+    params = trial.system_attrs.get("fixed_params") or trial.params
+    return _key(params) if params else None
 
 
 def _key(params: dict[str, Any]) -> tuple:
     return tuple(sorted((k, str(v)) for k, v in params.items()))
+
+
+def run_trial(trial: optuna.Trial, plan: StudyPlan, data: PreparedData) -> float:
+    """One trial of the study: a grid trial first makes sure that its point is its to run."""
+    if plan.sampler == "grid":
+        _claim_grid_point(trial)
+    return objective(trial, plan, data)
+
+
+def _claim_grid_point(trial: optuna.Trial) -> None:
+    """Let a grid trial go on only if its point is its to run; else end it as skipped (PRUNED).
+
+    The rule (see the module's docstring) is read from the storage after Optuna set this trial
+    RUNNING. Of two copies of a point, the higher sees the lower as live or done and yields;
+    the lower yields only to a copy that is done, or to a live one lower still. The runs a
+    stale trial's retry copy continues (its ``retry_history``) are not its rivals.
+    """
+    trials = trial.study.get_trials(deepcopy=False)
+    mine = next(t for t in trials if t.number == trial.number)
+    point = _point(mine)
+    if point is None:  # the queue ran dry between our look and Optuna's ask
+        trial.study.stop()
+        _skip(trial, "no grid point was waiting")
+    retried = set(mine.system_attrs.get("retry_history", ()))
+    for other in trials:
+        if other.number == mine.number or other.number in retried or _SKIPPED in other.user_attrs:
+            continue
+        if _point(other) != point:
+            continue
+        if _done(other) or (other.state in _LIVE and other.number < mine.number):
+            _skip(trial, f"a duplicate of trial {other.number}")
+
+
+def _skip(trial: optuna.Trial, why: str) -> None:
+    trial.set_user_attr(_SKIPPED, why)
+    raise optuna.TrialPruned(why)
 
 
 def objective(trial: optuna.Trial, plan: StudyPlan, data: PreparedData) -> float:
@@ -333,8 +449,9 @@ def run_study(
     """Run (or resume) a study: the grid's missing points, or ``n_trials`` sampled trials.
 
     With ``jobs`` > 1 the trials run in that many worker processes of one torch thread each,
-    on the same storage; the grid's points are enqueued first and the workers' shares add up
-    to exactly the waiting points, so none runs twice and none is sampled outside the grid.
+    on the same storage. The grid's points are enqueued first; without ``n_trials`` each
+    process, and each other command that joins, runs until no point is waiting, and a copy
+    of a point that another trial holds is skipped (see the module's docstring).
     """
     study = open_study(plan, data)
     # Trials a dead worker left RUNNING fail as stale now, and the storage's retry callback
@@ -343,15 +460,20 @@ def run_study(
     count = trials_to_run(study, plan, n_trials)
     if count == 0:
         return study
+    # None: until no grid point is waiting, as other processes may take some of them.
+    limit = None if plan.sampler == "grid" and n_trials is None else count
     if jobs == 1:
-        _optimize(study, plan, data, count, timeout, progress)
+        _optimize(study, plan, data, limit, timeout, progress)
         return study
-    shares = [count // jobs + (1 if i < count % jobs else 0) for i in range(jobs)]
+    jobs = min(jobs, count)
+    if limit is None:
+        shares = [None] * jobs
+    else:
+        shares = [limit // jobs + (1 if i < limit % jobs else 0) for i in range(jobs)]
     context = multiprocessing.get_context("spawn")
     workers = [
         context.Process(target=_worker, args=(plan, data, share, timeout, index))
         for index, share in enumerate(shares)
-        if share
     ]
     for worker in workers:
         worker.start()
@@ -376,7 +498,7 @@ def trials_to_run(study: optuna.Study, plan: StudyPlan, n_trials: int | None) ->
 
 
 def _worker(
-    plan: StudyPlan, data: PreparedData, n_trials: int, timeout: float | None, index: int
+    plan: StudyPlan, data: PreparedData, n_trials: int | None, timeout: float | None, index: int
 ) -> None:
     torch.set_num_threads(1)
     logging.basicConfig(level=logging.INFO, format=f"worker {index} %(levelname)s: %(message)s")
@@ -397,34 +519,51 @@ def _optimize(
     study: optuna.Study,
     plan: StudyPlan,
     data: PreparedData,
-    n_trials: int,
+    n_trials: int | None,
     timeout: float | None,
     progress: bool,
 ) -> None:
+    """Run ``n_trials`` trials here; the grid: that many points, or (None) until none waits."""
     started = time.perf_counter()
+    grid = plan.sampler == "grid"
+    if grid and not _waiting(study):
+        return  # with nothing enqueued, Optuna would sample a point of its own
+    ran = 0
+    asked = None if grid else n_trials  # skipped grid trials count for nothing
 
     def after_trial(study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
-        keep_best_checkpoints(study, plan.definition.keep_best)
-        best = study.best_value if _has_complete(study) else float("nan")
-        _logger.info(
-            "trial %d %s value=%s params=%s (best so far %.5f, %.0f s)",
-            trial.number,
-            trial.state.name,
-            trial.value,
-            trial.params,
-            best,
-            time.perf_counter() - started,
-        )
+        nonlocal ran
+        if _SKIPPED in trial.user_attrs:
+            _logger.info("trial %d skipped: %s", trial.number, trial.user_attrs[_SKIPPED])
+        else:
+            ran += 1
+            keep_best_checkpoints(study, plan.definition.keep_best)
+            best = study.best_value if _has_complete(study) else float("nan")
+            _logger.info(
+                "trial %d %s value=%s params=%s (best so far %.5f, %.0f s)",
+                trial.number,
+                trial.state.name,
+                trial.value,
+                trial.params,
+                best,
+                time.perf_counter() - started,
+            )
+        if grid and (ran == n_trials or not _waiting(study)):
+            study.stop()
 
     study.optimize(
-        lambda trial: objective(trial, plan, data),
-        n_trials=n_trials,
+        lambda trial: run_trial(trial, plan, data),
+        n_trials=asked,
         timeout=timeout,
         catch=(TrialDiverged,),
         callbacks=[after_trial],
-        show_progress_bar=progress,
+        show_progress_bar=progress and (asked is not None or timeout is not None),
         gc_after_trial=True,
     )
+
+
+def _waiting(study: optuna.Study) -> bool:
+    return bool(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.WAITING,)))
 
 
 def _has_complete(study: optuna.Study) -> bool:
@@ -432,10 +571,15 @@ def _has_complete(study: optuna.Study) -> bool:
 
 
 def trials_table(study: optuna.Study) -> pd.DataFrame:
-    """One row per trial: parameters, state, validation loss, mean NRMSE, epochs, seconds."""
+    """One row per trial: parameters, state, validation loss, mean NRMSE, epochs, seconds.
+
+    Skipped grid trials ran nothing and are left out; a FAIL trial that is done says why.
+    """
     rows = []
     shown = (*_FINISHED, optuna.trial.TrialState.RUNNING)
     for t in study.get_trials(deepcopy=False, states=shown):
+        if _SKIPPED in t.user_attrs:
+            continue
         rows.append(
             {
                 "trial": t.number,
@@ -445,6 +589,7 @@ def trials_table(study: optuna.Study) -> pd.DataFrame:
                 "val_nrmse_mean": t.user_attrs.get("val_nrmse_mean"),
                 "epochs": t.user_attrs.get("epochs"),
                 "seconds": t.user_attrs.get("train_seconds"),
+                "reason": fail_reason(t),
             }
         )
     return pd.DataFrame(rows)

@@ -170,6 +170,46 @@ def test_a_changed_config_refuses_to_resume(tmp_path, tiny_config, data, runs):
         )
 
 
+def test_a_study_resumes_from_moved_records_and_with_another_thread_count(tmp_path):
+    import dataclasses
+    import shutil
+
+    from test_cli import write_records_config, write_runs
+
+    from hpo_nowcast.config import load_config
+
+    write_runs(tmp_path / "records")
+    definition = study_definition_from_dict(
+        {"sampler": "random", "pruner": "none", "space": {"hidden_units": {"low": 4, "high": 8}}}
+    )
+
+    def run(folder, n_trials, threads=1, **plan_changes):
+        path = write_records_config(
+            tmp_path / "run.yaml",
+            folder=str(folder),
+            training=f"{{batch_size: 64, threads: {threads}}}",
+        )
+        config = load_config(path)
+        plan = dataclasses.replace(plan_for(tmp_path, config, "random", definition), **plan_changes)
+        return run_study(plan, prepare_data(config.data), n_trials, None, progress=False)
+
+    run(tmp_path / "records", 1)
+    moved = tmp_path / "elsewhere" / "the-same-records"
+    moved.parent.mkdir()
+    shutil.move(tmp_path / "records", moved)
+    assert len(run(moved, 2).trials) == 2  # the same data by another path: resumed
+    assert len(run(moved, 3, threads=2).trials) == 3
+    fewer_kept = dataclasses.replace(definition, keep_best=1)
+    assert len(run(moved, 4, definition=fewer_kept).trials) == 4
+    with pytest.raises(ConfigError, match="would not be comparable"):
+        run(moved, 5, budget=dataclasses.replace(TINY_BUDGET, max_epochs=3))
+    wider = dataclasses.replace(
+        definition, space=(dataclasses.replace(definition.space[0], high=9),)
+    )
+    with pytest.raises(ConfigError, match="would not be comparable"):
+        run(moved, 5, definition=wider)
+
+
 def test_budgets_describe_themselves():
     assert "at most 12 epochs" in BUDGETS["quick"].describe()
     assert BUDGETS["paper"].max_epochs == 1000 and BUDGETS["paper"].train_stride == 1
