@@ -155,7 +155,7 @@ def main() -> None:
     filters.to_csv(out / "resampling-filters.csv", index=False, float_format="%.4g")
     print(filters.to_markdown(index=False, floatfmt=".4g"))
     records = records_at_50hz_table()
-    records.to_csv(out / "resampling-50hz.csv", index=False, float_format="%.5g")
+    records.to_csv(out / "resampling-50hz.csv", index=False, float_format="%.4f")
     print(records.to_markdown(index=False, floatfmt=".4f"))
 
 

@@ -85,10 +85,10 @@ class LinearBaseline:
         """The ridge(s) used, for the tables that show this baseline."""
         if self.ridges is None:
             return f"ridge {self.ridge}"
-        values = np.unique(self.ridges)
-        chosen = "chosen on validation: " if self.ridge == "auto" else ""
+        low, high = float(self.ridges.min()), float(self.ridges.max())
+        chosen = "chosen on validation " if self.ridge == "auto" else ""
         return f"ridge {chosen}" + (
-            f"{values[0]:g}" if len(values) == 1 else ", ".join(f"{r:g}" for r in self.ridges)
+            f"{low:g}" if low == high else f"per variable, {low:g} to {high:g}"
         )
 
 

@@ -1,0 +1,32 @@
+"""The README's measured tables are the files the benchmarks and commands wrote, not retyped."""
+
+import importlib.util
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _generator():
+    spec = importlib.util.spec_from_file_location(
+        "readme_tables", ROOT / "benchmarks" / "readme_tables.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_readme_tables_equal_their_files():
+    generator = _generator()
+    text = (ROOT / "README.md").read_text()
+    assert generator.BLOCK.search(text), "the README includes no generated table"
+    assert generator.render(text) == text, "run: python benchmarks/readme_tables.py"
+
+
+def test_a_csv_becomes_a_markdown_table_with_its_cells_as_written(tmp_path):
+    generator = _generator()
+    (tmp_path / "t.csv").write_text("a,b\n0.0100,x y\n")
+    text = "before\n<!-- table: t.csv -->\nold\n<!-- end table -->\nafter\n"
+    assert generator.render(text, tmp_path) == (
+        "before\n<!-- table: t.csv -->\n| a | b |\n|---|---|\n| 0.0100 | x y |\n"
+        "<!-- end table -->\nafter\n"
+    )
