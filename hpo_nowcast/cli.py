@@ -214,9 +214,22 @@ def cmd_study(args: argparse.Namespace) -> int:
         blank = table.astype(object).where(table.notna(), None)
         print(blank.to_markdown(index=False, floatfmt=".5g", missingval=""))
     finished = [t for t in study.trials if t.state.name == "COMPLETE"]
+    baselines = study.user_attrs.get("baselines", {})
     if finished:
         best = study.best_trial
         print(f"best trial {best.number}: validation loss {best.value:.5f}, {best.params}")
+    if baselines:
+        held = baselines["persistence"]
+        print(
+            f"baselines on the same validation windows: linear map {baselines['linear']:.5f} "
+            f"({baselines['linear_ridge']}), persistence "
+            + ("n/a" if held is None else f"{held:.5f}")
+        )
+    if finished:
+        print(
+            f"next: hpo-nowcast refit --study {plan.name} --seeds 3 (the best trial trained "
+            f"at the full budget: the study's final model), then evaluate and export"
+        )
     from hpo_nowcast.study import artifact_folder
 
     print(

@@ -39,16 +39,22 @@ class RunHistory:
     study: str
     values: tuple[float, ...]  # per trial in trial order; NaN for pruned or failed trials
     cpu_seconds: float
+    linear: float | None = None  # the tuned linear map's value of the objective
 
     @classmethod
     def of(cls, study: optuna.Study, sampler: str, space: str, seed: int) -> RunHistory:
-        trials = [t for t in study.get_trials(deepcopy=False) if t.state.is_finished()]
+        trials = [
+            t
+            for t in study.get_trials(deepcopy=False)
+            if t.state.is_finished() and "skipped" not in t.user_attrs  # grid duplicates
+        ]
         trials.sort(key=lambda t: t.number)
         values = tuple(
             t.value if t.state == optuna.trial.TrialState.COMPLETE else math.nan for t in trials
         )
         cpu = sum(float(t.user_attrs.get("cpu_seconds", 0.0)) for t in trials)
-        return cls(sampler, space, seed, study.study_name, values, cpu)
+        linear = study.user_attrs.get("baselines", {}).get("linear")
+        return cls(sampler, space, seed, study.study_name, values, cpu, linear)
 
     def best_so_far(self) -> np.ndarray:
         values = np.array(self.values, dtype=float)
@@ -251,6 +257,9 @@ def plot_histories(histories: list[RunHistory], path: Path, within: int = 24) ->
             label="paper's grid (fixed order)",
         )
         axis.axhline(target, color="black", linestyle=":", linewidth=1)
+        linear = next((h.linear for h in histories if h.linear is not None), None)
+        if linear is not None:
+            axis.axhline(linear, color="tab:red", linewidth=1.2, label="tuned linear map")
         axis.axvline(within, color="gray", linestyle="--", linewidth=0.8)
         axis.set_yscale("log")
         axis.set_xlabel("trial")

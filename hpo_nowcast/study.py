@@ -42,6 +42,7 @@ import pandas as pd
 import sqlalchemy
 import torch
 
+from hpo_nowcast.baselines import linear_baseline, persistence
 from hpo_nowcast.checkpoint import save_checkpoint
 from hpo_nowcast.config import RunConfig
 from hpo_nowcast.errors import ConfigError
@@ -78,6 +79,7 @@ HEARTBEAT_SECONDS = 30
 GRACE_SECONDS = 120
 STALE_RETRIES = 3  # runs of a point again after its worker died; then the point is given up
 _FINGERPRINT = "fingerprint"
+BASELINES = "baselines"  # study user attr: the baselines' value of the objective
 _SKIPPED = "skipped"  # user attr of a grid trial that ran nothing, and why
 _LIVE = (optuna.trial.TrialState.RUNNING, optuna.trial.TrialState.WAITING)
 _TRIAL_SECTIONS = ("data", "model", "training")  # the config a trial's result depends on
@@ -137,6 +139,13 @@ def study_name(cell: str, sampler: str, budget: str, seed: int = 0, space: str =
     )
 
 
+def space_label_of(space: Path) -> str:
+    """How a default study name tells a space that is not the paper's: ``wide-space.yaml``
+    gives ``wide``; the paper's own definitions give nothing."""
+    label = space.stem.removesuffix("-space").removesuffix("-grid")
+    return "" if label == "paper" else label
+
+
 def plan_study(
     config: RunConfig,
     cell: str,
@@ -165,7 +174,7 @@ def plan_study(
     if sampler == "grid" and definition.sampler != "grid":
         raise ConfigError(f"{space}: not a grid definition (sampler: {definition.sampler})")
     definition = dataclasses.replace(definition, sampler=sampler)
-    name = name or study_name(cell, sampler, budget, seed, space_label)
+    name = name or study_name(cell, sampler, budget, seed, space_label or space_label_of(space))
     runs = STUDIES / "runs"
     return StudyPlan(
         name,
@@ -273,6 +282,8 @@ def open_study(plan: StudyPlan, data: PreparedData) -> optuna.Study:
     )
     recorded = study.user_attrs.get(_FINGERPRINT)
     fingerprint = plan.fingerprint(data)
+    if BASELINES not in study.user_attrs:
+        study.set_user_attr(BASELINES, baseline_objectives(data, plan.config))
     if recorded is None:
         study.set_user_attr(_FINGERPRINT, fingerprint)
         study.set_user_attr("sampler", plan.sampler)
@@ -285,6 +296,18 @@ def open_study(plan: StudyPlan, data: PreparedData) -> optuna.Study:
             "settings it was started with"
         )
     return study
+
+
+def baseline_objectives(data: PreparedData, config: RunConfig) -> dict[str, Any]:
+    """The trials' objective (MSE on the scaled validation windows the trials use) of the
+    tuned linear map and of persistence, so every study result stands next to them."""
+    x, y = data.validation.tensors()
+    linear = linear_baseline(data, config.baselines.linear_ridge)
+    values: dict[str, Any] = {"linear": float(np.mean((linear.predict(x) - y.numpy()) ** 2))}
+    held = persistence(x, data.inputs, data.targets, data.validation.decoder_steps)
+    values["persistence"] = None if held is None else float(np.mean((held - y.numpy()) ** 2))
+    values["linear_ridge"] = linear.describe()
+    return values
 
 
 def enqueue_missing_grid_points(study: optuna.Study, definition: StudyDefinition) -> int:

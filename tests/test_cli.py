@@ -49,12 +49,12 @@ def run_tiny_grid_study(folder: Path, monkeypatch, hidden: tuple[int, ...] = (4,
     write_records_config(
         folder / "run.yaml", folder="records", training="{batch_size: 64, threads: 1}"
     )
-    (folder / "grid.yaml").write_text(
+    (folder / "tiny-grid.yaml").write_text(
         f"sampler: grid\npruner: none\nspace:\n  hidden_units: {{choices: {list(hidden)}}}\n"
     )
-    arguments = ["study", "--sampler", "grid", "--config", "run.yaml", "--space", "grid.yaml"]
+    arguments = ["study", "--sampler", "grid", "--config", "run.yaml", "--space", "tiny-grid.yaml"]
     assert main([*arguments, "--no-progress"]) == 0
-    return "gru-grid-quick"
+    return "gru-grid-quick-tiny"
 
 
 def test_train_from_a_config_of_user_records(tmp_path, capsys):

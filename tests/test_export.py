@@ -254,17 +254,25 @@ def test_cli_export_of_a_study_trial(tmp_path, monkeypatch, capsys):
     from hpo_nowcast.cli import main
 
     run_tiny_grid_study(tmp_path, monkeypatch, hidden=(4,))
-    assert main(["evaluate", "--study", "gru-grid-quick", "--samples", "10", "--no-progress"]) == 0
+    assert (
+        main(["evaluate", "--study", "gru-grid-quick-tiny", "--samples", "10", "--no-progress"])
+        == 0
+    )
     capsys.readouterr()
-    assert main(["export", "--study", "gru-grid-quick", "--format", "export", "--out", "best"]) == 0
+    assert (
+        main(["export", "--study", "gru-grid-quick-tiny", "--format", "export", "--out", "best"])
+        == 0
+    )
     out = capsys.readouterr().out
-    assert "exported trial 0 of gru-grid-quick" in out and "band calibrated" in out
+    assert "exported trial 0 of gru-grid-quick-tiny" in out and "band calibrated" in out
     meta = load_model(Path("best.pt2")).metadata
-    assert meta["provenance"]["study"] == "gru-grid-quick" and meta["calibration"] is not None
-    again = ["export", "--study", "gru-grid-quick", "--format", "export", "--out", "best"]
+    assert meta["provenance"]["study"] == "gru-grid-quick-tiny" and meta["calibration"] is not None
+    again = ["export", "--study", "gru-grid-quick-tiny", "--format", "export", "--out", "best"]
     assert main(again) == 2 and "best.pt2: exists" in capsys.readouterr().err
     assert main([*again, "--overwrite"]) == 0
-    assert main(["export", "--study", "gru-grid-quick", "--trial", "7", "--out", "x.onnx"]) == 2
+    assert (
+        main(["export", "--study", "gru-grid-quick-tiny", "--trial", "7", "--out", "x.onnx"]) == 2
+    )
     assert "no complete trial 7" in capsys.readouterr().err
 
 

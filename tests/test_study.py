@@ -10,7 +10,7 @@ import pytest
 from hpo_nowcast import study as study_module
 from hpo_nowcast.errors import ConfigError
 from hpo_nowcast.search import BUDGETS, Budget, load_study_definition, study_definition_from_dict
-from hpo_nowcast.study import StudyPlan, default_storage_url, run_study
+from hpo_nowcast.study import StudyPlan, default_storage_url, plan_study, run_study
 from hpo_nowcast.windows import prepare_data
 
 STUDIES = Path(__file__).resolve().parents[1] / "studies"
@@ -58,6 +58,17 @@ def test_study_files_load_and_the_wide_space_has_the_hybrid():
         study_definition_from_dict({"space": {"dropout": {"low": 0.0, "high": 0.5}}})
     with pytest.raises(ConfigError, match="space.heads: not a tunable parameter"):
         study_definition_from_dict({"space": {"heads": {"choices": [1]}}})
+
+
+def test_a_default_study_name_tells_a_space_that_is_not_the_papers(tiny_config):
+    wide = plan_study(tiny_config, "gru", "tpe", "quick", space=STUDIES / "wide-space.yaml")
+    paper = plan_study(tiny_config, "gru", "tpe", "quick", space=STUDIES / "paper-space.yaml")
+    grid = plan_study(tiny_config, "gru", "grid", "quick", space=STUDIES / "paper-grid.yaml")
+    assert (wide.name, paper.name, grid.name) == (
+        "gru-tpe-quick-wide",
+        "gru-tpe-quick",
+        "gru-grid-quick",
+    )
 
 
 def test_grid_runs_each_point_once_and_resumes_without_duplicates(tmp_path, tiny_config, data):
@@ -228,7 +239,7 @@ def test_study_command_runs_and_resumes(tmp_path, monkeypatch, capsys):
         model="{hidden_units: 8, skip: linear}",
         training="{batch_size: 64, threads: 1}",
     )
-    (tmp_path / "grid.yaml").write_text(
+    (tmp_path / "tiny-grid.yaml").write_text(
         "sampler: grid\npruner: none\nspace:\n  hidden_units: {choices: [4, 8]}\n"
     )
     args = [
@@ -240,17 +251,24 @@ def test_study_command_runs_and_resumes(tmp_path, monkeypatch, capsys):
         "--config",
         "run.yaml",
         "--space",
-        "grid.yaml",
+        "tiny-grid.yaml",
         "--no-progress",
     ]
     assert main(args) == 0
     out = capsys.readouterr().out
-    assert "study rnn-grid-quick: grid over grid.yaml, budget quick" in out
+    assert "study rnn-grid-quick-tiny: grid over tiny-grid.yaml, budget quick" in out
     assert out.count("| COMPLETE |") == 2 and "optuna-dashboard sqlite:///" in out
+    assert "baselines on the same validation windows: linear map" in out
+    assert "next: hpo-nowcast refit --study rnn-grid-quick-tiny" in out
+    study = optuna.load_study(
+        study_name="rnn-grid-quick-tiny", storage=f"sqlite:///{tmp_path}/studies/runs/studies.db"
+    )
+    baselines = study.user_attrs["baselines"]
+    assert 0 < baselines["linear"] < baselines["persistence"]  # both on the trials' objective
     assert (tmp_path / "studies" / "runs" / "studies.db").is_file()
     from hpo_nowcast.checkpoint import load_checkpoint
 
-    kept = sorted((tmp_path / "studies" / "runs" / "rnn-grid-quick").rglob("*.safetensors"))
+    kept = sorted((tmp_path / "studies" / "runs" / "rnn-grid-quick-tiny").rglob("*.safetensors"))
     assert kept and load_checkpoint(kept[0]).config.model.skip == "none"  # the paper's model
     assert main(args) == 0  # resuming: nothing left to run
     assert capsys.readouterr().out.count("| COMPLETE |") == 2
