@@ -48,6 +48,11 @@ def main() -> None:
     parser.add_argument("--patience", type=int, default=10)
     parser.add_argument("--modes", nargs="+", default=["frozen", "joint"])
     parser.add_argument("--out", default="runs/hybrid_accuracy")
+    parser.add_argument(
+        "--results",
+        default=str(Path(__file__).resolve().parent / "results"),
+        help="where the tables the README takes are written: hybrid-<config stem>.csv",
+    )
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
     logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
@@ -133,6 +138,12 @@ def main() -> None:
     (out / "report.md").write_text(report + "\n")
     per_variable.to_csv(out / "per_variable.csv")
     per_seed.to_csv(out / "per_seed.csv")
+    results = Path(args.results)
+    results.mkdir(parents=True, exist_ok=True)
+    tag = Path(args.config).stem if args.config else "embedded"
+    per_variable.to_csv(results / f"hybrid-{tag}.csv", float_format="%.4f", index_label="variable")
+    per_seed.to_csv(results / f"hybrid-{tag}-seeds.csv", float_format="%.4f", index_label="run")
+    print(f"linear: {linear.describe()}; tables in {results}")
 
 
 if __name__ == "__main__":
