@@ -15,19 +15,26 @@ one run, side by side:
 Next to them, the FLOP bound: the floating-point work of our algorithm divided by this
 machine's measured single-thread GEMM rate on the decoder's matrix shape.
 
-    python benchmarks/nowcast_latency.py [--repeats 300] [--samples 200]
+Last, ``--cold-start`` fresh processes each load the GRU's ``.onnx`` nowcaster and make its
+first forecast (``benchmarks/results/nowcast-cold-start.csv``): the wall time, the peak
+resident memory, and which of torch, Lightning, Optuna and pandas they loaded (none should).
+
+    python benchmarks/nowcast_latency.py [--repeats 300] [--samples 200] [--cold-start 5]
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import subprocess
+import sys
 import tempfile
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import torch
 from torch import nn
 
@@ -141,11 +148,63 @@ def measure(cell: str, S: int, repeats: int, folder: Path) -> list[tuple]:
     return rows
 
 
+COLD_START = """
+import sys, time
+started = time.perf_counter()
+import numpy as np
+from hpo_nowcast import Nowcaster
+nowcaster = Nowcaster.load(sys.argv[1], samples=200, threads=1)
+window = np.zeros((nowcaster.encoder_steps, len(nowcaster.inputs)))
+assert nowcaster.push(window)  # the first forecast
+seconds = time.perf_counter() - started
+heavy = [m for m in ("torch", "lightning", "optuna", "pandas") if m in sys.modules]
+# VmHWM: this process's peak resident memory (getrusage's maxrss would count the parent's
+# memory at fork time)
+status = open("/proc/self/status").read().split("VmHWM:")[1]
+rss = float(status.split()[0]) / 1024
+print(seconds, rss, ",".join(heavy) or "none")
+"""
+
+
+def cold_start(path: Path, repeats: int) -> dict:
+    """A fresh process that loads the model and makes its first forecast: wall time (the
+    interpreter's start included), time from its first import, peak resident memory."""
+    walls, insides, peaks, heavy = [], [], [], ""
+    for _ in range(repeats):
+        started = time.perf_counter()
+        done = subprocess.run(
+            [sys.executable, "-c", COLD_START, str(path)],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        walls.append(time.perf_counter() - started)
+        inside, rss, heavy = done.stdout.split()
+        insides.append(float(inside))
+        peaks.append(float(rss))
+    return {
+        "model": path.name,
+        "wall_s_median": float(np.median(walls)),
+        "wall_s_max": float(np.max(walls)),
+        "from_import_s_median": float(np.median(insides)),
+        "peak_rss_mib_median": float(np.median(peaks)),
+        "training_stack_loaded": heavy,
+        "repeats": repeats,
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=300)
     parser.add_argument("--samples", type=int, default=200)
     parser.add_argument("--cells", nargs="+", default=["rnn", "gru", "lstm"])
+    parser.add_argument(
+        "--cold-start",
+        type=int,
+        default=5,
+        help="fresh processes that load the GRU .onnx and forecast once (0: none)",
+    )
+    parser.add_argument("--results", default=str(Path(__file__).resolve().parent / "results"))
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
     for noisy in ("torch.onnx", "torch.export", "torch._export", "onnxscript"):
@@ -163,6 +222,15 @@ def main() -> None:
         p99_text = "" if p99 is None else f"{p99:.2f}"
         size_text = "" if size is None else f"{size / 1024:.0f} KiB"
         print(f"| {cell} | {label} | {p50:.2f} | {p99_text} | {share:.2f} | {size_text} |")
+    onnx = folder / "gru.onnx"
+    if args.cold_start and onnx.is_file():
+        row = cold_start(onnx, args.cold_start)
+        results = Path(args.results)
+        results.mkdir(parents=True, exist_ok=True)
+        frame = pd.DataFrame([row])
+        frame.to_csv(results / "nowcast-cold-start.csv", index=False, float_format="%.3f")
+        print("\nA fresh process: load the GRU .onnx nowcaster, make its first forecast")
+        print(frame.to_markdown(index=False, floatfmt=".3f"))
 
 
 if __name__ == "__main__":

@@ -33,14 +33,8 @@ from hpo_nowcast.baselines import linear_baseline
 from hpo_nowcast.cli import main as cli
 from hpo_nowcast.config import DataConfig, RecordsConfig
 from hpo_nowcast.metrics import nrmse
-from hpo_nowcast.records import (
-    FILTER_CUTOFF,
-    FILTER_ORDER,
-    MOTION_BAND_HZ,
-    CausalResampler,
-    Record,
-    load_records,
-)
+from hpo_nowcast.records import Record, load_records
+from hpo_nowcast.resampling import FILTER_CUTOFF, FILTER_ORDER, MOTION_BAND_HZ, CausalResampler
 from hpo_nowcast.windows import prepare_data
 
 MODEL_RATE_HZ = 129.2 / 15

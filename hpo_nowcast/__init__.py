@@ -1,58 +1,61 @@
 """hpo-nowcast: Bayesian hyperparameter studies for recurrent seq2seq ship-motion nowcasting.
 
 Data flows one way: records -> windows -> model -> training -> (studies, reports, export).
+
+Names load lazily, each from its module on first use: ``from hpo_nowcast import Nowcaster``
+with an ``.onnx`` model loads no torch, Lightning, Optuna or pandas.
 """
 
-from hpo_nowcast.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from hpo_nowcast.config import (
-    DataConfig,
-    ModelConfig,
-    RecordsConfig,
-    RunConfig,
-    SplitConfig,
-    TrainingConfig,
-    load_config,
-)
-from hpo_nowcast.errors import CheckpointError, ConfigError, NowcastError, RecordError
-from hpo_nowcast.export import export_model, load_model
-from hpo_nowcast.metrics import nrmse
-from hpo_nowcast.model import Seq2Seq
-from hpo_nowcast.nowcaster import Forecast, Nowcaster
-from hpo_nowcast.records import CausalResampler, Record, load_records, read_record
-from hpo_nowcast.training import TrainResult, nrmse_table, train
-from hpo_nowcast.windows import MinMaxScaler, PreparedData, prepare_data
+from __future__ import annotations
 
-__all__ = [
-    "CausalResampler",
-    "Checkpoint",
-    "CheckpointError",
-    "ConfigError",
-    "DataConfig",
-    "Forecast",
-    "MinMaxScaler",
-    "ModelConfig",
-    "NowcastError",
-    "Nowcaster",
-    "PreparedData",
-    "Record",
-    "RecordError",
-    "RecordsConfig",
-    "RunConfig",
-    "Seq2Seq",
-    "SplitConfig",
-    "TrainResult",
-    "TrainingConfig",
-    "export_model",
-    "load_checkpoint",
-    "load_config",
-    "load_model",
-    "load_records",
-    "nrmse",
-    "nrmse_table",
-    "prepare_data",
-    "read_record",
-    "save_checkpoint",
-    "train",
-]
+import importlib
+from typing import Any
 
+#: Each public name and the module that defines it.
+_WHERE = {
+    "Checkpoint": "checkpoint",
+    "load_checkpoint": "checkpoint",
+    "save_checkpoint": "checkpoint",
+    "DataConfig": "config",
+    "ModelConfig": "config",
+    "RecordsConfig": "config",
+    "RunConfig": "config",
+    "SplitConfig": "config",
+    "TrainingConfig": "config",
+    "load_config": "config",
+    "CheckpointError": "errors",
+    "ConfigError": "errors",
+    "NowcastError": "errors",
+    "RecordError": "errors",
+    "export_model": "export",
+    "load_model": "runtime",
+    "nrmse": "metrics",
+    "Seq2Seq": "model",
+    "Forecast": "nowcaster",
+    "Nowcaster": "nowcaster",
+    "CausalResampler": "resampling",
+    "Record": "records",
+    "load_records": "records",
+    "read_record": "records",
+    "TrainResult": "training",
+    "nrmse_table": "training",
+    "train": "training",
+    "MinMaxScaler": "scaling",
+    "PreparedData": "windows",
+    "prepare_data": "windows",
+}
+
+__all__ = sorted(_WHERE)
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module 'hpo_nowcast' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"hpo_nowcast.{_WHERE[name]}"), name)
+    globals()[name] = value  # once loaded, a plain attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_WHERE])

@@ -22,6 +22,7 @@ from safetensors.torch import save_file
 from hpo_nowcast.config import RunConfig, config_from_dict
 from hpo_nowcast.errors import CheckpointError, ConfigError
 from hpo_nowcast.model import Seq2Seq
+from hpo_nowcast.runtime import read_metadata
 from hpo_nowcast.windows import MinMaxScaler
 
 FORMAT = "hpo-nowcast-checkpoint"
@@ -112,26 +113,6 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         raise CheckpointError(f"{path}: inconsistent checkpoint ({error})") from None
     model.eval()
     return Checkpoint(model, config, data, metadata.get("extra", {}))
-
-
-def read_metadata(
-    path: Path, raw: str | None, format_name: str, version: int, kind: str
-) -> dict[str, Any]:
-    """Our JSON metadata of a file, checked for format name and version."""
-    if not raw:
-        raise CheckpointError(f"{path}: not an hpo-nowcast {kind} (no {_KEY} metadata)")
-    try:
-        metadata = json.loads(raw)
-    except json.JSONDecodeError:
-        raise CheckpointError(f"{path}: damaged metadata (not valid JSON)") from None
-    if metadata.get("format") != format_name:
-        raise CheckpointError(f"{path}: not an hpo-nowcast {kind} (format mismatch)")
-    if metadata.get("version") != version:
-        raise CheckpointError(
-            f"{path}: {kind} format version {metadata.get('version')!r}; this hpo-nowcast "
-            f"reads version {version}"
-        )
-    return metadata
 
 
 def _digest(tensors: dict[str, torch.Tensor]) -> str:

@@ -25,7 +25,6 @@ from __future__ import annotations
 import contextlib
 import json
 import zipfile
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,14 +32,21 @@ import numpy as np
 import torch
 from torch import nn
 
-from hpo_nowcast.checkpoint import Checkpoint, load_checkpoint, read_metadata
+from hpo_nowcast.checkpoint import Checkpoint, load_checkpoint
 from hpo_nowcast.errors import CheckpointError
 from hpo_nowcast.model import Seq2Seq
+from hpo_nowcast.runtime import (  # noqa: F401 (load_model, format_of: this module's API too)
+    FORMAT,
+    FORMATS,
+    METADATA_KEY,
+    VERSION,
+    ExportedModel,
+    check_metadata,
+    format_of,
+    load_model,
+)
 
-FORMAT = "hpo-nowcast-export"
-VERSION = 1
-FORMATS = {"ckpt": ".safetensors", "export": ".pt2", "onnx": ".onnx"}
-_EXTRA = "hpo_nowcast.json"
+_EXTRA = METADATA_KEY
 DEFAULT_SAMPLES = 200
 
 
@@ -124,46 +130,11 @@ def example_inputs(model: Seq2Seq, samples: int) -> tuple[torch.Tensor, ...]:
     return (x, *masks.values())
 
 
-def format_of(path: Path) -> str:
-    for kind, suffix in FORMATS.items():
-        if path.name.endswith(suffix):
-            return kind
-    raise CheckpointError(
-        f"{path}: unknown model format (use {', '.join(FORMATS.values())} for {', '.join(FORMATS)})"
-    )
-
-
-@dataclass
-class ExportedModel:
-    """A loaded model of any format: its metadata and its ``run(x, masks)`` function."""
-
-    path: Path
-    kind: str
-    metadata: dict[str, Any]
-    _run: Any
-
-    @property
-    def mask_sizes(self) -> dict[str, int]:
-        return self.metadata["mc_dropout"]["masks"]
-
-    def run(self, x: np.ndarray, masks: dict[str, np.ndarray]) -> np.ndarray:
-        """(S, T', K) scaled realizations for one scaled window x (1, T, D)."""
-        return self._run(np.ascontiguousarray(x, np.float32), masks)
-
-
-def load_model(path: str | Path, threads: int | None = None) -> ExportedModel:
-    """Load an exported model of any format; a foreign or damaged file is a CheckpointError."""
-    path = Path(path)
-    kind = format_of(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such model file")
-    if kind == "ckpt":
-        checkpoint = load_checkpoint(path)
-        metadata = export_metadata(checkpoint, checkpoint.extra.get("provenance", {}))
-        return ExportedModel(path, kind, metadata, _eager_runner(checkpoint.model))
-    if kind == "export":
-        return _load_program(path)
-    return _load_onnx(path, threads)
+def load_checkpoint_model(path: Path) -> ExportedModel:
+    """Our ``.safetensors`` checkpoint, run as the eager model."""
+    checkpoint = load_checkpoint(path)
+    metadata = export_metadata(checkpoint, checkpoint.extra.get("provenance", {}))
+    return ExportedModel(path, "ckpt", metadata, _eager_runner(checkpoint.model))
 
 
 def _eager_runner(model: Seq2Seq):
@@ -201,10 +172,6 @@ def _strict_torch_artifacts():
         serialize.deserialize_torch_artifact = original
 
 
-def _check_metadata(path: Path, raw: str | None) -> dict[str, Any]:
-    return read_metadata(path, raw, FORMAT, VERSION, "model")
-
-
 def _refuse_pickled_payloads(path: Path) -> None:
     """Weights or constants marked ``use_pickle`` would be loaded with an unrestricted
     unpickler by ``torch.export.load``; we write none, so a file with any is refused."""
@@ -228,7 +195,8 @@ def _refuse_pickled_payloads(path: Path) -> None:
                     )
 
 
-def _load_program(path: Path) -> ExportedModel:
+def load_program(path: Path) -> ExportedModel:
+    """A ``.pt2`` program, its pickled payloads refused."""
     if not zipfile.is_zipfile(path):
         raise CheckpointError(f"{path}: not a torch.export program (not a zip archive)")
     _refuse_pickled_payloads(path)
@@ -240,7 +208,7 @@ def _load_program(path: Path) -> ExportedModel:
         raise
     except Exception as error:  # torch raises many types for a damaged archive
         raise CheckpointError(f"{path}: cannot load the exported program ({error})") from None
-    metadata = _check_metadata(path, extra[_EXTRA])
+    metadata = check_metadata(path, extra[_EXTRA])
     module = exported.module()
     names = list(metadata["mc_dropout"]["masks"])
 
@@ -249,30 +217,3 @@ def _load_program(path: Path) -> ExportedModel:
         return module(torch.from_numpy(x), *(torch.from_numpy(masks[n]) for n in names)).numpy()
 
     return ExportedModel(path, "export", metadata, run)
-
-
-def _load_onnx(path: Path, threads: int | None) -> ExportedModel:
-    try:
-        import onnxruntime
-    except ImportError:
-        raise CheckpointError(
-            "onnxruntime is not installed: pip install -c constraints.txt -e '.[onnx]'"
-        ) from None
-    options = onnxruntime.SessionOptions()
-    if threads:
-        options.intra_op_num_threads = threads
-        options.inter_op_num_threads = 1
-    try:
-        session = onnxruntime.InferenceSession(
-            str(path), options, providers=["CPUExecutionProvider"]
-        )
-    except Exception as error:  # onnxruntime raises its own types for a bad file
-        raise CheckpointError(f"{path}: not a valid ONNX model ({error})") from None
-    metadata = _check_metadata(path, session.get_modelmeta().custom_metadata_map.get(_EXTRA))
-    names = list(metadata["mc_dropout"]["masks"])
-
-    def run(x: np.ndarray, masks: dict[str, np.ndarray]) -> np.ndarray:
-        feeds = {"x": x, **{n: np.ascontiguousarray(masks[n], np.float32) for n in names}}
-        return session.run(["realizations"], feeds)[0]
-
-    return ExportedModel(path, "onnx", metadata, run)

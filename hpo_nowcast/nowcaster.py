@@ -11,7 +11,7 @@ model-rate sample gives a forecast of every target for the decoder's steps: the 
 model's calibration, where it has one), in physical units, with time stamps.
 
 With a calibrated model whose targets are among its inputs, the band also adapts online
-(:class:`~hpo_nowcast.evaluation.AdaptiveBand`): each new model-rate sample is the truth of
+(:class:`~hpo_nowcast.band.AdaptiveBand`): each new model-rate sample is the truth of
 one step of each of the last forecasts, and their misses widen or narrow the band so that it
 keeps holding 95 % of the truths when the sea differs from the validation data
 (``adapt=False`` keeps the static band; ``band_factor`` is the factor now).
@@ -35,11 +35,11 @@ from pathlib import Path
 
 import numpy as np
 
+from hpo_nowcast.band import AdaptiveBand
 from hpo_nowcast.errors import NowcastError
-from hpo_nowcast.evaluation import AdaptiveBand
-from hpo_nowcast.export import ExportedModel, load_model
-from hpo_nowcast.records import CausalResampler
-from hpo_nowcast.windows import MinMaxScaler
+from hpo_nowcast.resampling import CausalResampler
+from hpo_nowcast.runtime import ExportedModel, load_model
+from hpo_nowcast.scaling import MinMaxScaler
 
 _logger = logging.getLogger(__name__)
 GAP_FACTOR = 1.5  # a time step above 1.5 sample periods, or below 1 / 1.5, is a gap

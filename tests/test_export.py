@@ -189,6 +189,30 @@ def test_a_stream_at_another_rate_or_with_bad_stamps_is_flagged(tmp_path):
     assert len(reasons) == 3  # and the long step (0.16 s) back to the regular clock
 
 
+ON_BOARD = """
+import sys
+import numpy as np
+from hpo_nowcast import Nowcaster
+nowcaster = Nowcaster.load(sys.argv[1], samples=20, threads=1)
+assert nowcaster.push(np.zeros((8, 3)))  # the first forecast
+heavy = ("torch", "lightning", "optuna", "pandas")
+print(",".join(name for name in heavy if name in sys.modules) or "none")
+"""
+
+
+def test_an_onnx_nowcaster_loads_no_training_stack(tmp_path):
+    """A ship's computer runs the nowcaster with numpy, scipy and ONNX Runtime alone."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("onnxruntime")
+    path = export_model(tiny_checkpoint("gru", "linear"), tmp_path / "m.onnx")
+    done = subprocess.run(
+        [sys.executable, "-c", ON_BOARD, str(path)], capture_output=True, text=True, check=True
+    )
+    assert done.stdout.strip() == "none", done.stdout + done.stderr
+
+
 def write_csv(path: Path, columns: np.ndarray, header: str) -> None:
     np.savetxt(path, columns, delimiter=",", header=header, comments="")
 
