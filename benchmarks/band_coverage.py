@@ -1,8 +1,9 @@
 """How well the band holds 95 % of the truths: static calibration against the adaptive band.
 
 Reads what ``hpo-nowcast evaluate --study NAME`` wrote for one trial (``forecasts.npz`` and
-the calibrated ``model.safetensors`` under ``studies/runs/NAME/report/trial-N``) and reports,
-per variable, the share of truths inside mean +- 2 sigma:
+the calibrated ``model.safetensors`` under the report folder the study recorded, by default
+``<runs root>/NAME/report/trial-N``) and reports, per variable, the share of truths inside
+mean +- 2 sigma:
 
 - on the test windows, with the band calibrated on validation (static) and a 95 % interval
   for that share from a block bootstrap (blocks of ``--block-s`` seconds of consecutive
@@ -15,7 +16,7 @@ per variable, the share of truths inside mean +- 2 sigma:
   model never saw; embedded data only), ``--samples`` MC realizations of every
   ``--fresh-stride``-th window, static and adaptive.
 
-    python benchmarks/band_coverage.py --study gru-tpe-quick [--trial N]
+    python benchmarks/band_coverage.py --study gru-tpe-quick [--trial N] [--runs DIR]
         [--gains 0.01 0.03 0.1] [--fresh-seed 1] [--fresh-stride 8] [--samples 200]
         [--out benchmarks/results]
 """
@@ -28,6 +29,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import optuna
 import pandas as pd
 
 from hpo_nowcast.checkpoint import load_checkpoint
@@ -39,8 +41,9 @@ from hpo_nowcast.evaluation import (
     monte_carlo_forecast,
 )
 from hpo_nowcast.metrics import coverage, crps_gaussian
+from hpo_nowcast.paths import REPORT, ReportPaths, RunPaths, recorded, study_paths
 from hpo_nowcast.records import load_records
-from hpo_nowcast.study import STUDIES
+from hpo_nowcast.study import open_storage
 from hpo_nowcast.windows import Segment, WindowSet, prepare_data
 
 
@@ -93,6 +96,7 @@ def fresh_sea(checkpoint, seed: int, stride: int, samples: int) -> MonteCarloFor
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--study", default="gru-tpe-quick")
+    parser.add_argument("--runs", help="runs root, as hpo-nowcast --runs takes it")
     parser.add_argument("--trial", type=int, help="default: the first evaluated trial")
     parser.add_argument("--gains", type=float, nargs="+", default=[0.01, ADAPTIVE_GAIN, 0.1])
     parser.add_argument("--block-s", type=float, default=5.0)
@@ -103,12 +107,15 @@ def main() -> None:
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
 
-    report = STUDIES / "runs" / args.study / "report"
-    folders = sorted(report.glob("trial-*"), key=lambda p: int(p.name.split("-")[1]))
+    storage = open_storage(RunPaths.resolve(args.runs).existing_storage())
+    study = optuna.load_study(study_name=args.study, storage=storage)
+    folder = recorded(study, REPORT)
+    report = ReportPaths(folder) if folder else study_paths(study).report
+    folders = sorted(report.folder.glob("trial-*"), key=lambda p: int(p.name.split("-")[1]))
     if args.trial is not None:
-        folders = [report / f"trial-{args.trial}"]
+        folders = [report.trial(args.trial)]
     if not folders or not (folders[0] / "forecasts.npz").is_file():
-        raise SystemExit(f"no evaluated trial under {report}: run hpo-nowcast evaluate first")
+        raise SystemExit(f"no evaluated trial under {report.folder}: run hpo-nowcast evaluate")
     folder = folders[0]
     saved = np.load(folder / "forecasts.npz")
     if "test_start" not in saved:

@@ -34,10 +34,10 @@ from hpo_nowcast.study import plan_study, run_study
 from hpo_nowcast.windows import prepare_data
 
 ROOT = Path(__file__).resolve().parents[1]
-CASES = {
-    "wide": (None, "wide-space.yaml"),
-    "paper": (None, "paper-space.yaml"),
-    "hakusan": ("hakusan.yaml", "wide-space.yaml"),
+CASES = {  # (config in configs/, packaged study definition)
+    "wide": (None, "wide-space"),
+    "paper": (None, "paper-space"),
+    "hakusan": ("hakusan.yaml", "wide-space"),
 }
 
 
@@ -62,7 +62,9 @@ def main() -> None:
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     config_file, space = CASES[args.case]
     config = load_config(ROOT / "configs" / config_file) if config_file else RunConfig()
-    plan = plan_study(config, "gru", "tpe", "quick", space=ROOT / "studies" / space)
+    # the records' own name: a study of other data is another study
+    name = f"gru-tpe-quick-wide-{args.case}" if config_file else None
+    plan = plan_study(config, "gru", "tpe", "quick", space=space, name=name)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
@@ -73,7 +75,7 @@ def main() -> None:
     print(f"refit: {time.perf_counter() - started:.0f} s this run", flush=True)
     (trial, table), *_ = result.tables.items()
     table = with_ratio(table)
-    table.to_csv(out / f"final-{args.case}.csv", float_format="%.4f", index_label="variable")
+    table.to_csv(out / f"final-{args.case}.csv", float_format="%.4g", index_label="variable")
     print(f"study {plan.name}, trial {trial} ({study.trials[trial].params}), refit:")
     print(table.to_markdown(floatfmt=".4f"))
     print(f"linear: {result.record.linear}")
@@ -82,7 +84,7 @@ def main() -> None:
         fresh = score_model(chosen.checkpoint, RunConfig().replace("data", surrogate_seed=1).data)
         frame = fresh.table.rename(columns={"model": f"refit seed {chosen.seed}"})
         frame = with_ratio(frame)
-        frame.to_csv(out / "final-wide-fresh-sea.csv", float_format="%.4f", index_label="variable")
+        frame.to_csv(out / "final-wide-fresh-sea.csv", float_format="%.4g", index_label="variable")
         print(f"fresh sea (seed 1), {fresh.windows} windows:")
         print(frame.to_markdown(floatfmt=".4f"))
 

@@ -17,12 +17,35 @@ from pathlib import Path
 
 from hpo_nowcast.config import CELLS, RunConfig, load_config
 from hpo_nowcast.errors import NowcastError
+from hpo_nowcast.paths import (
+    ARTIFACT_STORE,
+    DEFAULT_RUNS,
+    PRECEDENCE,
+    RUNS_VARIABLE,
+    STORAGE_FILE,
+    RunPaths,
+    record,
+    recorded,
+    study_paths,
+)
 
 _logger = logging.getLogger(__name__)
 
 
+def _paths(args: argparse.Namespace) -> RunPaths:
+    """The run paths of a command's --runs, --storage and --artifacts (hpo_nowcast.paths)."""
+    runs, storage, artifacts = (getattr(args, k, None) for k in ("runs", "storage", "artifacts"))
+    return RunPaths.resolve(runs, storage, artifacts)
+
+
+def _config(path: str | None) -> RunConfig:
+    """The run config of ``--config``; its record paths come out absolute, so the checkpoints
+    that record it find their data from any folder."""
+    return load_config(Path(path).absolute()) if path else RunConfig()
+
+
 def _run_config(args: argparse.Namespace) -> RunConfig:
-    config = load_config(args.config) if args.config else RunConfig()
+    config = _config(args.config)
     model_changes = {
         key: getattr(args, key)
         for key in ("cell", "skip", "skip_training", "skip_ridge")
@@ -121,7 +144,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     config = _run_config(args)
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-    out = Path(args.out) if args.out else Path("runs") / "train" / f"{config.model.cell}-{stamp}"
+    out = Path(args.out) if args.out else _paths(args).train(config.model.cell, stamp)
     checkpoint_path = out / "model.safetensors"
     if checkpoint_path.exists():
         raise NowcastError(f"{checkpoint_path}: exists; choose another --out")
@@ -185,7 +208,8 @@ def cmd_study(args: argparse.Namespace) -> int:
     from hpo_nowcast.study import plan_study, run_study, trials_table
     from hpo_nowcast.windows import prepare_data
 
-    config = load_config(args.config) if args.config else RunConfig()
+    config = _config(args.config)
+    paths = _paths(args)
     plan = plan_study(
         config,
         args.cell,
@@ -193,9 +217,8 @@ def cmd_study(args: argparse.Namespace) -> int:
         args.budget,
         args.seed,
         space=args.space,
-        storage=args.storage,
+        paths=paths,
         name=args.study_name,
-        artifacts=args.artifacts,
     )
     storage = plan.storage_url
     print(
@@ -209,6 +232,8 @@ def cmd_study(args: argparse.Namespace) -> int:
     study = run_study(
         plan, data, args.n_trials, args.timeout, progress=not args.no_progress, jobs=args.jobs
     )
+    if paths.artifacts is not None:  # evaluate attaches its figures there
+        record(study, ARTIFACT_STORE, paths.artifacts)
     table = trials_table(study)
     if len(table):
         blank = table.astype(object).where(table.notna(), None)
@@ -230,11 +255,9 @@ def cmd_study(args: argparse.Namespace) -> int:
             f"next: hpo-nowcast refit --study {plan.name} --seeds 3 (the best trial trained "
             f"at the full budget: the study's final model), then evaluate and export"
         )
-    from hpo_nowcast.study import artifact_folder
-
     print(
         f"dashboard: optuna-dashboard {storage} --artifact-dir "
-        f"{artifact_folder(storage)}"
+        f"{recorded(study, ARTIFACT_STORE) or paths.artifact_store}"
         f" (or: hpo-nowcast dashboard --study {plan.name})"
     )
     return 0
@@ -252,7 +275,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         runs_table,
     )
 
-    config = load_config(args.config) if args.config else RunConfig()
+    config = _config(args.config)
     plan = ComparisonPlan(
         args.cell,
         args.budget,
@@ -263,14 +286,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
     )
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     started = time.perf_counter()
+    paths = _paths(args)
     histories = run_comparison(
-        plan, config, args.storage, progress=not args.no_progress, report_only=args.report_only
+        plan, config, paths, progress=not args.no_progress, report_only=args.report_only
     )
-    out = (
-        Path(args.out)
-        if args.out
-        else Path("studies") / "runs" / (f"compare-{args.cell}-{args.budget}")
-    )
+    out = Path(args.out) if args.out else paths.comparison(args.cell, args.budget)
     out.mkdir(parents=True, exist_ok=True)
     table = comparison_table(histories, within=args.n_trials)
     table.to_csv(out / "comparison.csv", index=False)
@@ -284,11 +304,13 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_study(storage_url: str, name: str):
+def _load_study(paths: RunPaths, name: str):
+    """The study ``name`` in the storage of ``paths``, and that storage."""
     import optuna
 
     from hpo_nowcast.study import open_storage
 
+    storage_url = paths.existing_storage()
     storage = open_storage(storage_url)
     try:
         return optuna.load_study(study_name=name, storage=storage), storage
@@ -308,15 +330,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
     from hpo_nowcast.evaluation import evaluate_model, fraction
+    from hpo_nowcast.paths import REPORT, ReportPaths, record_calibrated
     from hpo_nowcast.refit import best_trials, refit_study
     from hpo_nowcast.report import write_study_report, write_trial_report
-    from hpo_nowcast.study import STUDIES, artifact_folder, attach_to_trial, default_storage_url
+    from hpo_nowcast.study import attach_to_trial
     from hpo_nowcast.training import model_label
     from hpo_nowcast.windows import prepare_data
 
     started = time.perf_counter()
-    storage_url = args.storage or default_storage_url(STUDIES / "runs")
-    study, storage = _load_study(storage_url, args.study)
+    paths = _paths(args)
+    study, storage = _load_study(paths, args.study)
     chosen = best_trials(study, args.top) if args.trial is None else [_trial(study, args.trial)]
     if args.reseed:  # the same code as hpo-nowcast refit
         refit = refit_study(
@@ -325,11 +348,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             seeds=args.reseed,
             budget=args.refit_budget,
             progress=not args.no_progress,
+            paths=study_paths(study, paths),
         )
         study = optuna.load_study(study_name=args.study, storage=storage)
     sources = {t.number: _model_source(study, t, args.refit_seed) for t in chosen}
-    folder = Path(args.out) if args.out else STUDIES / "runs" / args.study / "report"
-    store_folder = artifact_folder(storage_url, args.artifacts)
+    report_paths = (
+        ReportPaths(Path(args.out).absolute()) if args.out else study_paths(study, paths).report
+    )
+    folder = report_paths.folder
+    store_folder = paths.artifacts or recorded(study, ARTIFACT_STORE) or paths.artifact_store
     store_folder.mkdir(parents=True, exist_ok=True)
     store = FileSystemArtifactStore(store_folder)
     prepared: dict = {}
@@ -343,9 +370,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         if key not in prepared:
             prepared[key] = prepare_data(config.data)
         data = prepared[key]
-        recorded = checkpoint.scaler
-        if recorded.variables != data.scaler.variables or not np.allclose(
-            recorded.minimum, data.scaler.minimum
+        trained_on = checkpoint.scaler
+        if trained_on.variables != data.scaler.variables or not np.allclose(
+            trained_on.minimum, data.scaler.minimum
         ):
             raise NowcastError(
                 f"trial {trial.number}: the data differ from those it was trained on "
@@ -377,8 +404,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 calibration=args.calibration,
                 linear_ridge=checkpoint.config.baselines.linear_ridge,
             )
-        trial_folder = folder / f"trial-{trial.number}"
-        files = write_trial_report(evaluation, trial_folder)
+        files = write_trial_report(evaluation, report_paths.trial(trial.number))
         extra = {
             **checkpoint.extra,
             "calibration": evaluation.calibration.to_dict(),
@@ -388,12 +414,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             "source": str(source),  # export takes this calibration only for this model
         }
         calibrated = save_checkpoint(
-            trial_folder / "model.safetensors",
+            report_paths.calibrated(trial.number),
             checkpoint.model,
             checkpoint.config,
             checkpoint.data,
             extra,
         )
+        record_calibrated(study, trial.number, calibrated)  # where export takes it from
         attached = {
             m.filename: m.artifact_id for m in get_all_artifact_meta(trial, storage=storage)
         }
@@ -416,14 +443,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             f"calibrated model {calibrated}"
         )
         evaluations.append(evaluation)
+    record(study, REPORT, folder)
+    record(study, ARTIFACT_STORE, store_folder)
     reseed = _refit_rows(refit.record) if args.reseed else None
     cell = args.study.split("-", 1)
     siblings = {}
     if len(cell) == 2 and cell[0] in CELLS:
         for other in CELLS:
-            path = STUDIES / "runs" / f"{other}-{cell[1]}" / "report" / "table2.csv"
-            if other != cell[0] and path.is_file():
-                siblings[f"{other}-{cell[1]}"] = path
+            name = f"{other}-{cell[1]}"
+            table = None if other == cell[0] else _evaluated_table2(storage, name)
+            if table is not None:
+                siblings[name] = table
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     command = "hpo-nowcast " + " ".join(sys.argv[1:]) if sys.argv[1:] else "hpo-nowcast evaluate"
     report = write_study_report(
@@ -448,6 +478,24 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     )
     print(f"dashboard: hpo-nowcast dashboard --study {args.study}")
     return 0
+
+
+def _evaluated_table2(storage, name: str) -> Path | None:
+    """The Table 2 that ``evaluate`` wrote for study ``name`` of this storage, if any."""
+    import optuna
+
+    from hpo_nowcast.paths import REPORT, ReportPaths
+
+    try:
+        study = optuna.load_study(study_name=name, storage=storage)
+    except KeyError:
+        return None
+    folder = recorded(study, REPORT)
+    try:  # a study evaluated before the report was recorded: where evaluate wrote it
+        report = ReportPaths(folder) if folder else study_paths(study).report
+    except NowcastError:
+        return None
+    return report.table2 if report.table2.is_file() else None
 
 
 def _trial(study, number: int):
@@ -503,13 +551,17 @@ def cmd_refit(args: argparse.Namespace) -> int:
     import optuna
 
     from hpo_nowcast.refit import describe, refit_study
-    from hpo_nowcast.study import STUDIES, default_storage_url
 
-    storage_url = args.storage or default_storage_url(STUDIES / "runs")
-    study, _ = _load_study(storage_url, args.study)
+    paths = _paths(args)
+    study, _ = _load_study(paths, args.study)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     result = refit_study(
-        study, top=args.top, seeds=args.seeds, budget=args.budget, progress=not args.no_progress
+        study,
+        top=args.top,
+        seeds=args.seeds,
+        budget=args.budget,
+        progress=not args.no_progress,
+        paths=study_paths(study, paths),
     )
     print(f"refit of {args.study}: {result.trained} model(s) trained now; record {result.path}")
     for trial, table in result.tables.items():
@@ -531,14 +583,13 @@ def cmd_score(args: argparse.Namespace) -> int:
     model = args.model
     if args.study is not None:
         from hpo_nowcast.refit import best_trials, refit_record
-        from hpo_nowcast.study import STUDIES, default_storage_url
 
-        study, _ = _load_study(args.storage or default_storage_url(STUDIES / "runs"), args.study)
+        study, _ = _load_study(_paths(args), args.study)
         record = refit_record(study)
         trial = _trial(study, record.choose().trial) if record else best_trials(study, 1)[0]
         model, taken = _model_source(study, trial, None)
         print(f"scoring trial {trial.number}: {taken}")
-    records = load_config(args.config).data
+    records = _config(args.config).data
     result = score_model(model, records)
     print(
         f"{len(result.runs)} runs ({', '.join(result.runs)}), "
@@ -563,9 +614,10 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
         ) from None
     from optuna.artifacts import FileSystemArtifactStore
 
-    from hpo_nowcast.study import STUDIES, artifact_folder, default_storage_url, open_storage
+    from hpo_nowcast.study import open_storage
 
-    storage_url = args.storage or default_storage_url(STUDIES / "runs")
+    paths = _paths(args)
+    storage_url = paths.create_storage()
     storage = open_storage(storage_url)
     path = "/dashboard"
     if args.study:
@@ -573,7 +625,7 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
             path += f"/studies/{storage.get_study_id_from_name(args.study)}"
         except KeyError:
             raise NowcastError(f"no study '{args.study}' in {storage_url}") from None
-    folder = artifact_folder(storage_url, args.artifacts)
+    folder = paths.artifacts or _recorded_store(storage, args.study) or paths.artifact_store
     folder.mkdir(parents=True, exist_ok=True)
     print(
         f"dashboard: http://127.0.0.1:{args.port}{path} (storage {storage_url}, artifacts "
@@ -586,16 +638,27 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
     return 0
 
 
+def _recorded_store(storage, study: str | None) -> Path | None:
+    """The artifact store ``evaluate`` recorded: the given study's, else the one all the
+    storage's studies that recorded one agree on."""
+    stores = {
+        frozen.user_attrs[ARTIFACT_STORE]
+        for frozen in storage.get_all_studies()
+        if ARTIFACT_STORE in frozen.user_attrs and study in (None, frozen.study_name)
+    }
+    return Path(stores.pop()) if len(stores) == 1 else None
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     """Export a study's best (or given) trial: self-describing, loadable without the study."""
 
     from hpo_nowcast.checkpoint import load_checkpoint
     from hpo_nowcast.export import FORMATS, export_model, format_of, load_model
+    from hpo_nowcast.paths import calibrated_model
     from hpo_nowcast.refit import best_trials, refit_record
-    from hpo_nowcast.study import STUDIES, default_storage_url
 
-    storage_url = args.storage or default_storage_url(STUDIES / "runs")
-    study, _ = _load_study(storage_url, args.study)
+    paths = _paths(args)
+    study, _ = _load_study(paths, args.study)
     record = refit_record(study)
     if args.trial is not None:
         trial = _trial(study, args.trial)
@@ -604,17 +667,22 @@ def cmd_export(args: argparse.Namespace) -> int:
     else:
         trial = best_trials(study, 1)[0]
     model_source, taken = _model_source(study, trial, args.seed)
-    out = Path(args.out)
+    if args.out:
+        out = Path(args.out)
+    else:
+        suffix = FORMATS[args.format or "ckpt"]
+        out = study_paths(study, paths).export(trial.number, suffix, args.seed)
     if args.format is not None and not out.name.endswith(FORMATS[args.format]):
         out = out.with_name(out.name + FORMATS[args.format])
     format_of(out)  # a clear error for an unknown suffix, before any work
     if out.exists() and not args.overwrite:
         raise NowcastError(f"{out}: exists; choose another --out or pass --overwrite")
     print(f"exporting trial {trial.number}: {taken}")
-    calibrated = STUDIES / "runs" / args.study / "report" / f"trial-{trial.number}"
-    source = calibrated / "model.safetensors"
-    evaluated = source.is_file() and load_checkpoint(source).extra.get("source") == str(
-        model_source
+    source = calibrated_model(study, trial.number)  # where evaluate recorded it
+    evaluated = (
+        source is not None
+        and source.is_file()
+        and load_checkpoint(source).extra.get("source") == str(model_source)
     )
     if not evaluated:
         source = model_source
@@ -629,7 +697,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         "params": trial.params,
         "val_loss": trial.value,
         "source": str(source),
-        "storage": storage_url,
+        "storage": paths.storage_url,
     }
     path = export_model(checkpoint, out, provenance)
     load_model(path)  # it loads on its own
@@ -777,11 +845,38 @@ def _plot_replay(record, nowcaster, forecasts, path: Path, step: int) -> Path:
     return path
 
 
+def _path_options(storage: bool = True, artifacts: bool = False) -> argparse.ArgumentParser:
+    """The shared --runs, --storage and --artifacts options (see hpo_nowcast.paths)."""
+    options = argparse.ArgumentParser(add_help=False)
+    options.add_argument(
+        "--runs",
+        metavar="DIR",
+        help=f"runs root: storage, artifact store, a folder per study, train/ and compare-*/ "
+        f"(default: ${RUNS_VARIABLE}, else ./{DEFAULT_RUNS.as_posix()})",
+    )
+    if storage:
+        options.add_argument(
+            "--storage", help=f"Optuna storage URL (default: <runs root>/{STORAGE_FILE})"
+        )
+    if artifacts:
+        options.add_argument(
+            "--artifacts",
+            metavar="DIR",
+            help="Optuna artifact store (default: the one evaluate recorded, else next to an "
+            "SQLite storage, else <runs root>/artifacts)",
+        )
+    return options
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hpo-nowcast",
         description="Hyperparameter studies for recurrent seq2seq ship-motion nowcasting.",
+        epilog=PRECEDENCE,
     )
+    runs_only = _path_options(storage=False)
+    storage = _path_options()
+    with_store = _path_options(artifacts=True)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     commands = parser.add_subparsers(dest="command", required=True)
 
@@ -802,7 +897,9 @@ def _parser() -> argparse.ArgumentParser:
     stats = data_commands.add_parser("stats", help="print the surrogate's statistics")
     stats.add_argument("--seed", type=int, default=5415)
 
-    train = commands.add_parser("train", help="train one network and report its NRMSE")
+    train = commands.add_parser(
+        "train", help="train one network and report its NRMSE", parents=[runs_only]
+    )
     train.add_argument("--cell", choices=CELLS, help="recurrent cell (default: the config's)")
     train.add_argument(
         "--config", help="YAML run config (default: embedded data, paper's best model)"
@@ -826,21 +923,26 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--patience", type=int, help="early-stopping patience in epochs (20)")
     train.add_argument("--seed", type=int, help="training seed (0)")
     train.add_argument("--threads", type=int, help="torch threads (torch's default)")
-    train.add_argument("--out", help="output folder (default runs/train/<cell>-<time>)")
+    train.add_argument("--out", help="output folder (default <runs root>/train/<cell>-<time>)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     study = commands.add_parser(
-        "study", help="run or resume an Optuna study: the paper's grid, or Bayesian optimization"
+        "study",
+        help="run or resume an Optuna study: the paper's grid, or Bayesian optimization",
+        parents=[with_store],
+        epilog=PRECEDENCE + " The study's checkpoints go to <runs root>/<study name>/.",
     )
     study.add_argument("--cell", choices=CELLS, default="gru")
     study.add_argument("--sampler", choices=("grid", "tpe", "gp", "random"), default="tpe")
     study.add_argument("--n-trials", type=int, help="sampled trials (default 24; grid: all)")
     study.add_argument("--timeout", type=float, help="stop starting trials after this many s")
-    study.add_argument("--storage", help="Optuna storage URL (default: studies/runs/studies.db)")
-    study.add_argument("--artifacts", help="folder for checkpoints (default studies/runs/NAME)")
     study.add_argument("--study-name", help="default <cell>-<sampler>-<budget>")
     study.add_argument("--config", help="data and model config, as for train")
-    study.add_argument("--space", help="study definition YAML (default: studies/...)")
+    study.add_argument(
+        "--space",
+        help="study definition: a packaged one by name (paper-grid, paper-space, wide-space) "
+        "or a YAML file (default: paper-grid for the grid, else paper-space)",
+    )
     study.add_argument(
         "--budget",
         choices=("quick", "paper"),
@@ -860,6 +962,8 @@ def _parser() -> argparse.ArgumentParser:
     compare = commands.add_parser(
         "compare",
         help="the paper's grid against seeded TPE, GP and random studies, in two spaces",
+        parents=[storage],
+        epilog=PRECEDENCE,
     )
     compare.add_argument("--cell", choices=CELLS, default="gru")
     compare.add_argument("--seeds", type=int, default=3, help="seeded studies per sampler (3)")
@@ -871,9 +975,10 @@ def _parser() -> argparse.ArgumentParser:
         "--spaces", nargs="+", choices=("paper", "wide"), default=["paper", "wide"]
     )
     compare.add_argument("--n-trials", type=int, default=24, help="trials per study (24)")
-    compare.add_argument("--storage", help="Optuna storage URL (default: studies/runs/studies.db)")
     compare.add_argument("--config", help="data and model config, as for train")
-    compare.add_argument("--out", help="folder for the table and figure (studies/runs/compare-...)")
+    compare.add_argument(
+        "--out", help="folder for the table and figure (default <runs root>/compare-CELL-BUDGET)"
+    )
     compare.add_argument(
         "--report-only",
         action="store_true",
@@ -882,7 +987,10 @@ def _parser() -> argparse.ArgumentParser:
     compare.add_argument("--no-progress", action="store_true")
 
     evaluate = commands.add_parser(
-        "evaluate", help="MC-dropout evaluation of a study's best trials: report and figures"
+        "evaluate",
+        help="MC-dropout evaluation of a study's best trials: report and figures",
+        parents=[with_store],
+        epilog=PRECEDENCE,
     )
     evaluate.add_argument("--study", required=True, help="study name, e.g. gru-tpe-quick")
     evaluate.add_argument("--top", type=int, default=1, help="evaluate the best K trials (1)")
@@ -918,14 +1026,18 @@ def _parser() -> argparse.ArgumentParser:
         default="per-variable",
         help="band variance scale per variable (default) or per step and variable",
     )
-    evaluate.add_argument("--storage", help="Optuna storage URL (default: studies/runs/studies.db)")
-    evaluate.add_argument("--artifacts", help="artifact folder (default: next to the storage)")
-    evaluate.add_argument("--out", help="report folder (default studies/runs/STUDY/report)")
+    evaluate.add_argument(
+        "--out",
+        help="report folder (default: the study's folder's report/); recorded in the study, "
+        "so export takes the calibrated models from there",
+    )
     evaluate.add_argument("--no-progress", action="store_true")
 
     refit = commands.add_parser(
         "refit",
         help="retrain a study's best configurations at the full budget: its final model",
+        parents=[storage],
+        epilog=PRECEDENCE,
     )
     refit.add_argument("--study", required=True, help="study name, e.g. gru-tpe-quick")
     refit.add_argument("--top", type=int, default=1, help="the best K configurations (1)")
@@ -936,11 +1048,13 @@ def _parser() -> argparse.ArgumentParser:
         default="paper",
         help="paper (default): every training window, patience 20, at most 1000 epochs",
     )
-    refit.add_argument("--storage", help="Optuna storage URL (default: studies/runs/studies.db)")
     refit.add_argument("--no-progress", action="store_true")
 
     score = commands.add_parser(
-        "score", help="score a saved model on other records (a fresh sea), with the baselines"
+        "score",
+        help="score a saved model on other records (a fresh sea), with the baselines",
+        parents=[storage],
+        epilog=PRECEDENCE,
     )
     score.add_argument("--model", help="a .safetensors checkpoint")
     score.add_argument("--study", help="or a study: its final (refit) model")
@@ -948,10 +1062,12 @@ def _parser() -> argparse.ArgumentParser:
         "--config", required=True, help="YAML whose data section names the other records"
     )
     score.add_argument("--out", help="CSV of the table")
-    score.add_argument("--storage", help="Optuna storage URL (default: studies/runs/studies.db)")
 
     export = commands.add_parser(
-        "export", help="export a study's best (or given) trial, loadable without the study"
+        "export",
+        help="export a study's best (or given) trial, loadable without the study",
+        parents=[storage],
+        epilog=PRECEDENCE,
     )
     export.add_argument("--study", required=True)
     export.add_argument(
@@ -967,9 +1083,10 @@ def _parser() -> argparse.ArgumentParser:
         choices=("ckpt", "export", "onnx"),
         help="ckpt: .safetensors; export: torch.export .pt2; onnx: .onnx (default: from --out)",
     )
-    export.add_argument("--out", required=True, help="file to write")
+    export.add_argument(
+        "--out", help="file to write (default: the study's folder's exports/trial-N.<format>)"
+    )
     export.add_argument("--overwrite", action="store_true", help="replace an existing file")
-    export.add_argument("--storage", help="Optuna storage URL (default: studies/runs/studies.db)")
 
     nowcast = commands.add_parser(
         "nowcast", help="replay a record through an exported model and write its forecasts"
@@ -992,13 +1109,14 @@ def _parser() -> argparse.ArgumentParser:
     nowcast.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     nowcast.add_argument("--no-progress", action="store_true")
 
-    dashboard = commands.add_parser("dashboard", help="serve optuna-dashboard on 127.0.0.1")
+    dashboard = commands.add_parser(
+        "dashboard",
+        help="serve optuna-dashboard on 127.0.0.1",
+        parents=[with_store],
+        epilog=PRECEDENCE,
+    )
     dashboard.add_argument("--study", help="print the URL of this study's page")
     dashboard.add_argument("--port", type=int, default=8080)
-    dashboard.add_argument(
-        "--storage", help="Optuna storage URL (default: studies/runs/studies.db)"
-    )
-    dashboard.add_argument("--artifacts", help="artifact folder (default: next to the storage)")
     return parser
 
 

@@ -21,11 +21,14 @@ import pandas as pd
 
 from hpo_nowcast.config import RunConfig
 from hpo_nowcast.errors import ConfigError
+from hpo_nowcast.paths import RunPaths
 from hpo_nowcast.study import StudyPlan, open_storage, plan_study, run_study
 from hpo_nowcast.windows import PreparedData, prepare_data
 
-#: The two spaces compared: the paper's three dimensions as ranges, and the widened one.
-SPACES = {"paper": "paper-space.yaml", "wide": "wide-space.yaml"}
+#: The two spaces compared: the paper's three dimensions as ranges, and the widened one;
+#: and the paper's grid that the samplers race. Packaged study definitions, by name.
+SPACES = {"paper": "paper-space", "wide": "wide-space"}
+GRID = "paper-grid"
 NOT_REACHED = "not reached"
 
 
@@ -82,17 +85,11 @@ class ComparisonPlan:
     n_trials: int = 24
 
     def studies(
-        self, config: RunConfig, storage: str | None = None
+        self, config: RunConfig, paths: RunPaths | None = None
     ) -> list[tuple[str, str, int, StudyPlan]]:
         """(sampler, space, seed, plan) of every study, the grid first."""
-        plans = [
-            (
-                "grid",
-                "paper",
-                0,
-                plan_study(config, self.cell, "grid", self.budget, 0, storage=storage),
-            )
-        ]
+        grid = plan_study(config, self.cell, "grid", self.budget, 0, space=GRID, paths=paths)
+        plans = [("grid", "paper", 0, grid)]
         for sampler in self.samplers:
             for seed in self.seeds:
                 for space in self.spaces:
@@ -102,8 +99,8 @@ class ComparisonPlan:
                         sampler,
                         self.budget,
                         seed,
-                        space=Path("studies") / SPACES[space],
-                        storage=storage,
+                        space=SPACES[space],
+                        paths=paths,
                         space_label="" if space == "paper" else space,
                     )
                     plans.append((sampler, space, seed, plan))
@@ -113,7 +110,7 @@ class ComparisonPlan:
 def run_comparison(
     plan: ComparisonPlan,
     config: RunConfig,
-    storage: str | None = None,
+    paths: RunPaths | None = None,
     progress: bool = True,
     announce: Callable[[str], None] = print,
     data: PreparedData | None = None,
@@ -124,7 +121,7 @@ def run_comparison(
     With ``report_only`` nothing trains: studies not in the storage yet are left out (and
     said so), unfinished ones count with the trials they have.
     """
-    studies = plan.studies(config, storage)
+    studies = plan.studies(config, paths)
     if not report_only:
         data = data or prepare_data(studies[0][3].config.data)  # one budget: one data set
     histories = []

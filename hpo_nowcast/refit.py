@@ -6,11 +6,12 @@ best ``top`` configurations at the paper's budget (every training window, early-
 patience 20, at most 1000 epochs) with ``seeds`` seeds each, and scores each refit model on
 the test windows next to the tuned linear map and persistence.
 
-Everything it writes lives under ``<run folder>/refit/``: one checkpoint per configuration
-and seed, a test NRMSE table per configuration, and ``refit.json``, the record of what is
-done. The study's user attribute ``refit`` names that record; later commands (``evaluate``,
-``export``) read it there, never re-derive the path. The record is written after each seed,
-so a refit killed and run again trains only the seeds not yet done.
+Everything it writes lives under ``<run folder>/refit/`` (:class:`hpo_nowcast.paths.StudyPaths`):
+one checkpoint per configuration and seed, a test NRMSE table per configuration, and
+``refit.json``, the record of what is done. The study's user attribute ``refit`` names that
+record; later commands (``evaluate``, ``export``) read it there, never re-derive the path.
+The record is written after each seed, so a refit killed and run again trains only the seeds
+not yet done.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from tqdm import tqdm
 from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
 from hpo_nowcast.config import RunConfig
 from hpo_nowcast.errors import NowcastError
+from hpo_nowcast.paths import StudyPaths, study_paths
 from hpo_nowcast.search import BUDGETS
 from hpo_nowcast.training import nrmse_table, train
 from hpo_nowcast.windows import PreparedData, prepare_data
@@ -104,6 +106,7 @@ class RefitRecord:
         )
         for name in self.baselines:
             frame.loc["mean", name] = np.nanmean(list(self.baselines[name].values()))
+        frame = frame.reindex([*runs[0].test_nrmse, "mean"])  # the variables' own order
         frame.attrs["seeds"] = [r.seed for r in runs]
         return frame
 
@@ -128,15 +131,6 @@ class RefitResult:
     path: Path
     tables: dict[int, pd.DataFrame]  # trial -> RefitRecord.table
     trained: int  # seeds trained by this call (the rest were done before)
-
-
-def run_folder(study: optuna.Study) -> Path:
-    """A study's run folder: where its trials' checkpoints were written."""
-    for trial in study.get_trials(deepcopy=False):
-        path = trial.user_attrs.get("checkpoint")
-        if path:
-            return Path(path).parent.parent  # <run folder>/checkpoints/trial-N.safetensors
-    raise NowcastError(f"study '{study.study_name}' has no trial with a checkpoint yet")
 
 
 def refit_record(study: optuna.Study) -> RefitRecord | None:
@@ -170,13 +164,15 @@ def refit_study(
     seeds: int = 1,
     budget: str = "paper",
     progress: bool = True,
+    paths: StudyPaths | None = None,
 ) -> RefitResult:
     """Retrain the best ``top`` configurations at ``budget`` with seeds 0 .. ``seeds`` - 1.
 
-    Resumable: seeds already in the record are not trained again.
+    Resumable: seeds already in the record are not trained again. ``paths``: the study's
+    folder (default: the one the study recorded, :func:`hpo_nowcast.paths.study_paths`).
     """
-    folder = run_folder(study) / "refit"
-    path = folder / "refit.json"
+    paths = paths or study_paths(study)
+    path = paths.refit_record
     record = RefitRecord.load(path) if path.is_file() else RefitRecord(study.study_name, budget)
     if record.budget != budget:
         raise NowcastError(
@@ -198,7 +194,7 @@ def refit_study(
                 result.model, data, parts=("test",), linear_ridge=config.baselines.linear_ridge
             )
             checkpoint = save_checkpoint(
-                folder / f"trial-{number}-seed-{seed}.safetensors",
+                paths.refit_model(number, seed),
                 result.model,
                 config,
                 data.describe(),
@@ -236,7 +232,7 @@ def refit_study(
     for number in configs:
         if record.of_trial(number):
             tables[number] = record.table(number)
-            tables[number].to_csv(folder / f"trial-{number}-test-nrmse.csv")
+            tables[number].to_csv(paths.refit_table(number))
     return RefitResult(record, path, tables, trained)
 
 

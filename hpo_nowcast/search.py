@@ -1,13 +1,15 @@
 """Study definitions: search spaces, samplers, pruners and training budgets.
 
-A study definition is a committed YAML file in ``studies/`` (see ``paper-grid.yaml``,
-``paper-space.yaml``, ``wide-space.yaml``). Every sampler option we rely on is set here
-explicitly, because Optuna's defaults changed between 4.x and 5.x.
+A study definition is a YAML file. Three ship inside the package (``hpo_nowcast/studies/``)
+and are given by name: ``paper-grid``, ``paper-space``, ``wide-space``; any other is given by
+its path. Every sampler option we rely on is set here explicitly, because Optuna's defaults
+changed between 4.x and 5.x.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import itertools
 from dataclasses import dataclass
 from pathlib import Path
@@ -110,9 +112,34 @@ class StudyDefinition:
         return dataclasses.asdict(self)
 
 
-def load_study_definition(path: str | Path) -> StudyDefinition:
-    """Read a study YAML; unknown keys and bad values name the file and the key."""
-    path = Path(path)
+def packaged_definitions() -> dict[str, Path]:
+    """The study definitions that ship with the package, by name (the file's stem)."""
+    folder = importlib.resources.files("hpo_nowcast").joinpath("studies")  # package data
+    return {
+        entry.name.removesuffix(".yaml"): Path(str(entry))
+        for entry in folder.iterdir()
+        if entry.name.endswith(".yaml")
+    }
+
+
+def definition_file(space: str | Path) -> Path:
+    """A study definition's file: a packaged one by name (``wide-space``), else a path."""
+    packaged = packaged_definitions()
+    if str(space) in packaged:
+        return packaged[str(space)]
+    path = Path(space)
+    if not path.is_file():
+        raise ConfigError(
+            f"{path}: no such study file (the packaged definitions, given by name: "
+            f"{', '.join(sorted(packaged))})"
+        )
+    return path
+
+
+def load_study_definition(space: str | Path) -> StudyDefinition:
+    """Read a study definition, packaged (by name) or a YAML file; unknown keys and bad
+    values name the file and the key."""
+    path = definition_file(space)
     try:
         raw = yaml.safe_load(path.read_text()) or {}
     except FileNotFoundError:

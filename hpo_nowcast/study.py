@@ -1,11 +1,12 @@
 """Optuna studies: the objective, the storage, resuming, and the paper's exact grid.
 
-The embedded storage is one SQLite file for all studies (``studies/runs/studies.db``), which
-``optuna-dashboard`` opens as it is. It runs in WAL mode with a busy timeout, so concurrent
-writers wait instead of failing, with transactions that take the write lock as they begin,
-so two processes never take the same enqueued trial, and with Optuna's heartbeat, so a trial
-left RUNNING by a dead worker is failed as stale and retried (Optuna's journal file storage
-has no heartbeat). A server URL (``postgresql://...``) uses the same code.
+The embedded storage is one SQLite file for all studies (``studies.db`` in the runs root,
+:mod:`hpo_nowcast.paths`), which ``optuna-dashboard`` opens as it is. It runs in WAL mode
+with a busy timeout, so concurrent writers wait instead of failing, with transactions that
+take the write lock as they begin, so two processes never take the same enqueued trial, and
+with Optuna's heartbeat, so a trial left RUNNING by a dead worker is failed as stale and
+retried (Optuna's journal file storage has no heartbeat). A server URL
+(``postgresql://...``) uses the same code.
 
 A grid point runs exactly once, however many processes join the study and whenever they do.
 Each process enqueues the points no trial has visited and runs until none is waiting. A grid
@@ -29,7 +30,6 @@ import json
 import logging
 import math
 import multiprocessing
-import sqlite3
 import time
 import warnings
 from dataclasses import dataclass
@@ -48,11 +48,13 @@ from hpo_nowcast.config import RunConfig
 from hpo_nowcast.errors import ConfigError
 from hpo_nowcast.metrics import nrmse
 from hpo_nowcast.model import parameter_count
+from hpo_nowcast.paths import RUN_FOLDER, RunPaths, StudyPaths, record
 from hpo_nowcast.search import (
     BUDGETS,
     Budget,
     StudyDefinition,
     apply_params,
+    definition_file,
     load_study_definition,
     make_pruner,
     make_sampler,
@@ -63,12 +65,11 @@ from hpo_nowcast.windows import PreparedData
 _logger = logging.getLogger(__name__)
 
 DEFAULT_TRIALS = 24
-STUDIES = Path("studies")  # committed study definitions; results under studies/runs/
-DEFAULT_SPACES = {
-    "grid": "paper-grid.yaml",
-    "tpe": "paper-space.yaml",
-    "gp": "paper-space.yaml",
-    "random": "paper-space.yaml",
+DEFAULT_SPACES = {  # packaged study definitions, by name (search.packaged_definitions)
+    "grid": "paper-grid",
+    "tpe": "paper-space",
+    "gp": "paper-space",
+    "random": "paper-space",
 }
 _FINISHED = (
     optuna.trial.TrialState.COMPLETE,
@@ -100,8 +101,12 @@ class StudyPlan:
     budget: Budget
     seed: int
     storage_url: str
-    artifacts: Path  # per-study folder for checkpoints and reports
+    folder: Path  # the study's run folder: checkpoints, refit, report (paths.StudyPaths)
     space: Path | None = None  # the study definition's file, where it came from one
+
+    @property
+    def paths(self) -> StudyPaths:
+        return StudyPaths(Path(self.folder).absolute())
 
     def fingerprint(self, data: PreparedData) -> str:
         """A hash of what makes trials comparable (not of how many trials are asked for)."""
@@ -153,29 +158,30 @@ def plan_study(
     budget: str,
     seed: int = 0,
     space: str | Path | None = None,
-    storage: str | None = None,
+    paths: RunPaths | None = None,
     name: str | None = None,
-    artifacts: str | Path | None = None,
     space_label: str = "",
 ) -> StudyPlan:
     """The plan of one study as the command line describes it, with our defaults filled in.
 
     The grid trains the paper's model exactly (no linear skip). The study's training seed and
-    its sampler's seed are both ``seed``. Storage: the embedded SQLite file under
-    ``studies/runs/``; artifacts: ``studies/runs/<name>/``.
+    its sampler's seed are both ``seed``. ``space``: a packaged definition's name or a YAML
+    path (default: the paper's, for the sampler). ``paths`` (default: the runs root of
+    :func:`hpo_nowcast.paths.runs_root`) gives the storage and the study's folder,
+    ``<runs root>/<name>``.
     """
     config = config.replace("model", cell=cell)
     if sampler == "grid":
         config = config.replace("model", skip="none")  # the paper's model, exactly
     plan_budget = BUDGETS[budget]
     config = plan_budget.apply(config).replace("training", seed=seed)
-    space = Path(space) if space else STUDIES / DEFAULT_SPACES[sampler]
+    space = definition_file(space or DEFAULT_SPACES[sampler])
     definition = load_study_definition(space)
     if sampler == "grid" and definition.sampler != "grid":
         raise ConfigError(f"{space}: not a grid definition (sampler: {definition.sampler})")
     definition = dataclasses.replace(definition, sampler=sampler)
     name = name or study_name(cell, sampler, budget, seed, space_label or space_label_of(space))
-    runs = STUDIES / "runs"
+    paths = paths or RunPaths.resolve()
     return StudyPlan(
         name,
         config,
@@ -183,28 +189,15 @@ def plan_study(
         sampler,
         plan_budget,
         seed,
-        storage or default_storage_url(runs),
-        Path(artifacts) if artifacts else runs / name,
+        paths.create_storage(),
+        paths.study(name).folder,
         space,
     )
 
 
 def default_storage_url(runs: Path) -> str:
-    """The embedded SQLite file, created in WAL mode."""
-    runs.mkdir(parents=True, exist_ok=True)
-    path = runs / "studies.db"
-    with sqlite3.connect(path) as connection:  # WAL is a property of the file: set it once
-        connection.execute("PRAGMA journal_mode=WAL")
-    return f"sqlite:///{path}"
-
-
-def artifact_folder(storage_url: str, artifacts: str | Path | None = None) -> Path:
-    """Where a study's Optuna artifacts go: next to an SQLite file, else ``artifacts``."""
-    if artifacts:
-        return Path(artifacts)
-    if storage_url.startswith("sqlite:///"):
-        return Path(storage_url.removeprefix("sqlite:///")).parent / "artifacts"
-    return STUDIES / "runs" / "artifacts"
+    """The embedded SQLite file in the folder ``runs``, created in WAL mode."""
+    return RunPaths(Path(runs)).create_storage()
 
 
 def attach_to_trial(
@@ -295,6 +288,7 @@ def open_study(plan: StudyPlan, data: PreparedData) -> optuna.Study:
             "budget; its trials would not be comparable. Use another --study-name, or the "
             "settings it was started with"
         )
+    record(study, RUN_FOLDER, plan.folder)  # where refit, evaluate and export find its files
     return study
 
 
@@ -439,7 +433,7 @@ def objective(trial: optuna.Trial, plan: StudyPlan, data: PreparedData) -> float
     )
     trial.set_user_attr("val_nrmse", dict(zip(data.targets, map(float, scores), strict=True)))
     trial.set_user_attr("val_nrmse_mean", float(np.nanmean(scores)))
-    path = plan.artifacts / "checkpoints" / f"trial-{trial.number}.safetensors"
+    path = plan.paths.checkpoint(trial.number)
     save_checkpoint(
         path,
         result.model,

@@ -42,3 +42,10 @@ def tiny_config() -> RunConfig:
         model=ModelConfig(cell="gru", hidden_units=8, dropout=0.1),
         training=TrainingConfig(batch_size=64, max_epochs=3, patience=5, threads=1),
     )
+
+
+@pytest.fixture(autouse=True)
+def runs_root_under_the_working_directory(monkeypatch):
+    """Tests find their runs under the folder they run in; a user's HPO_NOWCAST_RUNS would
+    move them (see hpo_nowcast.paths)."""
+    monkeypatch.delenv("HPO_NOWCAST_RUNS", raising=False)

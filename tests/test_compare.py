@@ -5,6 +5,7 @@ import math
 import pandas as pd
 from test_cli import write_records_config, write_runs
 
+from hpo_nowcast import compare
 from hpo_nowcast.cli import main
 from hpo_nowcast.compare import NOT_REACHED, RunHistory, comparison_table
 
@@ -50,21 +51,25 @@ def test_compare_command_writes_table_runs_and_figure(tmp_path, monkeypatch, cap
     write_records_config(
         tmp_path / "run.yaml", folder="records", training="{batch_size: 64, threads: 1}"
     )
-    studies = tmp_path / "studies"
-    studies.mkdir()
-    (studies / "paper-grid.yaml").write_text(
+    spaces = tmp_path / "spaces"  # tiny stand-ins for the packaged definitions
+    spaces.mkdir()
+    (spaces / "paper-grid.yaml").write_text(
         "sampler: grid\npruner: none\nspace:\n  hidden_units: {choices: [4, 8]}\n"
     )
     for name in ("paper-space", "wide-space"):
-        (studies / f"{name}.yaml").write_text(
+        (spaces / f"{name}.yaml").write_text(
             "sampler: tpe\nn_startup_trials: 1\npruner: median\n"
             "space:\n  hidden_units: {low: 4, high: 8}\n"
         )
+    monkeypatch.setattr(compare, "GRID", spaces / "paper-grid.yaml")
+    monkeypatch.setattr(
+        compare, "SPACES", {s: spaces / f"{s}-space.yaml" for s in ("paper", "wide")}
+    )
     args = ["compare", "--config", "run.yaml", "--seeds", "2", "--samplers", "tpe", "random"]
     assert main([*args, "--n-trials", "2", "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "[9/9] gru-random-quick-wide-seed1: random, wide space, seed 1" in out
-    folder = studies / "runs" / "compare-gru-quick"
+    folder = tmp_path / "studies" / "runs" / "compare-gru-quick"
     table = pd.read_csv(folder / "comparison.csv")
     assert list(zip(table["sampler"], table["space"], strict=True)) == [
         ("grid", "paper"),

@@ -196,7 +196,7 @@ def test_evaluate_command_reports_calibrates_and_attaches_artifacts(tmp_path, mo
     out = capsys.readouterr().out
     assert (
         "band coverage on test" in out
-        and "report: studies/runs/gru-grid-quick-tiny/report/report.md" in out
+        and f"report: {tmp_path}/studies/runs/gru-grid-quick-tiny/report/report.md" in out
     )
     report = tmp_path / "studies" / "runs" / "gru-grid-quick-tiny" / "report"
     text = (report / "report.md").read_text()

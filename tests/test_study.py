@@ -13,7 +13,6 @@ from hpo_nowcast.search import BUDGETS, Budget, load_study_definition, study_def
 from hpo_nowcast.study import StudyPlan, default_storage_url, plan_study, run_study
 from hpo_nowcast.windows import prepare_data
 
-STUDIES = Path(__file__).resolve().parents[1] / "studies"
 TINY_BUDGET = Budget("tiny", max_epochs=2, patience=2, train_stride=4)
 
 
@@ -36,7 +35,7 @@ def data(runs, tiny_config):
 
 
 def test_the_paper_grid_is_exactly_24_points():
-    definition = load_study_definition(STUDIES / "paper-grid.yaml")
+    definition = load_study_definition("paper-grid")
     points = definition.grid()
     assert len(points) == 24
     assert {(p["num_layers"], p["hidden_units"], p["dropout"]) for p in points} == {
@@ -49,26 +48,33 @@ def test_the_paper_grid_is_exactly_24_points():
 
 
 def test_study_files_load_and_the_wide_space_has_the_hybrid():
-    wide = load_study_definition(STUDIES / "wide-space.yaml")
+    wide = load_study_definition("wide-space")
     names = {d.name: d for d in wide.space}
     assert names["skip"].choices == ("none", "linear")
     assert names["dropout"].low > 0 and names["hidden_units"].log
-    load_study_definition(STUDIES / "paper-space.yaml")
+    load_study_definition("paper-space")
     with pytest.raises(ConfigError, match="space.dropout.low: must be above 0"):
         study_definition_from_dict({"space": {"dropout": {"low": 0.0, "high": 0.5}}})
     with pytest.raises(ConfigError, match="space.heads: not a tunable parameter"):
         study_definition_from_dict({"space": {"heads": {"choices": [1]}}})
 
 
-def test_a_default_study_name_tells_a_space_that_is_not_the_papers(tiny_config):
-    wide = plan_study(tiny_config, "gru", "tpe", "quick", space=STUDIES / "wide-space.yaml")
-    paper = plan_study(tiny_config, "gru", "tpe", "quick", space=STUDIES / "paper-space.yaml")
-    grid = plan_study(tiny_config, "gru", "grid", "quick", space=STUDIES / "paper-grid.yaml")
+def test_a_default_study_name_tells_a_space_that_is_not_the_papers(
+    tmp_path, monkeypatch, tiny_config
+):
+    monkeypatch.chdir(tmp_path)  # plan_study creates the default storage
+    wide = plan_study(tiny_config, "gru", "tpe", "quick", space="wide-space")
+    paper = plan_study(tiny_config, "gru", "tpe", "quick", space="paper-space")
+    grid = plan_study(tiny_config, "gru", "grid", "quick", space="paper-grid")
+    own = tmp_path / "wide-space.yaml"  # a file of one's own is named by its stem too
+    own.write_text(wide.space.read_text())
     assert (wide.name, paper.name, grid.name) == (
         "gru-tpe-quick-wide",
         "gru-tpe-quick",
         "gru-grid-quick",
     )
+    assert plan_study(tiny_config, "gru", "tpe", "quick", space=own).name == "gru-tpe-quick-wide"
+    assert grid.folder == tmp_path / "studies" / "runs" / "gru-grid-quick"
 
 
 def test_grid_runs_each_point_once_and_resumes_without_duplicates(tmp_path, tiny_config, data):

@@ -1,0 +1,229 @@
+"""Where runs go: one runs root, and under it the storage, the artifact store and each study.
+
+The runs root holds the embedded storage (``studies.db``), the Optuna artifact store
+(``artifacts/``), one folder per study, ``train/`` and the comparisons. It is
+``./studies/runs`` under the working directory unless ``--runs DIR`` or the environment
+variable ``HPO_NOWCAST_RUNS`` moves it. Precedence: an explicit ``--storage`` or
+``--artifacts``, then ``--runs``, then ``HPO_NOWCAST_RUNS``, then the default.
+
+A study's folder holds what its commands write::
+
+    <study>/checkpoints/trial-N.safetensors     study: each trial's search-budget model
+    <study>/refit/refit.json, trial-N-seed-S.*  refit: the full-budget models and their record
+    <study>/report/trial-N/model.safetensors    evaluate (or --out DIR): the calibrated model
+    <study>/exports/trial-N.<format>            export, where --out is not given
+
+Commands record what they write as study user attributes, with absolute paths, and later
+commands read the records instead of deriving the paths again: ``study`` records its run
+folder, ``refit`` its record (``refit``), ``evaluate`` its report folder, the artifact store
+it attached to and each calibrated model. So ``evaluate --out X`` then ``export`` exports
+the model calibrated in X, and every command works from any folder.
+
+The paths are plain values; the records go through the study object a command holds.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sqlite3
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from hpo_nowcast.errors import NowcastError
+
+if TYPE_CHECKING:
+    import optuna
+
+#: The environment variable that moves the runs root.
+RUNS_VARIABLE = "HPO_NOWCAST_RUNS"
+#: The runs root where neither ``--runs`` nor the variable says otherwise.
+DEFAULT_RUNS = Path("studies", "runs")
+STORAGE_FILE = "studies.db"
+ARTIFACTS = "artifacts"
+
+# Study user attributes: where a command wrote what a later command reads.
+RUN_FOLDER = "run_folder"  # by study
+REPORT = "report"  # by evaluate: its report folder
+CALIBRATED = "calibrated"  # by evaluate: trial number -> its calibrated model
+ARTIFACT_STORE = "artifact_store"  # by evaluate (and study --artifacts)
+# refit.REFIT_ATTRIBUTE ("refit"), by refit: the path of its record
+
+PRECEDENCE = (
+    f"Paths: an explicit --storage or --artifacts wins, then --runs, then ${RUNS_VARIABLE}, "
+    f"then ./{DEFAULT_RUNS.as_posix()} under the working directory. The runs root holds the "
+    f"storage ({STORAGE_FILE}), the artifact store ({ARTIFACTS}/) and one folder per study."
+)
+
+
+def runs_root(runs: str | Path | None = None) -> Path:
+    """The runs root: ``runs``, else ``$HPO_NOWCAST_RUNS``, else ``./studies/runs``; absolute."""
+    chosen = runs or os.environ.get(RUNS_VARIABLE) or DEFAULT_RUNS
+    return Path(chosen).expanduser().absolute()
+
+
+def sqlite_file(url: str) -> Path | None:
+    """The file of an SQLite storage URL; None for a server (or an in-memory database)."""
+    if not url.startswith("sqlite:///"):
+        return None
+    path = url.removeprefix("sqlite:///").split("?", 1)[0]
+    return None if path in ("", ":memory:") else Path(path)
+
+
+@dataclass(frozen=True)
+class ReportPaths:
+    """An evaluation report's folder: ``report.md`` and one folder per evaluated trial."""
+
+    folder: Path
+
+    def trial(self, number: int) -> Path:
+        return self.folder / f"trial-{number}"
+
+    def calibrated(self, number: int) -> Path:
+        """The trial's model with its band calibration, for export and the nowcaster."""
+        return self.trial(number) / "model.safetensors"
+
+    @property
+    def table2(self) -> Path:
+        return self.folder / "table2.csv"
+
+
+@dataclass(frozen=True)
+class StudyPaths:
+    """One study's run folder and the files its commands write there."""
+
+    folder: Path
+
+    def checkpoint(self, trial: int) -> Path:
+        return self.folder / "checkpoints" / f"trial-{trial}.safetensors"
+
+    @property
+    def refit(self) -> Path:
+        return self.folder / "refit"
+
+    @property
+    def refit_record(self) -> Path:
+        return self.refit / "refit.json"
+
+    def refit_model(self, trial: int, seed: int) -> Path:
+        return self.refit / f"trial-{trial}-seed-{seed}.safetensors"
+
+    def refit_table(self, trial: int) -> Path:
+        return self.refit / f"trial-{trial}-test-nrmse.csv"
+
+    @property
+    def report(self) -> ReportPaths:
+        return ReportPaths(self.folder / "report")
+
+    def export(self, trial: int, suffix: str, seed: int | None = None) -> Path:
+        seeded = "" if seed is None else f"-seed-{seed}"
+        return self.folder / "exports" / f"trial-{trial}{seeded}{suffix}"
+
+
+@dataclass(frozen=True)
+class RunPaths:
+    """Every path of the runs: the root, the storage, the artifact store, each study's folder."""
+
+    root: Path
+    storage: str | None = None  # an explicit storage URL (--storage)
+    artifacts: Path | None = None  # an explicit artifact store (--artifacts)
+
+    @classmethod
+    def resolve(
+        cls,
+        runs: str | Path | None = None,
+        storage: str | None = None,
+        artifacts: str | Path | None = None,
+    ) -> RunPaths:
+        """The paths as the command line gives them, with the precedence of the module doc."""
+        store = Path(artifacts).expanduser().absolute() if artifacts else None
+        return cls(runs_root(runs), storage or None, store)
+
+    @property
+    def storage_url(self) -> str:
+        return self.storage or f"sqlite:///{self.root / STORAGE_FILE}"
+
+    def create_storage(self) -> str:
+        """The storage URL; the embedded SQLite file is created first, in WAL mode."""
+        if self.storage is None:
+            self.root.mkdir(parents=True, exist_ok=True)
+            # WAL is a property of the file: set it once
+            with contextlib.closing(sqlite3.connect(self.root / STORAGE_FILE)) as connection:
+                connection.execute("PRAGMA journal_mode=WAL")
+        return self.storage_url
+
+    def existing_storage(self) -> str:
+        """The storage URL of a storage that must exist already (commands that read a study)."""
+        file = sqlite_file(self.storage_url)
+        if file is not None and not file.is_file():
+            raise NowcastError(
+                f"no storage {file} (run hpo-nowcast study first, or give --runs or --storage)"
+            )
+        return self.storage_url
+
+    @property
+    def artifact_store(self) -> Path:
+        """``--artifacts``; else next to an SQLite storage file; else under the runs root."""
+        if self.artifacts is not None:
+            return self.artifacts
+        file = sqlite_file(self.storage_url)
+        return (file.parent.absolute() if file else self.root) / ARTIFACTS
+
+    def study(self, name: str) -> StudyPaths:
+        """Where a study run now writes: ``<runs root>/<name>``."""
+        return StudyPaths(self.root / name)
+
+    def train(self, cell: str, stamp: str) -> Path:
+        """``train``'s default output folder."""
+        return self.root / "train" / f"{cell}-{stamp}"
+
+    def comparison(self, cell: str, budget: str) -> Path:
+        """``compare``'s default output folder."""
+        return self.root / f"compare-{cell}-{budget}"
+
+
+def record(study: optuna.Study, key: str, path: Path) -> None:
+    """Record, as a study user attribute, where a command wrote something (absolute)."""
+    value = str(Path(path).absolute())
+    if study.user_attrs.get(key) != value:
+        study.set_user_attr(key, value)
+
+
+def recorded(study: optuna.Study, key: str) -> Path | None:
+    value = study.user_attrs.get(key)
+    return Path(value) if value else None
+
+
+def study_paths(study: optuna.Study, runs: RunPaths | None = None) -> StudyPaths:
+    """A study's folder as ``study`` recorded it; for a study started before that record,
+    where its trials' checkpoints lie; else (no trial yet) under ``runs``."""
+    folder = recorded(study, RUN_FOLDER)
+    if folder is not None:
+        return StudyPaths(folder)
+    for trial in study.get_trials(deepcopy=False):
+        path = trial.user_attrs.get("checkpoint")
+        if path:  # <run folder>/checkpoints/trial-N.safetensors
+            return StudyPaths(Path(path).absolute().parent.parent)
+    if runs is not None:
+        return runs.study(study.study_name)
+    raise NowcastError(f"study '{study.study_name}' has no trial with a checkpoint yet")
+
+
+def record_calibrated(study: optuna.Study, trial: int, path: Path) -> None:
+    """Record the calibrated model ``evaluate`` wrote for ``trial``."""
+    models = dict(study.user_attrs.get(CALIBRATED, {}))
+    models[str(trial)] = str(Path(path).absolute())
+    study.set_user_attr(CALIBRATED, models)
+
+
+def calibrated_model(study: optuna.Study, trial: int) -> Path | None:
+    """The calibrated model of ``trial`` as ``evaluate`` recorded it; for a study evaluated
+    before that record, where ``evaluate`` wrote it by default; None if neither."""
+    value = study.user_attrs.get(CALIBRATED, {}).get(str(trial))
+    if value:
+        return Path(value)
+    try:
+        return study_paths(study).report.calibrated(trial)
+    except NowcastError:
+        return None
