@@ -15,7 +15,7 @@ from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
 
-from hpo_nowcast.config import CELLS, RunConfig, load_config
+from hpo_nowcast.config import ACCELERATORS, CELLS, RunConfig, load_config
 from hpo_nowcast.errors import NowcastError
 from hpo_nowcast.paths import (
     ARTIFACT_STORE,
@@ -45,7 +45,7 @@ def _config(path: str | None) -> RunConfig:
 
 
 def _run_config(args: argparse.Namespace) -> RunConfig:
-    config = _config(args.config)
+    config = _with_accelerator(_config(args.config), args)
     model_changes = {
         key: getattr(args, key)
         for key in ("cell", "skip", "skip_training", "skip_ridge")
@@ -208,7 +208,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     from hpo_nowcast.study import plan_study, run_study, trials_table
     from hpo_nowcast.windows import prepare_data
 
-    config = _config(args.config)
+    config = _with_accelerator(_config(args.config), args)
     paths = _paths(args)
     plan = plan_study(
         config,
@@ -275,7 +275,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         runs_table,
     )
 
-    config = _config(args.config)
+    config = _with_accelerator(_config(args.config), args)
     plan = ComparisonPlan(
         args.cell,
         args.budget,
@@ -349,6 +349,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             budget=args.refit_budget,
             progress=not args.no_progress,
             paths=study_paths(study, paths),
+            accelerator=args.accelerator,
         )
         study = optuna.load_study(study_name=args.study, storage=storage)
     sources = {t.number: _model_source(study, t, args.refit_seed) for t in chosen}
@@ -403,6 +404,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 progress=bar.update,
                 calibration=args.calibration,
                 linear_ridge=checkpoint.config.baselines.linear_ridge,
+                accelerator=args.accelerator or "cpu",
             )
         files = write_trial_report(evaluation, report_paths.trial(trial.number))
         extra = {
@@ -562,6 +564,7 @@ def cmd_refit(args: argparse.Namespace) -> int:
         budget=args.budget,
         progress=not args.no_progress,
         paths=study_paths(study, paths),
+        accelerator=args.accelerator,
     )
     print(f"refit of {args.study}: {result.trained} model(s) trained now; record {result.path}")
     for trial, table in result.tables.items():
@@ -868,6 +871,20 @@ def _path_options(storage: bool = True, artifacts: bool = False) -> argparse.Arg
     return options
 
 
+def _accelerator_option(command: argparse.ArgumentParser) -> None:
+    command.add_argument(
+        "--accelerator",
+        choices=ACCELERATORS,
+        help="where to train and sample: cpu (the default, what the 2-CPU budgets assume), "
+        "gpu (CUDA), or auto (a GPU where there is one)",
+    )
+
+
+def _with_accelerator(config: RunConfig, args: argparse.Namespace) -> RunConfig:
+    accelerator = getattr(args, "accelerator", None)
+    return config if accelerator is None else config.replace("training", accelerator=accelerator)
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hpo-nowcast",
@@ -900,6 +917,7 @@ def _parser() -> argparse.ArgumentParser:
     train = commands.add_parser(
         "train", help="train one network and report its NRMSE", parents=[runs_only]
     )
+    _accelerator_option(train)
     train.add_argument("--cell", choices=CELLS, help="recurrent cell (default: the config's)")
     train.add_argument(
         "--config", help="YAML run config (default: embedded data, paper's best model)"
@@ -932,6 +950,7 @@ def _parser() -> argparse.ArgumentParser:
         parents=[with_store],
         epilog=PRECEDENCE + " The study's checkpoints go to <runs root>/<study name>/.",
     )
+    _accelerator_option(study)
     study.add_argument("--cell", choices=CELLS, default="gru")
     study.add_argument("--sampler", choices=("grid", "tpe", "gp", "random"), default="tpe")
     study.add_argument("--n-trials", type=int, help="sampled trials (default 24; grid: all)")
@@ -965,6 +984,7 @@ def _parser() -> argparse.ArgumentParser:
         parents=[storage],
         epilog=PRECEDENCE,
     )
+    _accelerator_option(compare)
     compare.add_argument("--cell", choices=CELLS, default="gru")
     compare.add_argument("--seeds", type=int, default=3, help="seeded studies per sampler (3)")
     compare.add_argument("--budget", choices=("quick", "paper"), default="quick")
@@ -992,6 +1012,7 @@ def _parser() -> argparse.ArgumentParser:
         parents=[with_store],
         epilog=PRECEDENCE,
     )
+    _accelerator_option(evaluate)
     evaluate.add_argument("--study", required=True, help="study name, e.g. gru-tpe-quick")
     evaluate.add_argument("--top", type=int, default=1, help="evaluate the best K trials (1)")
     evaluate.add_argument("--trial", type=int, help="evaluate this trial instead")
@@ -1039,6 +1060,7 @@ def _parser() -> argparse.ArgumentParser:
         parents=[storage],
         epilog=PRECEDENCE,
     )
+    _accelerator_option(refit)
     refit.add_argument("--study", required=True, help="study name, e.g. gru-tpe-quick")
     refit.add_argument("--top", type=int, default=1, help="the best K configurations (1)")
     refit.add_argument("--seeds", type=int, default=1, help="seeds 0 .. S-1 of each (1)")

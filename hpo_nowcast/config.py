@@ -23,6 +23,8 @@ EMBEDDED_RATE_HZ = 129.2 / 15
 
 Cell = Literal["rnn", "gru", "lstm"]
 CELLS: tuple[str, ...] = typing.get_args(Cell)
+Accelerator = Literal["cpu", "gpu", "auto"]
+ACCELERATORS: tuple[str, ...] = typing.get_args(Accelerator)
 #: A linear map's ridge: a number fixes it; "auto" chooses it on validation, per target
 #: variable, over 0 and 1e-16 to 1e-1 (``baselines.RIDGE_PATH``).
 Ridge = float | Literal["auto"]
@@ -176,6 +178,7 @@ class TrainingConfig:
     patience: int = 20  # epochs without a better validation loss before stopping
     seed: int = 0
     threads: int | None = None  # torch intra-op threads; None keeps torch's default
+    accelerator: Accelerator = "cpu"  # where to train and sample (cpu, gpu, auto)
 
     def __post_init__(self) -> None:
         for key in ("batch_size", "max_epochs", "patience"):

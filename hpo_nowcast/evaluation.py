@@ -35,6 +35,7 @@ from hpo_nowcast.band import ADAPTIVE_GAIN, COVERAGE_TARGET, AdaptiveBand, Calib
 from hpo_nowcast.baselines import LinearBaseline, linear_baseline, persistence
 from hpo_nowcast.metrics import coverage, crps_gaussian, nrmse, nrmse_by_step
 from hpo_nowcast.model import Seq2Seq
+from hpo_nowcast.training import device_of
 from hpo_nowcast.windows import PreparedData, WindowSet
 
 #: Bytes one forward pass may use, roughly; sets how many windows go into one pass.
@@ -118,14 +119,15 @@ def monte_carlo_forecast(
     model.eval()
     model.mc_dropout = True
     step = windows_per_pass(model, samples)
+    device = next(model.parameters()).device  # the masks follow the input there
     means, variances, truths = [], [], []
     try:
         for start in range(0, len(index), step):
             chunk = index[start : start + step].tolist()
             x, y = windows[chunk]
-            draws = model.sample(x, samples, generator)  # (S, n, T', K)
-            means.append(draws.mean(0).numpy())
-            variances.append(draws.var(0, correction=0).numpy())
+            draws = model.sample(x.to(device), samples, generator)  # (S, n, T', K)
+            means.append(draws.mean(0).cpu().numpy())
+            variances.append(draws.var(0, correction=0).cpu().numpy())
             truths.append(y.numpy())
             if progress:
                 progress(len(chunk))
@@ -262,6 +264,7 @@ def evaluate_model(
     progress: Callable[[int], None] | None = None,
     calibration: str = "per-variable",
     linear_ridge: float | str = "auto",
+    accelerator: str = "cpu",
 ) -> TrialEvaluation:
     """MC forecasts of the training and validation windows (every ``train_stride``-th and
     ``validation_stride``-th: neighbours overlap almost entirely) and of every test window;
@@ -274,12 +277,16 @@ def evaluate_model(
         "validation": every_nth(data.validation, validation_stride),
         "test": np.arange(len(data.test)),
     }
-    forecasts = {
-        part: monte_carlo_forecast(
-            model, data.part(part), data, samples, seed + i, indices[part], progress
-        )
-        for i, part in enumerate(("train", "validation", "test"))
-    }
+    model.to(device_of(accelerator))
+    try:
+        forecasts = {
+            part: monte_carlo_forecast(
+                model, data.part(part), data, samples, seed + i, indices[part], progress
+            )
+            for i, part in enumerate(("train", "validation", "test"))
+        }
+    finally:
+        model.cpu()
     fitted = fit_calibration(forecasts["validation"], kind=calibration)
     adapted = {
         part: adaptive_std(

@@ -108,18 +108,28 @@ class Seq2Seq(nn.Module):
         shapes["output"] = (batch, hidden)
         return shapes
 
-    def draw_masks(self, batch: int, generator: torch.Generator | None = None) -> Masks:
-        """Fresh inverted-dropout masks (0 or 1 / (1 - p)) for ``batch`` windows."""
+    def draw_masks(
+        self,
+        batch: int,
+        generator: torch.Generator | None = None,
+        device: torch.device | str | None = None,
+    ) -> Masks:
+        """Fresh inverted-dropout masks (0 or 1 / (1 - p)) for ``batch`` windows, on
+        ``device`` (the input's; default the CPU). They are drawn on the generator's device,
+        so a seeded CPU generator gives the same masks whatever the model runs on."""
         keep = 1 - self.config.dropout
+        where = generator.device if generator is not None else device
         return {
-            name: torch.bernoulli(torch.full(shape, keep), generator=generator) / keep
+            name: (
+                torch.bernoulli(torch.full(shape, keep, device=where), generator=generator) / keep
+            ).to(device or where or "cpu")
             for name, shape in self.mask_shapes(batch).items()
         }
 
     def forward(self, x: torch.Tensor, masks: Masks | None = None) -> torch.Tensor:
         """Predict (batch, T', K) from (batch, T, D); masks drawn here if dropout is active."""
         if masks is None and self.dropout_active:
-            masks = self.draw_masks(x.shape[0])
+            masks = self.draw_masks(x.shape[0], device=x.device)
         states, z_last = self._encode(x, masks)
         return self._decode(states, z_last, self._linear(x), masks)
 
@@ -141,7 +151,7 @@ class Seq2Seq(nn.Module):
         """
         batch = x.shape[0]
         if masks is None and self.dropout_active:
-            masks = self.draw_masks(samples * batch, generator)
+            masks = self.draw_masks(samples * batch, generator, device=x.device)
         if masks is not None and any(name.startswith("encoder_") for name in masks):
             out = self.forward(x.repeat(samples, 1, 1), masks)  # realization-major
         else:

@@ -165,6 +165,7 @@ def refit_study(
     budget: str = "paper",
     progress: bool = True,
     paths: StudyPaths | None = None,
+    accelerator: str | None = None,
 ) -> RefitResult:
     """Retrain the best ``top`` configurations at ``budget`` with seeds 0 .. ``seeds`` - 1.
 
@@ -187,6 +188,8 @@ def refit_study(
     with tqdm(total=len(pending), unit="model", desc="refit", disable=not progress) as bar:
         for number, seed in pending:
             config = configs[number].replace("training", seed=seed)
+            if accelerator is not None:  # where it trains, not what: the record stays valid
+                config = config.replace("training", accelerator=accelerator)
             data = _data(prepared, config)
             bar.set_description(f"refit trial {number} seed {seed}")
             result = train(config, data, progress=False, callbacks=[_EpochPostfix(bar)])

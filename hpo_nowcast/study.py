@@ -123,6 +123,7 @@ class StudyPlan:
             for key in ("files", "folder"):
                 del config["data"]["records"][key]
         del config["training"]["threads"]
+        del config["training"]["accelerator"]  # where it runs, not what it computes
         definition = self.definition.to_dict()
         del definition["keep_best"]
         payload = {

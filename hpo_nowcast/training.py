@@ -22,6 +22,7 @@ from torch import nn
 
 from hpo_nowcast.baselines import LinearBaseline, linear_baseline, persistence
 from hpo_nowcast.config import ModelConfig, RunConfig, TrainingConfig
+from hpo_nowcast.errors import ConfigError
 from hpo_nowcast.metrics import nrmse
 from hpo_nowcast.model import Seq2Seq
 from hpo_nowcast.windows import PreparedData, WindowSet
@@ -113,9 +114,10 @@ class TrainResult:
 def make_trainer(
     training: TrainingConfig, callbacks: list[Callback], progress: bool, **overrides
 ) -> pl.Trainer:
-    """A CPU trainer with no logger and no Lightning checkpoints (we write our own)."""
+    """A trainer on ``training.accelerator`` with no logger and no Lightning checkpoints
+    (we write our own)."""
     options = dict(
-        accelerator="cpu",
+        accelerator=training.accelerator,
         devices=1,
         max_epochs=training.max_epochs,
         callbacks=callbacks,
@@ -176,7 +178,7 @@ def train(
         val_dataloaders=data.validation.loader(4096, shuffle=False),
     )
     seconds = time.perf_counter() - started
-    model.eval()
+    model.cpu().eval()  # checkpoints, tables and exports take it on the CPU
     return TrainResult(
         model=model,
         best_val_loss=best.best_loss,
@@ -194,12 +196,24 @@ def predict(model: Seq2Seq, windows: WindowSet, batch_size: int = 4096) -> np.nd
     was_training, was_mc = model.training, model.mc_dropout
     model.eval()
     model.mc_dropout = False
+    device = next(model.parameters()).device
     try:
-        out = [model(x).numpy() for x, _ in windows.loader(batch_size, shuffle=False)]
+        out = [
+            model(x.to(device)).cpu().numpy() for x, _ in windows.loader(batch_size, shuffle=False)
+        ]
     finally:
         model.train(was_training)
         model.mc_dropout = was_mc
     return np.concatenate(out) if out else np.zeros((0, windows.decoder_steps, 0))
+
+
+def device_of(accelerator: str) -> torch.device:
+    """The torch device an accelerator setting means: ``gpu`` needs CUDA, ``auto`` takes it
+    where there is one."""
+    if accelerator == "gpu" and not torch.cuda.is_available():
+        raise ConfigError("accelerator gpu: no CUDA device here (use cpu or auto)")
+    cuda = accelerator == "gpu" or (accelerator == "auto" and torch.cuda.is_available())
+    return torch.device("cuda" if cuda else "cpu")
 
 
 def model_label(config: ModelConfig) -> str:

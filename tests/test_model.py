@@ -148,3 +148,20 @@ def test_inference_decoder_matches_torchs_kernels(cell, hybrid):
         fused = model.train()(x, masks)
         stepped = model.eval()(x, masks)
     torch.testing.assert_close(stepped, fused, rtol=1e-5, atol=1e-5)
+
+
+def test_masks_are_drawn_on_the_inputs_device():
+    """A GPU forward pass with dropout needs its masks on the GPU: they follow the input."""
+    model = Seq2Seq(3, 2, 8, 5, ModelConfig(cell="gru", hidden_units=8, dropout=0.3, num_layers=2))
+    meta = torch.device("meta")  # a device other than the CPU, on any machine
+    masks = model.draw_masks(4, device=meta)
+    assert masks and all(m.device == meta for m in masks.values())
+    seeded = model.draw_masks(4, torch.Generator().manual_seed(1), device=meta)
+    assert all(m.device == meta for m in seeded.values())  # drawn on the CPU, then moved
+    seen = []
+    original = model.draw_masks
+    model.draw_masks = lambda *a, **k: seen.append(k.get("device")) or original(*a, **k)
+    model.train()
+    model(torch.zeros(2, 8, 3))
+    model.sample(torch.zeros(2, 8, 3), samples=3)
+    assert seen == [torch.device("cpu"), torch.device("cpu")]  # the input's device, both paths

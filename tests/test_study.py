@@ -444,3 +444,10 @@ def test_a_killed_worker_leaves_a_stale_trial_that_runs_again(tmp_path, monkeypa
     assert states == ["COMPLETE", "COMPLETE", "FAIL"]  # the stale one failed, its retry ran
     done = sorted(t.params["hidden_units"] for t in study.trials if t.state.name == "COMPLETE")
     assert done == [4, 8]
+
+
+def test_where_a_study_trains_is_not_part_of_its_fingerprint(tmp_path, tiny_config, data):
+    definition = study_definition_from_dict({"space": {"hidden_units": {"choices": [4, 8]}}})
+    cpu = plan_for(tmp_path, tiny_config, "grid", definition)
+    gpu = plan_for(tmp_path, tiny_config.replace("training", accelerator="gpu"), "grid", definition)
+    assert cpu.fingerprint(data) == gpu.fingerprint(data)

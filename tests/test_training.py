@@ -88,3 +88,30 @@ def test_foreign_and_tampered_checkpoints(runs, tiny_config, tmp_path):
     save_file(state, str(newer), metadata={"hpo_nowcast": json.dumps(meta)})
     with pytest.raises(CheckpointError, match="format version 99"):
         load_checkpoint(newer)
+
+
+def test_every_command_that_trains_or_samples_takes_an_accelerator(tiny_config):
+    from hpo_nowcast.cli import _parser
+    from hpo_nowcast.errors import ConfigError
+    from hpo_nowcast.training import device_of
+
+    parser = _parser()
+    for command in ("train", "study", "compare", "evaluate", "refit"):
+        args = parser.parse_args([command, "--accelerator", "auto", *_required(command)])
+        assert args.accelerator == "auto"
+    assert tiny_config.training.accelerator == "cpu"  # the default: the 2-CPU budgets
+    assert device_of("cpu").type == "cpu"
+    if not torch.cuda.is_available():
+        assert device_of("auto").type == "cpu"
+        with pytest.raises(ConfigError, match="no CUDA device"):
+            device_of("gpu")
+
+
+def _required(command: str) -> list[str]:
+    return ["--study", "s"] if command in ("evaluate", "refit") else []
+
+
+def test_training_on_auto_runs_here_and_returns_a_cpu_model(runs, tiny_config):
+    config = tiny_config.replace("training", accelerator="auto", max_epochs=1)
+    result = train(config, prepare_data(config.data, runs), progress=False)
+    assert next(result.model.parameters()).device.type == "cpu"
