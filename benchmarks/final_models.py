@@ -27,7 +27,9 @@ from pathlib import Path
 import optuna
 import pandas as pd
 
+from hpo_nowcast.cli import main as cli
 from hpo_nowcast.config import RunConfig, load_config
+from hpo_nowcast.paths import REPORT, recorded
 from hpo_nowcast.refit import refit_study
 from hpo_nowcast.scoring import score_model
 from hpo_nowcast.study import plan_study, run_study
@@ -54,6 +56,12 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=24)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    parser.add_argument(
+        "--evaluate",
+        action="store_true",
+        help="also hpo-nowcast evaluate the final model (200 MC realizations): its Table 2 "
+        "and band scores go to final-<case>-table2.csv and final-<case>-scores.csv",
+    )
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -79,6 +87,14 @@ def main() -> None:
     print(f"study {plan.name}, trial {trial} ({study.trials[trial].params}), refit:")
     print(table.to_markdown(floatfmt=".4f"))
     print(f"linear: {result.record.linear}")
+    if args.evaluate:
+        started = time.perf_counter()
+        assert cli(["evaluate", "--study", plan.name, "--no-progress"]) == 0
+        report = recorded(study_again(plan), REPORT)
+        chosen = result.record.choose()
+        evaluated = report / f"trial-{chosen.trial}"
+        write_evaluation(report, evaluated, out, args.case)
+        print(f"evaluate: {time.perf_counter() - started:.0f} s; report {report}")
     if args.case == "wide":
         chosen = result.record.choose()
         fresh = score_model(chosen.checkpoint, RunConfig().replace("data", surrogate_seed=1).data)
@@ -87,6 +103,23 @@ def main() -> None:
         frame.to_csv(out / "final-wide-fresh-sea.csv", float_format="%.4g", index_label="variable")
         print(f"fresh sea (seed 1), {fresh.windows} windows:")
         print(frame.to_markdown(floatfmt=".4f"))
+
+
+def write_evaluation(report: Path, evaluated: Path, out: Path, case: str) -> None:
+    """The report's Table 2 and the trial's band scores, as the README shows them."""
+    table = pd.read_csv(report / "table2.csv", header=[0, 1], index_col=0)
+    table.columns = [f"{part} {label}" for part, label in table.columns]
+    table.to_csv(out / f"final-{case}-table2.csv", float_format="%.4g", index_label="variable")
+    scores = pd.read_csv(evaluated / "scores.csv", index_col=0)
+    shown = ["nrmse", "coverage", "coverage_calibrated", "coverage_adaptive", "crps_adaptive"]
+    scores[shown].to_csv(
+        out / f"final-{case}-scores.csv", float_format="%.4g", index_label="variable"
+    )
+
+
+def study_again(plan) -> optuna.Study:
+    """The study as stored now (evaluate recorded its report folder in it)."""
+    return optuna.load_study(study_name=plan.name, storage=plan.storage_url)
 
 
 if __name__ == "__main__":
