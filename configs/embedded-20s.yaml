@@ -7,3 +7,11 @@ data:
   rate_hz: 1.435555556
   encoder_steps: 25
   decoder_steps: 30
+  # A run is 415 s, 596 samples at this rate: the chronological 6 % test part (36 samples)
+  # holds no 55-step window. So whole runs: 6 train, 1 validates, 1 tests. The 3.5 s horizon
+  # is also reported on this split (configs/embedded-runs.yaml), so the two compare.
+  split:
+    mode: runs
+    train_runs: [1, 2, 3, 4, 5, 6]
+    validation_runs: [7]
+    test_runs: [8]

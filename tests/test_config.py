@@ -29,6 +29,20 @@ def test_the_20_s_config_spans_the_papers_stated_horizon():
     assert 30 / data.rate_hz == pytest.approx(20.9, abs=0.1)  # "approximately 20 s ahead"
 
 
+def test_the_20_s_config_trains_and_leaves_test_windows():
+    from hpo_nowcast.training import train
+    from hpo_nowcast.windows import prepare_data
+
+    config = load_config(CONFIGS / "embedded-20s.yaml")
+    config = config.replace("model", hidden_units=8).replace("training", max_epochs=1)
+    data = prepare_data(config.data)
+    assert [s.run for s in data.test.segments] == ["run8"] and len(data.test) > 500
+    result = train(config, data, progress=False)
+    assert result.epochs == 1 and result.best_val_loss > 0
+    same_split = load_config(CONFIGS / "embedded-runs.yaml").data.split
+    assert same_split == config.data.split  # the 3.5 s horizon on the same split
+
+
 def test_hakusan_example_windows_in_seconds():
     config = load_config(CONFIGS / "hakusan.yaml")
     assert config.data.rate_hz == 1.0
