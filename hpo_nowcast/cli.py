@@ -219,6 +219,8 @@ def cmd_study(args: argparse.Namespace) -> int:
         space=args.space,
         paths=paths,
         name=args.study_name,
+        # a study of other data is another study: its config names it
+        data_label=Path(args.config).stem if args.config else "",
     )
     storage = plan.storage_url
     print(

@@ -136,11 +136,15 @@ class StudyPlan:
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def study_name(cell: str, sampler: str, budget: str, seed: int = 0, space: str = "") -> str:
-    """``<cell>-<sampler>-<budget>``, then ``-<space>`` and ``-seed<S>`` where not default."""
+def study_name(
+    cell: str, sampler: str, budget: str, seed: int = 0, space: str = "", data: str = ""
+) -> str:
+    """``<cell>-<sampler>-<budget>``, then ``-<space>``, ``-<data>`` and ``-seed<S>`` where
+    not default (``data``: the run config's name, where one was given)."""
     return (
         f"{cell}-{sampler}-{budget}"
         + (f"-{space}" if space else "")
+        + (f"-{data}" if data else "")
         + (f"-seed{seed}" if seed else "")
     )
 
@@ -162,6 +166,7 @@ def plan_study(
     paths: RunPaths | None = None,
     name: str | None = None,
     space_label: str = "",
+    data_label: str = "",
 ) -> StudyPlan:
     """The plan of one study as the command line describes it, with our defaults filled in.
 
@@ -181,7 +186,9 @@ def plan_study(
     if sampler == "grid" and definition.sampler != "grid":
         raise ConfigError(f"{space}: not a grid definition (sampler: {definition.sampler})")
     definition = dataclasses.replace(definition, sampler=sampler)
-    name = name or study_name(cell, sampler, budget, seed, space_label or space_label_of(space))
+    name = name or study_name(
+        cell, sampler, budget, seed, space_label or space_label_of(space), data_label
+    )
     paths = paths or RunPaths.resolve()
     return StudyPlan(
         name,

@@ -3,6 +3,8 @@
 The loss is the paper's eq. (1): the mean squared error on targets scaled to [-1, 1],
 unweighted over variables and steps. Adam, batch 512, early stopping on the validation loss,
 at most 1000 epochs; the weights of the best validation epoch are restored at the end.
+A training can continue a paused one (:mod:`hpo_nowcast.training_state`): the grid's ladder
+trains each rung on from where the last one stopped.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import numpy as np
 import pandas as pd
 import torch
 from lightning.pytorch.callbacks import Callback, EarlyStopping
+from lightning.pytorch.callbacks.early_stopping import EarlyStoppingReason
 from torch import nn
 
 from hpo_nowcast.baselines import LinearBaseline, linear_baseline, persistence
@@ -25,6 +28,7 @@ from hpo_nowcast.config import ModelConfig, RunConfig, TrainingConfig
 from hpo_nowcast.errors import ConfigError
 from hpo_nowcast.metrics import nrmse
 from hpo_nowcast.model import Seq2Seq
+from hpo_nowcast.training_state import TrainingState, random_states, restore_random_states
 from hpo_nowcast.windows import PreparedData, WindowSet
 
 _logger = logging.getLogger(__name__)
@@ -33,10 +37,13 @@ _logger = logging.getLogger(__name__)
 class NowcastModule(pl.LightningModule):
     """Trains a :class:`Seq2Seq` on scaled windows with MSE and Adam."""
 
-    def __init__(self, model: Seq2Seq, learning_rate: float) -> None:
+    def __init__(
+        self, model: Seq2Seq, learning_rate: float, optimizer_state: dict | None = None
+    ) -> None:
         super().__init__()
         self.model = model
         self.learning_rate = learning_rate
+        self.optimizer_state = optimizer_state  # a paused training's Adam, to continue it
         self.loss = nn.MSELoss()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -55,28 +62,62 @@ class NowcastModule(pl.LightningModule):
         return loss
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
-        return torch.optim.Adam(self.model.parameters(), lr=self.learning_rate)
+        optimizer = torch.optim.Adam(self.model.parameters(), lr=self.learning_rate)
+        if self.optimizer_state is not None:
+            # Fresh moments would restart Adam's bias correction: a jolt the one run lacks.
+            optimizer.load_state_dict(self.optimizer_state)
+        return optimizer
 
 
 class BestWeights(Callback):
-    """Keeps the weights of the best validation epoch and restores them when fitting ends."""
+    """Keeps the weights of the best validation epoch and restores them when fitting ends.
 
-    def __init__(self) -> None:
+    Continuing a paused training, it starts from that training's best and counts its epochs.
+    """
+
+    def __init__(self, paused: TrainingState | None = None) -> None:
         self.best_loss = math.inf
         self.best_epoch = -1
+        self.epochs_before = 0  # epochs of the paused training this fit continues
         self._state: dict | None = None
+        if paused is not None:
+            self.best_loss, self.best_epoch = paused.best_loss, paused.best_epoch
+            self.epochs_before = paused.epochs
+            if paused.best_weights:
+                self._state = {f"model.{k}": v for k, v in paused.best_weights.items()}
 
     def on_validation_end(self, trainer: pl.Trainer, module: pl.LightningModule) -> None:
         if trainer.sanity_checking:
             return
         loss = trainer.callback_metrics.get("val_loss")
         if loss is not None and math.isfinite(float(loss)) and float(loss) < self.best_loss:
-            self.best_loss, self.best_epoch = float(loss), trainer.current_epoch
+            self.best_loss = float(loss)
+            self.best_epoch = self.epochs_before + trainer.current_epoch
             self._state = copy.deepcopy(module.state_dict())
+
+    @property
+    def best_model_weights(self) -> dict[str, torch.Tensor]:
+        """The best epoch's weights, keyed as the :class:`Seq2Seq`'s own state_dict."""
+        return {k.removeprefix("model."): v for k, v in (self._state or {}).items()}
 
     def on_fit_end(self, trainer: pl.Trainer, module: pl.LightningModule) -> None:
         if self._state is not None:
             module.load_state_dict(self._state)
+
+
+class Pause(Callback):
+    """Takes, as training ends, what continuing it needs (before the best weights return)."""
+
+    def __init__(self, shuffle: torch.Generator) -> None:
+        self.shuffle = shuffle
+        self.weights: dict[str, torch.Tensor] = {}
+        self.optimizer: dict = {}
+        self.random: dict[str, torch.Tensor] = {}
+
+    def on_train_end(self, trainer: pl.Trainer, module: pl.LightningModule) -> None:
+        self.weights = copy.deepcopy(module.model.state_dict())
+        self.optimizer = copy.deepcopy(trainer.optimizers[0].state_dict())
+        self.random = random_states(self.shuffle)
 
 
 class EpochClock(Callback):
@@ -105,6 +146,7 @@ class TrainResult:
     seconds: float
     epoch_seconds: list[float] = field(default_factory=list)
     stopped_early: bool = False
+    state: TrainingState | None = None  # where it stopped, to continue it (training_state)
 
     @property
     def seconds_per_epoch(self) -> float:
@@ -156,37 +198,99 @@ def train(
     data: PreparedData,
     progress: bool = True,
     callbacks: list[Callback] | None = None,
+    paused: TrainingState | None = None,
 ) -> TrainResult:
-    """Train one network on prepared windows; returns it with the best weights restored."""
+    """Train one network on prepared windows; returns it with the best weights restored.
+
+    ``paused``: continue that training (``result.state`` of an earlier call with the same
+    config) up to ``config.training.max_epochs`` epochs in all, with its optimizer, early
+    stopping and random streams: the same run as one call that trained all the epochs.
+    """
     training = config.training
     if training.threads is not None:
         torch.set_num_threads(training.threads)
     pl.seed_everything(training.seed, verbose=False)
     started = time.perf_counter()  # the hybrid's ridge fit counts in its training time
     model = build_model(config.model, data)
-    if model.skip is not None:
+    if paused is not None:
+        model.load_state_dict(paused.weights)
+        if paused.linear_ridges is not None:
+            model.linear_ridges = paused.linear_ridges
+    elif model.skip is not None:
         fit_linear_map(model, data)
-    module = NowcastModule(model, training.learning_rate)
-    best, clock = BestWeights(), EpochClock()
+    shuffle = torch.Generator().manual_seed(training.seed)
+    epochs_before = 0 if paused is None else paused.epochs
+    if paused is not None:
+        if paused.stopped or epochs_before >= training.max_epochs:
+            return _nothing_left(model, paused, time.perf_counter() - started)
+        restore_random_states(paused.random, shuffle)
+    module = NowcastModule(
+        model, training.learning_rate, None if paused is None else paused.optimizer
+    )
+    best, clock, pause = BestWeights(paused), EpochClock(), Pause(shuffle)
     stopper = EarlyStopping(
         monitor="val_loss", patience=training.patience, mode="min", check_finite=True
     )
-    trainer = make_trainer(training, [best, clock, stopper, *(callbacks or [])], progress)
+    if paused is not None:
+        stopper.load_state_dict(
+            {
+                "wait_count": paused.wait_count,
+                "stopped_epoch": 0,
+                "best_score": torch.tensor(paused.best_loss),  # float32, as it was logged
+                "patience": training.patience,
+            }
+        )
+    trainer = make_trainer(
+        training,
+        [best, clock, stopper, pause, *(callbacks or [])],
+        progress,
+        max_epochs=training.max_epochs - epochs_before,
+    )
     trainer.fit(
         module,
-        train_dataloaders=data.train.loader(training.batch_size, shuffle=True, seed=training.seed),
+        train_dataloaders=data.train.loader(training.batch_size, shuffle=True, generator=shuffle),
         val_dataloaders=data.validation.loader(4096, shuffle=False),
     )
     seconds = time.perf_counter() - started
     model.cpu().eval()  # checkpoints, tables and exports take it on the CPU
+    epochs = epochs_before + trainer.current_epoch
+    stopped = stopper.stopping_reason != EarlyStoppingReason.NOT_STOPPED
+    state = TrainingState(
+        weights=pause.weights,
+        best_weights=best.best_model_weights,
+        optimizer=pause.optimizer,
+        epochs=epochs,
+        best_loss=best.best_loss,
+        best_epoch=best.best_epoch,
+        wait_count=stopper.wait_count,
+        stopped=stopped,
+        random=pause.random,
+        linear_ridges=getattr(model, "linear_ridges", None),
+    )
     return TrainResult(
         model=model,
         best_val_loss=best.best_loss,
         best_epoch=best.best_epoch,
-        epochs=trainer.current_epoch,
+        epochs=epochs,
         seconds=seconds,
         epoch_seconds=clock.seconds,
-        stopped_early=stopper.stopped_epoch > 0,
+        stopped_early=stopped,
+        state=state,
+    )
+
+
+def _nothing_left(model: Seq2Seq, paused: TrainingState, seconds: float) -> TrainResult:
+    """A paused training that early stopping ended, or that has all its epochs: as it was."""
+    if paused.best_weights:
+        model.load_state_dict(paused.best_weights)
+    return TrainResult(
+        model=model.cpu().eval(),
+        best_val_loss=paused.best_loss,
+        best_epoch=paused.best_epoch,
+        epochs=paused.epochs,
+        seconds=seconds,
+        stopped_early=paused.stopped,
+        state=paused,
     )
 
 

@@ -97,9 +97,18 @@ class WindowSet(Dataset):
         """Every window at once: ``x`` (N, T, D) and ``y`` (N, T', K)."""
         return self[list(range(len(self)))]
 
-    def loader(self, batch_size: int, shuffle: bool, seed: int = 0) -> DataLoader:
-        """Batches gathered in one indexing operation each (no per-sample collation)."""
-        generator = torch.Generator().manual_seed(seed)
+    def loader(
+        self,
+        batch_size: int,
+        shuffle: bool,
+        seed: int = 0,
+        generator: torch.Generator | None = None,
+    ) -> DataLoader:
+        """Batches gathered in one indexing operation each (no per-sample collation).
+
+        ``generator``: the shuffle's random stream (default: a new one seeded with ``seed``).
+        """
+        generator = generator or torch.Generator().manual_seed(seed)
         sampler = RandomSampler(self, generator=generator) if shuffle else SequentialSampler(self)
         return DataLoader(
             self,

@@ -54,7 +54,7 @@ def run_tiny_grid_study(folder: Path, monkeypatch, hidden: tuple[int, ...] = (4,
     )
     arguments = ["study", "--sampler", "grid", "--config", "run.yaml", "--space", "tiny-grid.yaml"]
     assert main([*arguments, "--no-progress"]) == 0
-    return "gru-grid-quick-tiny"
+    return "gru-grid-quick-tiny-run"
 
 
 def test_train_from_a_config_of_user_records(tmp_path, capsys):

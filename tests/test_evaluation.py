@@ -185,7 +185,7 @@ def test_evaluate_command_reports_calibrates_and_attaches_artifacts(tmp_path, mo
     evaluate = [
         "evaluate",
         "--study",
-        "gru-grid-quick-tiny",
+        "gru-grid-quick-tiny-run",
         "--top",
         "2",
         "--samples",
@@ -196,13 +196,13 @@ def test_evaluate_command_reports_calibrates_and_attaches_artifacts(tmp_path, mo
     out = capsys.readouterr().out
     assert (
         "band coverage on test" in out
-        and f"report: {tmp_path}/studies/runs/gru-grid-quick-tiny/report/report.md" in out
+        and f"report: {tmp_path}/studies/runs/gru-grid-quick-tiny-run/report/report.md" in out
     )
-    report = tmp_path / "studies" / "runs" / "gru-grid-quick-tiny" / "report"
+    report = tmp_path / "studies" / "runs" / "gru-grid-quick-tiny-run" / "report"
     text = (report / "report.md").read_text()
     assert "Table 2" in text and "examples.png" in text
     storage = optuna.storages.RDBStorage(f"sqlite:///{tmp_path}/studies/runs/studies.db")
-    loaded = optuna.load_study(study_name="gru-grid-quick-tiny", storage=storage)
+    loaded = optuna.load_study(study_name="gru-grid-quick-tiny-run", storage=storage)
     best = loaded.best_trial
     metas = optuna.artifacts.get_all_artifact_meta(best, storage=storage)
     assert "examples.png" in {m.filename for m in metas}

@@ -189,6 +189,7 @@ def test_a_stream_at_another_rate_or_with_bad_stamps_is_flagged(tmp_path):
     assert len(reasons) == 3  # and the long step (0.16 s) back to the regular clock
 
 
+STUDY = "gru-grid-quick-tiny-run"  # run_tiny_grid_study's
 ON_BOARD = """
 import sys
 import numpy as np
@@ -278,24 +279,26 @@ def test_cli_export_of_a_study_trial(tmp_path, monkeypatch, capsys):
     from hpo_nowcast.cli import main
 
     run_tiny_grid_study(tmp_path, monkeypatch, hidden=(4,))
-    assert (
-        main(["evaluate", "--study", "gru-grid-quick-tiny", "--samples", "10", "--no-progress"])
-        == 0
-    )
+    assert main(["evaluate", "--study", STUDY, "--samples", "10", "--no-progress"]) == 0
     capsys.readouterr()
     assert (
-        main(["export", "--study", "gru-grid-quick-tiny", "--format", "export", "--out", "best"])
+        main(
+            ["export", "--study", "gru-grid-quick-tiny-run", "--format", "export", "--out", "best"]
+        )
         == 0
     )
     out = capsys.readouterr().out
-    assert "exported trial 0 of gru-grid-quick-tiny" in out and "band calibrated" in out
+    assert "exported trial 0 of gru-grid-quick-tiny-run" in out and "band calibrated" in out
     meta = load_model(Path("best.pt2")).metadata
-    assert meta["provenance"]["study"] == "gru-grid-quick-tiny" and meta["calibration"] is not None
-    again = ["export", "--study", "gru-grid-quick-tiny", "--format", "export", "--out", "best"]
+    assert (
+        meta["provenance"]["study"] == "gru-grid-quick-tiny-run" and meta["calibration"] is not None
+    )
+    again = ["export", "--study", STUDY, "--format", "export", "--out", "best"]
     assert main(again) == 2 and "best.pt2: exists" in capsys.readouterr().err
     assert main([*again, "--overwrite"]) == 0
     assert (
-        main(["export", "--study", "gru-grid-quick-tiny", "--trial", "7", "--out", "x.onnx"]) == 2
+        main(["export", "--study", "gru-grid-quick-tiny-run", "--trial", "7", "--out", "x.onnx"])
+        == 2
     )
     assert "no complete trial 7" in capsys.readouterr().err
 

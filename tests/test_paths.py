@@ -15,7 +15,7 @@ from hpo_nowcast.paths import CALIBRATED, REPORT, RUN_FOLDER, RunPaths, StudyPat
 from hpo_nowcast.search import definition_file, packaged_definitions
 
 ROOT = Path(__file__).resolve().parents[1]
-STUDY = "gru-grid-quick-tiny"
+STUDY = "gru-grid-quick-tiny-run"
 # Names the paths module joins into run paths; nothing else joins them.
 RUN_NAMES = {"studies", "runs", "studies.db", "artifacts", "checkpoints", "refit", "report"}
 RUN_NAMES |= {"exports", "train"}

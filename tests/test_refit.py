@@ -11,7 +11,7 @@ from hpo_nowcast.checkpoint import load_checkpoint
 from hpo_nowcast.cli import main
 from hpo_nowcast.refit import REFIT_ATTRIBUTE, refit_record, refit_study
 
-STUDY = "gru-grid-quick-tiny"
+STUDY = "gru-grid-quick-tiny-run"
 
 
 def load(tmp_path) -> optuna.Study:

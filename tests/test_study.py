@@ -262,19 +262,22 @@ def test_study_command_runs_and_resumes(tmp_path, monkeypatch, capsys):
     ]
     assert main(args) == 0
     out = capsys.readouterr().out
-    assert "study rnn-grid-quick-tiny: grid over tiny-grid.yaml, budget quick" in out
+    assert "study rnn-grid-quick-tiny-run: grid over tiny-grid.yaml, budget quick" in out
     assert out.count("| COMPLETE |") == 2 and "optuna-dashboard sqlite:///" in out
     assert "baselines on the same validation windows: linear map" in out
-    assert "next: hpo-nowcast refit --study rnn-grid-quick-tiny" in out
+    assert "next: hpo-nowcast refit --study rnn-grid-quick-tiny-run" in out
     study = optuna.load_study(
-        study_name="rnn-grid-quick-tiny", storage=f"sqlite:///{tmp_path}/studies/runs/studies.db"
+        study_name="rnn-grid-quick-tiny-run",
+        storage=f"sqlite:///{tmp_path}/studies/runs/studies.db",
     )
     baselines = study.user_attrs["baselines"]
     assert 0 < baselines["linear"] < baselines["persistence"]  # both on the trials' objective
     assert (tmp_path / "studies" / "runs" / "studies.db").is_file()
     from hpo_nowcast.checkpoint import load_checkpoint
 
-    kept = sorted((tmp_path / "studies" / "runs" / "rnn-grid-quick-tiny").rglob("*.safetensors"))
+    kept = sorted(
+        (tmp_path / "studies" / "runs" / "rnn-grid-quick-tiny-run").rglob("*.safetensors")
+    )
     assert kept and load_checkpoint(kept[0]).config.model.skip == "none"  # the paper's model
     assert main(args) == 0  # resuming: nothing left to run
     assert capsys.readouterr().out.count("| COMPLETE |") == 2
