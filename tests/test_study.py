@@ -369,8 +369,10 @@ def test_postgresql_storage_runs_two_workers(tmp_path, tiny_config, data):
     plan = StudyPlan(name, tiny_config, definition, "grid", TINY_BUDGET, 0, url, tmp_path / name)
     try:
         study = run_study(plan, data, None, None, progress=False, jobs=2)
-        assert sorted(t.params["hidden_units"] for t in study.trials) == [4, 6, 8]
-        assert all(t.state.name == "COMPLETE" for t in study.trials)
+        # a worker that asks as the last point goes ends a trial as skipped: it ran nothing
+        counted = [t for t in study.trials if "skipped" not in t.user_attrs]
+        assert sorted(t.params["hidden_units"] for t in counted) == [4, 6, 8]
+        assert all(t.state.name == "COMPLETE" for t in counted)
     finally:
         optuna.delete_study(study_name=name, storage=url)
 
