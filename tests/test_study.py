@@ -295,9 +295,10 @@ def test_two_workers_run_the_grid_once(tmp_path, tiny_config, data):
     )
     plan = plan_for(tmp_path, tiny_config, "grid", definition)
     study = run_study(plan, data, None, None, progress=False, jobs=2)
-    points = [(t.params["hidden_units"], t.params["dropout"]) for t in study.trials]
+    counted = [t for t in study.trials if "skipped" not in t.user_attrs]  # see the PostgreSQL test
+    points = [(t.params["hidden_units"], t.params["dropout"]) for t in counted]
     assert len(points) == 6 and len(set(points)) == 6
-    assert all(t.state.name == "COMPLETE" for t in study.trials)
+    assert all(t.state.name == "COMPLETE" for t in counted)
 
 
 def test_two_workers_reach_the_requested_number_of_sampled_trials(tmp_path, tiny_config, data):
