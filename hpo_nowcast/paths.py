@@ -9,6 +9,7 @@ variable ``HPO_NOWCAST_RUNS`` moves it. Precedence: an explicit ``--storage`` or
 A study's folder holds what its commands write::
 
     <study>/checkpoints/trial-N.safetensors     study: each trial's search-budget model
+    <study>/rungs/trial-N.safetensors           study (a ladder): a rung's training state
     <study>/refit/refit.json, trial-N-seed-S.*  refit: the full-budget models and their record
     <study>/report/trial-N/model.safetensors    evaluate (or --out DIR): the calibrated model
     <study>/exports/trial-N.<format>            export, where --out is not given
@@ -97,6 +98,10 @@ class StudyPaths:
 
     def checkpoint(self, trial: int) -> Path:
         return self.folder / "checkpoints" / f"trial-{trial}.safetensors"
+
+    def training_state(self, trial: int) -> Path:
+        """A ladder rung's paused training, which the point's next rung continues."""
+        return self.folder / "rungs" / f"trial-{trial}.safetensors"
 
     @property
     def refit(self) -> Path:

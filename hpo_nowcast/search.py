@@ -53,6 +53,49 @@ class Dimension:
 
 
 @dataclass(frozen=True)
+class Ladder:
+    """The grid's synchronous multi-fidelity rungs (successive halving, decided rung by rung).
+
+    Rung 0 trains every point for ``rung_epochs`` epochs. Each later rung continues the best
+    1/``reduction`` of the last (rounded up; ties go to the earlier point in the grid's order)
+    from where it stopped, to ``growth`` times the last rung's epochs in all. Once at most
+    ``finalists`` points are left, they train on to the budget's early stopping (its patience
+    and ``max_epochs``). Early stopping watches every rung, so a finalist's training is the
+    very run the full budget gives it (:mod:`hpo_nowcast.ladder`).
+    """
+
+    rung_epochs: int = 20  # rung 0's epochs: one early-stopping patience of the paper's
+    reduction: int = 3  # each rung keeps the best 1/reduction of the last, rounded up
+    growth: int = 3  # each rung trains to growth times the last rung's epochs, in all
+    finalists: int = 3  # at most this many points train on to early stopping
+
+    def __post_init__(self) -> None:
+        if self.rung_epochs < 1 or self.reduction < 2 or self.growth < 1 or self.finalists < 1:
+            raise ConfigError(
+                "ladder: rung_epochs, growth and finalists must be at least 1, reduction at least 2"
+            )
+
+    def sizes(self, points: int) -> list[int]:
+        """How many points each rung trains, rung 0 first; the last rung is the finalists'."""
+        sizes = [points]
+        while sizes[-1] > self.finalists:
+            sizes.append(-(-sizes[-1] // self.reduction))  # ceil, in integers
+        return sizes
+
+    def epochs(self, rung: int, max_epochs: int) -> int:
+        """The epochs in all at the end of a rung below the finalists' (at most max_epochs)."""
+        return min(self.rung_epochs * self.growth**rung, max_epochs)
+
+    def describe(self, points: int | None = None) -> str:
+        sizes = "" if points is None else f" ({' -> '.join(map(str, self.sizes(points)))} points)"
+        return (
+            f"rung 0 trains every point {self.rung_epochs} epochs, each later rung the best "
+            f"1/{self.reduction} to {self.growth} times the epochs, the last {self.finalists} "
+            f"(at most) on to early stopping{sizes}"
+        )
+
+
+@dataclass(frozen=True)
 class Budget:
     """How long each trial trains: the paper's settings, or far shorter for a first look."""
 
@@ -61,13 +104,23 @@ class Budget:
     patience: int
     train_stride: int  # step between training windows
     validation_stride: int = 1  # step between validation windows
+    ladder: Ladder | None = None  # the grid in rungs (the finalists get the settings above)
 
     def describe(self) -> str:
+        rungs = f"{self.ladder.describe()}; " if self.ladder is not None else ""
         return (
-            f"budget {self.name}: at most {self.max_epochs} epochs per trial, early-stopping "
-            f"patience {self.patience}, {_every(self.train_stride, 'training')} window, "
+            f"budget {self.name}: {rungs}at most {self.max_epochs} epochs per trial, "
+            f"early-stopping patience {self.patience}, "
+            f"{_every(self.train_stride, 'training')} window, "
             f"{_every(self.validation_stride, 'validation')} window"
         )
+
+    def fingerprint(self) -> dict[str, Any]:
+        """What a study's fingerprint records of its budget."""
+        fields = dataclasses.asdict(self)
+        if fields["ladder"] is None:
+            del fields["ladder"]  # budgets without rungs hash as before ladders existed
+        return fields
 
     def apply(self, config: RunConfig) -> RunConfig:
         """The run config trained under this budget."""
@@ -85,6 +138,10 @@ def _every(n: int, what: str) -> str:
 BUDGETS = {
     "quick": Budget("quick", max_epochs=12, patience=5, train_stride=8, validation_stride=4),
     "paper": Budget("paper", max_epochs=1000, patience=20, train_stride=1),
+    # the grid only: the paper's budget for the finalists of a ladder of rungs
+    "paper-ladder": Budget(
+        "paper-ladder", max_epochs=1000, patience=20, train_stride=1, ladder=Ladder()
+    ),
 }
 
 

@@ -16,6 +16,14 @@ trial runs its point only if no other trial has done that point and no other liv
 becomes live again, so of two copies enqueued by two processes exactly one runs; another
 only after that run failed without counting (interrupted, or stale and so retried).
 
+A grid under a budget with a ladder (``paper-ladder``) runs in synchronous rungs
+(:mod:`hpo_nowcast.ladder`): one trial per (point, rung), enqueued by the process that runs
+the study once the rung before is complete, and run once each by the rule above. A rung's
+trial continues its point's training from the state the last rung's trial wrote. Below the
+finalists' rung a trial ends PRUNED, with its validation loss as its value (Optuna records
+a pruned trial's last report); the finalists' trials are the study's COMPLETE ones, so its
+best trial, ``refit --top K`` and the kept checkpoints are the finalists'.
+
 A study records a fingerprint of its data, model and training config, study definition and
 budget, and refuses to resume when any of them changed: its trials would not be comparable.
 What changes no trial's result is left out: where the records lie (their content counts),
@@ -46,6 +54,7 @@ from hpo_nowcast.baselines import linear_baseline, persistence
 from hpo_nowcast.checkpoint import save_checkpoint
 from hpo_nowcast.config import RunConfig
 from hpo_nowcast.errors import ConfigError
+from hpo_nowcast.ladder import LadderState, Rung, RungResult, ladder_state
 from hpo_nowcast.metrics import nrmse
 from hpo_nowcast.model import parameter_count
 from hpo_nowcast.paths import RUN_FOLDER, RunPaths, StudyPaths, record
@@ -60,6 +69,7 @@ from hpo_nowcast.search import (
     make_sampler,
 )
 from hpo_nowcast.training import predict, train
+from hpo_nowcast.training_state import TrainingState, load_training_state, save_training_state
 from hpo_nowcast.windows import PreparedData
 
 _logger = logging.getLogger(__name__)
@@ -84,6 +94,9 @@ BASELINES = "baselines"  # study user attr: the baselines' value of the objectiv
 _SKIPPED = "skipped"  # user attr of a grid trial that ran nothing, and why
 _LIVE = (optuna.trial.TrialState.RUNNING, optuna.trial.TrialState.WAITING)
 _TRIAL_SECTIONS = ("data", "model", "training")  # the config a trial's result depends on
+# User attrs of a ladder's trial: its rung (0 first), its point's place in the grid's order,
+# the trial of the rung before that it continues, and the training state it wrote.
+RUNG, POINT, CONTINUES, STATE = "rung", "point", "continues", "state"
 
 
 class TrialDiverged(Exception):
@@ -131,7 +144,7 @@ class StudyPlan:
             "config": config,
             "definition": definition,
             "sampler": self.sampler,
-            "budget": self.budget.__dict__,
+            "budget": self.budget.fingerprint(),
         }
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -180,6 +193,8 @@ def plan_study(
     if sampler == "grid":
         config = config.replace("model", skip="none")  # the paper's model, exactly
     plan_budget = BUDGETS[budget]
+    if plan_budget.ladder is not None and sampler != "grid":
+        raise ConfigError(f"budget {budget}: rungs of the grid's points; use --sampler grid")
     config = plan_budget.apply(config).replace("training", seed=seed)
     space = definition_file(space or DEFAULT_SPACES[sampler])
     definition = load_study_definition(space)
@@ -290,6 +305,8 @@ def open_study(plan: StudyPlan, data: PreparedData) -> optuna.Study:
         study.set_user_attr("sampler", plan.sampler)
         study.set_user_attr("budget", plan.budget.name)
         study.set_user_attr("definition", plan.definition.to_dict())
+        if plan.budget.ladder is not None:
+            study.set_user_attr("ladder", dataclasses.asdict(plan.budget.ladder))
     elif recorded != fingerprint:
         raise ConfigError(
             f"study '{plan.name}' was run with other data, model config, study definition or "
@@ -362,12 +379,18 @@ def _visited(trial: optuna.trial.FrozenTrial) -> bool:
 
 
 def _point(trial: optuna.trial.FrozenTrial) -> tuple | None:
-    """The grid point of a trial; None for a trial that was not enqueued.
+    """The grid point of a trial, with its rung in a ladder; None for one not enqueued.
 
     The enqueued parameters come first: a running trial's ``params`` fill in one by one.
     """
     params = trial.system_attrs.get("fixed_params") or trial.params
-    return _key(params) if params else None
+    if not params:
+        return None
+    return _rung_key(params, trial.user_attrs.get(RUNG))
+
+
+def _rung_key(params: dict[str, Any], rung: int | None) -> tuple:
+    return _key(params) + (() if rung is None else ((RUNG, str(rung)),))
 
 
 def _key(params: dict[str, Any]) -> tuple:
@@ -411,9 +434,17 @@ def _skip(trial: optuna.Trial, why: str) -> None:
 
 
 def objective(trial: optuna.Trial, plan: StudyPlan, data: PreparedData) -> float:
-    """Train one network with the trial's parameters; return its best validation loss."""
+    """Train one network with the trial's parameters; return its best validation loss.
+
+    A ladder's trial continues its point from the rung before and trains to its rung's end;
+    below the finalists' rung it reports its loss and ends PRUNED.
+    """
     params = {d.name: d.suggest(trial) for d in plan.definition.space}
     config = plan.budget.apply(apply_params(plan.config, params))
+    rung = trial.user_attrs.get(RUNG)
+    paused, final = None, True
+    if rung is not None:
+        config, paused, final = _rung_start(trial, plan, config, rung)
     callbacks = []
     if plan.sampler != "grid" and plan.definition.pruner != "none":
         from optuna_integration import PyTorchLightningPruningCallback
@@ -421,7 +452,7 @@ def objective(trial: optuna.Trial, plan: StudyPlan, data: PreparedData) -> float
         callbacks.append(PyTorchLightningPruningCallback(trial, monitor="val_loss"))
     cpu_started = time.process_time()  # all threads of this process
     try:
-        result = train(config, data, progress=False, callbacks=callbacks)
+        result = train(config, data, progress=False, callbacks=callbacks, paused=paused)
     except optuna.TrialPruned:
         trial.set_user_attr("cpu_seconds", round(time.process_time() - cpu_started, 2))
         raise
@@ -441,6 +472,12 @@ def objective(trial: optuna.Trial, plan: StudyPlan, data: PreparedData) -> float
     )
     trial.set_user_attr("val_nrmse", dict(zip(data.targets, map(float, scores), strict=True)))
     trial.set_user_attr("val_nrmse_mean", float(np.nanmean(scores)))
+    if rung is not None:
+        trial.report(result.best_val_loss, step=result.epochs)  # the value if it ends PRUNED
+        if not final:
+            state = save_training_state(plan.paths.training_state(trial.number), result.state)
+            trial.set_user_attr(STATE, str(state))
+            raise optuna.TrialPruned(f"rung {rung}: {result.epochs} epochs in all")
     path = plan.paths.checkpoint(trial.number)
     save_checkpoint(
         path,
@@ -451,6 +488,22 @@ def objective(trial: optuna.Trial, plan: StudyPlan, data: PreparedData) -> float
     )
     trial.set_user_attr("checkpoint", str(path))
     return result.best_val_loss
+
+
+def _rung_start(
+    trial: optuna.Trial, plan: StudyPlan, config: RunConfig, rung: int
+) -> tuple[RunConfig, TrainingState | None, bool]:
+    """A ladder trial's config (its rung's epochs), the training it continues, and whether
+    it is a finalist (trains on to early stopping)."""
+    ladder = plan.budget.ladder
+    final = rung == len(ladder.sizes(len(plan.definition.grid()))) - 1
+    if not final:
+        config = config.replace("training", max_epochs=ladder.epochs(rung, plan.budget.max_epochs))
+    if rung == 0:
+        return config, None, final
+    number = trial.user_attrs[CONTINUES]
+    before = next(t for t in trial.study.get_trials(deepcopy=False) if t.number == number)
+    return config, load_training_state(before.user_attrs[STATE]), final
 
 
 def keep_best_checkpoints(study: optuna.Study, keep: int) -> None:
@@ -482,11 +535,27 @@ def run_study(
     # Trials a dead worker left RUNNING fail as stale now, and the storage's retry callback
     # enqueues each again before we count what is left to run.
     optuna.storages.fail_stale_trials(study)
+    if plan.budget.ladder is not None:
+        return _climb(study, plan, data, n_trials, timeout, progress, jobs)
     count = trials_to_run(study, plan, n_trials)
     if count == 0:
         return study
     # None: until no grid point is waiting, as other processes may take some of them.
     limit = None if plan.sampler == "grid" and n_trials is None else count
+    return _run_trials(study, plan, data, count, limit, timeout, progress, jobs)
+
+
+def _run_trials(
+    study: optuna.Study,
+    plan: StudyPlan,
+    data: PreparedData,
+    count: int,
+    limit: int | None,
+    timeout: float | None,
+    progress: bool,
+    jobs: int,
+) -> optuna.Study:
+    """Run ``limit`` trials (None: until no grid point waits) here or in ``jobs`` workers."""
     if jobs == 1:
         _optimize(study, plan, data, limit, timeout, progress)
         return study
@@ -508,6 +577,107 @@ def run_study(
     if failed:
         raise RuntimeError(f"{len(failed)} study worker(s) failed (exit codes {failed})")
     return optuna.load_study(study_name=plan.name, storage=open_storage(plan.storage_url))
+
+
+def _climb(
+    study: optuna.Study,
+    plan: StudyPlan,
+    data: PreparedData,
+    n_trials: int | None,
+    timeout: float | None,
+    progress: bool,
+    jobs: int,
+) -> optuna.Study:
+    """Run a ladder rung by rung: enqueue the current rung's missing (point, rung) trials, run
+    them, and only then decide the next rung; ``n_trials``: at most that many trials here.
+
+    A process whose rung's last trials run elsewhere returns: whoever finishes the rung goes
+    on to the next. Killed and run again, it reads the rungs from the storage and goes on.
+    """
+    if plan.sampler != "grid":
+        raise ConfigError(f"budget {plan.budget.name}: rungs of the grid's points; use the grid")
+    started, done_before, seen = time.perf_counter(), _rungs_done(study), None
+    while True:
+        state = ladder_progress(study, plan)
+        drop_unneeded_states(study, state)
+        rung = state.current
+        if rung is None:
+            _logger.info("ladder: finished; finalists %s", list(state.rungs[-1].points))
+            return study
+        ran = _rungs_done(study) - done_before
+        left = None if timeout is None else timeout - (time.perf_counter() - started)
+        if (n_trials is not None and ran >= n_trials) or (left is not None and left <= 0):
+            return study
+        if seen == (rung.number, len(rung.results)):  # the last pass moved nothing on
+            return study
+        seen = (rung.number, len(rung.results))
+        _enqueue_rung(study, plan, state, rung)
+        waiting = len(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.WAITING,)))
+        if not waiting:
+            _logger.info("ladder: rung %d's last points run elsewhere", rung.number)
+            return study
+        _logger.info(
+            "ladder: rung %d of 0..%d, %d points to %s; %d to run",
+            rung.number,
+            len(plan.budget.ladder.sizes(len(plan.definition.grid()))) - 1,
+            len(rung.points),
+            "early stopping" if rung.final else f"{_rung_epochs(plan, rung)} epochs in all",
+            len(rung.waiting),
+        )
+        limit = None if n_trials is None else n_trials - ran
+        study = _run_trials(study, plan, data, waiting, limit, left, progress, jobs)
+
+
+def ladder_progress(study: optuna.Study, plan: StudyPlan) -> LadderState:
+    """The ladder's rungs as the study's done trials decide them (:mod:`hpo_nowcast.ladder`)."""
+    index = {_key(p): i for i, p in enumerate(plan.definition.grid())}
+    results = []
+    for t in study.get_trials(deepcopy=False):
+        if RUNG not in t.user_attrs or not _done(t):
+            continue
+        point = index.get(_key(t.system_attrs.get("fixed_params") or t.params))
+        if point is None:
+            continue
+        has_value = t.state != optuna.trial.TrialState.FAIL
+        results.append(
+            RungResult(point, t.user_attrs[RUNG], t.value if has_value else None, t.number)
+        )
+    return ladder_state(plan.budget.ladder, len(index), results)
+
+
+def _rung_epochs(plan: StudyPlan, rung: Rung) -> int:
+    return plan.budget.ladder.epochs(rung.number, plan.budget.max_epochs)
+
+
+def _rungs_done(study: optuna.Study) -> int:
+    return sum(RUNG in t.user_attrs and _done(t) for t in study.get_trials(deepcopy=False))
+
+
+def _enqueue_rung(study: optuna.Study, plan: StudyPlan, state: LadderState, rung: Rung) -> int:
+    """Enqueue each of the rung's points that no trial of this rung has visited yet."""
+    seen = {_point(t) for t in study.get_trials(deepcopy=False) if _visited(t)}
+    grid = plan.definition.grid()
+    count = 0
+    for point in rung.waiting:
+        if _rung_key(grid[point], rung.number) in seen:
+            continue
+        attrs: dict[str, Any] = {RUNG: rung.number, POINT: point}
+        if rung.number > 0:
+            attrs[CONTINUES] = state.rungs[rung.number - 1].results[point].trial
+        study.enqueue_trial(grid[point], user_attrs=attrs)
+        count += 1
+    return count
+
+
+def drop_unneeded_states(study: optuna.Study, state: LadderState) -> None:
+    """Delete the training states no later rung continues: a point's state goes once its next
+    rung is done, or once its rung is complete without promoting it. Only done trials' states
+    go: a running trial may be about to finish."""
+    needed = state.needed()
+    for trial in study.get_trials(deepcopy=False):
+        path = trial.user_attrs.get(STATE)
+        if path and trial.number not in needed and _done(trial):
+            Path(path).unlink(missing_ok=True)  # another process may have deleted it first
 
 
 def trials_to_run(study: optuna.Study, plan: StudyPlan, n_trials: int | None) -> int:
@@ -564,10 +734,12 @@ def _optimize(
             ran += 1
             keep_best_checkpoints(study, plan.definition.keep_best)
             best = study.best_value if _has_complete(study) else float("nan")
+            rung = trial.user_attrs.get(RUNG)
             _logger.info(
-                "trial %d %s value=%s params=%s (best so far %.5f, %.0f s)",
+                "trial %d %s%s value=%s params=%s (best so far %.5f, %.0f s)",
                 trial.number,
                 trial.state.name,
+                "" if rung is None else f" (rung {rung}, {trial.user_attrs.get('epochs')} epochs)",
                 trial.value,
                 trial.params,
                 best,
@@ -599,12 +771,16 @@ def trials_table(study: optuna.Study) -> pd.DataFrame:
     """One row per trial: parameters, state, validation loss, mean NRMSE, epochs, seconds.
 
     Skipped grid trials ran nothing and are left out; a FAIL trial that is done says why.
+    A ladder's table has one row per grid point instead, at the last rung it reached.
     """
     rows = []
     shown = (*_FINISHED, optuna.trial.TrialState.RUNNING)
-    for t in study.get_trials(deepcopy=False, states=shown):
-        if _SKIPPED in t.user_attrs:
-            continue
+    trials = [
+        t for t in study.get_trials(deepcopy=False, states=shown) if _SKIPPED not in t.user_attrs
+    ]
+    if any(RUNG in t.user_attrs for t in trials):
+        return _grid_table(trials)
+    for t in trials:
         rows.append(
             {
                 "trial": t.number,
@@ -614,6 +790,41 @@ def trials_table(study: optuna.Study) -> pd.DataFrame:
                 "val_nrmse_mean": t.user_attrs.get("val_nrmse_mean"),
                 "epochs": t.user_attrs.get("epochs"),
                 "seconds": t.user_attrs.get("train_seconds"),
+                "reason": fail_reason(t),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def _grid_table(trials: list[optuna.trial.FrozenTrial]) -> pd.DataFrame:
+    """A ladder's grid: each point at the last rung it reached, in the grid's order.
+
+    ``val_loss`` is the point's validation loss at the end of that rung (PRUNED: it stopped
+    there; COMPLETE: a finalist, trained on to early stopping), ``epochs`` its epochs in all,
+    ``seconds`` its training time over all its rungs.
+    """
+    last: dict[int, tuple[tuple, optuna.trial.FrozenTrial]] = {}
+    seconds: dict[int, float] = {}
+    for t in trials:
+        point, done = t.user_attrs[POINT], _done(t)
+        if done:
+            seconds[point] = seconds.get(point, 0.0) + t.user_attrs.get("train_seconds", 0.0)
+        rank = (t.user_attrs[RUNG], done, t.state == optuna.trial.TrialState.RUNNING, t.number)
+        if point not in last or rank > last[point][0]:
+            last[point] = (rank, t)
+    rows = []
+    for point, (_, t) in sorted(last.items()):
+        rows.append(
+            {
+                "point": point,
+                "trial": t.number,
+                "state": t.state.name,
+                **t.params,
+                "rung": t.user_attrs[RUNG],
+                "val_loss": t.value,
+                "val_nrmse_mean": t.user_attrs.get("val_nrmse_mean"),
+                "epochs": t.user_attrs.get("epochs"),
+                "seconds": round(seconds.get(point, 0.0), 2),
                 "reason": fail_reason(t),
             }
         )

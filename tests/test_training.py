@@ -3,11 +3,13 @@ import json
 import numpy as np
 import pytest
 import torch
+from lightning.pytorch.callbacks import Callback
 from safetensors.torch import save_file
 
 from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
 from hpo_nowcast.errors import CheckpointError
 from hpo_nowcast.training import nrmse_table, predict, train
+from hpo_nowcast.training_state import load_training_state, save_training_state
 from hpo_nowcast.windows import prepare_data
 
 
@@ -115,3 +117,52 @@ def test_training_on_auto_runs_here_and_returns_a_cpu_model(runs, tiny_config):
     config = tiny_config.replace("training", accelerator="auto", max_epochs=1)
     result = train(config, prepare_data(config.data, runs), progress=False)
     assert next(result.model.parameters()).device.type == "cpu"
+
+
+class ValidationCurve(Callback):
+    """The validation loss of every epoch, in order."""
+
+    def __init__(self) -> None:
+        self.losses: list[float] = []
+
+    def on_validation_end(self, trainer, module) -> None:
+        self.losses.append(float(trainer.callback_metrics["val_loss"]))
+
+
+@pytest.mark.parametrize("pause", [2, 5, 6])
+def test_a_paused_training_continues_as_the_one_run(runs, tiny_config, tmp_path, pause):
+    """E epochs, a saved and loaded state, then the rest: the very run of one call (weights,
+    Adam, early stopping, dropout and shuffle streams), here one that stops early at 6."""
+    config = tiny_config.replace("training", max_epochs=12, patience=1, learning_rate=0.05)
+    data = prepare_data(config.data, runs)
+    whole = ValidationCurve()
+    one_run = train(config, data, progress=False, callbacks=[whole])
+    assert one_run.stopped_early and one_run.epochs == 6  # the case that tests the counter
+    first, second = ValidationCurve(), ValidationCurve()
+    paused = train(
+        config.replace("training", max_epochs=pause), data, progress=False, callbacks=[first]
+    )
+    path = save_training_state(tmp_path / "state.safetensors", paused.state)
+    resumed = train(
+        config, data, progress=False, callbacks=[second], paused=load_training_state(path)
+    )
+    assert first.losses + second.losses == whole.losses
+    assert paused.state.stopped == (pause == 6)  # stopped at its last epoch: nothing left
+    assert len(second.losses) == 6 - pause
+    assert (resumed.epochs, resumed.best_epoch, resumed.best_val_loss, resumed.stopped_early) == (
+        one_run.epochs,
+        one_run.best_epoch,
+        one_run.best_val_loss,
+        True,
+    )
+    for name, tensor in one_run.model.state_dict().items():
+        assert torch.equal(tensor, resumed.model.state_dict()[name]), name  # the best weights
+
+
+def test_a_training_state_refuses_a_foreign_file(tmp_path):
+    with pytest.raises(CheckpointError, match="no such training state"):
+        load_training_state(tmp_path / "absent.safetensors")
+    foreign = tmp_path / "foreign.safetensors"
+    save_file({"w": torch.zeros(2)}, str(foreign))
+    with pytest.raises(CheckpointError, match="not an hpo-nowcast training state"):
+        load_training_state(foreign)
