@@ -56,6 +56,11 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=1, help="worker processes per study (1)")
     parser.add_argument("--runs", help="keep the studies here (resumable); default: temporary")
     parser.add_argument("--out", default=str(RESULTS / "ladder-validation.csv"))
+    parser.add_argument(
+        "--full-from",
+        help="the full grid's losses from an earlier run's ladder-validation CSV (same proxy): "
+        "only the ladder runs",
+    )
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -87,6 +92,16 @@ def main() -> None:
         runs = Path(args.runs or temporary).absolute()
         runs.mkdir(parents=True, exist_ok=True)
         tables, seconds = {}, {}
+        if args.full_from:  # the same proxy's full grid, measured before
+            earlier = pd.read_csv(args.full_from)
+            tables["full"] = earlier.rename(
+                columns={"full_val_loss": "val_loss", "full_epochs": "epochs"}
+            )[["num_layers", "hidden_units", "dropout", "val_loss", "epochs"]]
+            summary_file = Path(args.full_from).with_name(
+                Path(args.full_from).stem + "-summary.csv"
+            )
+            seconds["full"] = float(pd.read_csv(summary_file)["full_seconds"].iloc[0])
+            del studies["full"]
         for label, budget in studies.items():
             rungs = ladder_label(ladder) if label == "ladder" else "all"
             name = f"{args.cell}-grid-{budget.name}-{rungs}"
