@@ -970,7 +970,7 @@ def _parser() -> argparse.ArgumentParser:
         default="quick",
         help="quick: at most 12 epochs, patience 5, every 8th training and 4th validation "
         "window; paper: 1000 epochs, patience 20, every window; paper-ladder (grid only): "
-        "every point 20 epochs, the best third on to 60, the best 3 of those on to the "
+        "every point 40 epochs, the best half on to 120, the best 6 of those on to the "
         "paper's early stopping",
     )
     study.add_argument("--seed", type=int, default=0)

@@ -64,10 +64,12 @@ class Ladder:
     very run the full budget gives it (:mod:`hpo_nowcast.ladder`).
     """
 
-    rung_epochs: int = 20  # rung 0's epochs: one early-stopping patience of the paper's
-    reduction: int = 3  # each rung keeps the best 1/reduction of the last, rounded up
+    # The defaults passed the validation on the proxy (benchmarks/ladder_validation.py);
+    # 20 epochs, a third kept and 3 finalists did not: at 60 epochs the wide models lead.
+    rung_epochs: int = 40  # rung 0's epochs: two early-stopping patiences of the paper's
+    reduction: int = 2  # each rung keeps the best 1/reduction of the last, rounded up
     growth: int = 3  # each rung trains to growth times the last rung's epochs, in all
-    finalists: int = 3  # at most this many points train on to early stopping
+    finalists: int = 6  # at most this many points train on to early stopping
 
     def __post_init__(self) -> None:
         if self.rung_epochs < 1 or self.reduction < 2 or self.growth < 1 or self.finalists < 1:

@@ -74,7 +74,7 @@ def result(point, value, rung=0, trial=None):
 
 def test_a_rung_promotes_the_best_third_rounded_up_ties_to_the_grid_order():
     ladder = Ladder(rung_epochs=1, reduction=3, finalists=1)
-    assert ladder.sizes(7) == [7, 3, 1] and Ladder().sizes(24) == [24, 8, 3]
+    assert ladder.sizes(7) == [7, 3, 1] and Ladder().sizes(24) == [24, 12, 6]
     values = [0.5, 0.2, 0.2, math.nan, 0.1, 0.9, 0.2]  # ties at 0.2; point 3 failed (nan)
     results = [result(p, None if math.isnan(v) else v) for p, v in enumerate(values)]
     incomplete = ladder_state(ladder, 7, results[:-1])
@@ -185,7 +185,7 @@ def test_a_ladder_budget_is_for_the_grid_and_fingerprints_apart(
     assert "use --sampler grid" in capsys.readouterr().err
     plan = plan_study(CONFIG, "gru", "grid", "paper-ladder")
     assert plan.name == "gru-grid-paper-ladder" and plan.budget.ladder == Ladder()
-    assert "rung 0 trains every point 20 epochs" in plan.budget.describe()
+    assert "rung 0 trains every point 40 epochs" in plan.budget.describe()
     paper = StudyPlan("p", CONFIG, plan.definition, "grid", BUDGETS["paper"], 0, "", tmp_path)
     assert plan.fingerprint(data) != paper.fingerprint(data)
 
