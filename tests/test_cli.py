@@ -14,9 +14,10 @@ from hpo_nowcast.cli import main
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def write_runs(folder: Path) -> None:
+def write_runs(folder: Path, **runs) -> None:
+    """make_runs(samples=1000, or ``runs``) as CSV records with a time column, in ``folder``."""
     folder.mkdir()
-    for record in make_runs(samples=1000):
+    for record in make_runs(**{"samples": 1000, **runs}):
         t = np.arange(len(record.values)) / record.rate_hz
         np.savetxt(
             folder / f"{record.name}.csv",

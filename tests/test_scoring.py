@@ -1,8 +1,9 @@
 """score: a saved model on other records, every window, next to its own baselines."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
-from conftest import make_runs
 from test_cli import write_records_config, write_runs
 
 from hpo_nowcast.cli import main
@@ -11,22 +12,18 @@ from hpo_nowcast.errors import RecordError
 from hpo_nowcast.scoring import score_model
 
 
-def test_a_model_is_scored_on_every_window_of_other_records(tmp_path, capsys):
-    write_runs(tmp_path / "runs")
-    config = write_records_config(tmp_path / "run.yaml")
-    out = tmp_path / "out"
+def trained_model(folder: Path) -> Path:
+    """A tiny model trained from the CSV records of write_runs under ``folder``."""
+    write_runs(folder / "runs")
+    config = write_records_config(folder / "run.yaml")
+    out = folder / "out"
     assert main(["train", "--config", str(config), "--out", str(out), "--no-progress"]) == 0
-    other = tmp_path / "other"
-    other.mkdir()
-    for record in make_runs(n_runs=2, samples=600, seed=7):  # another sea, 10 Hz -> 5 Hz
-        t = np.arange(len(record.values)) / record.rate_hz
-        np.savetxt(
-            other / f"{record.name}.csv",
-            np.column_stack([t, record.values]),
-            delimiter=",",
-            header="time,a,b,c",
-            comments="",
-        )
+    return out
+
+
+def test_a_model_is_scored_on_every_window_of_other_records(tmp_path, capsys):
+    out = trained_model(tmp_path)
+    write_runs(tmp_path / "other", n_runs=2, samples=600, seed=7)  # another sea, 10 -> 5 Hz
     records = write_records_config(tmp_path / "other.yaml", folder="other")
     result = score_model(out / "model.safetensors", load_config(records).data)
     assert result.runs == ("run1", "run2")
@@ -43,10 +40,7 @@ def test_a_model_is_scored_on_every_window_of_other_records(tmp_path, capsys):
 
 
 def test_other_records_must_carry_the_models_variables(tmp_path):
-    write_runs(tmp_path / "runs")
-    config = write_records_config(tmp_path / "run.yaml")
-    out = tmp_path / "out"
-    assert main(["train", "--config", str(config), "--out", str(out), "--no-progress"]) == 0
+    out = trained_model(tmp_path)
     other = tmp_path / "two"
     other.mkdir()
     t = np.arange(300) / 10.0
