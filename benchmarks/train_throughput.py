@@ -1,10 +1,14 @@
-"""Training throughput: our Lightning training step against a plain PyTorch loop.
+"""Training throughput: our Lightning training step against the trainer of before and a
+plain PyTorch loop.
 
 For each cell (hidden 100, 1 layer, batch 512, the paper's 25 -> 30 windows of 10 variables)
 and for one and two torch threads, measures training windows per second of
 
 - ours: ``Trainer.fit`` of :class:`NowcastModule` over a :class:`WindowSet` loader (the
-  package's real path: window gathering, MC-dropout masks, Lightning hooks, Adam), and
+  package's real path: window gathering, MC-dropout masks, Lightning hooks, Adam), whose
+  first decoder layer computes z_T's input projection once;
+- before: the same with torch's kernels for that layer too (``constant_input_training``
+  off: the projection recomputed at each of the 30 steps), the trainer before that change;
 - plain: a hand-written eager loop over pre-built batches of the same network
   (``nn.GRU``/``nn.LSTM``/``nn.RNN`` encoder and decoder, ``nn.Dropout`` on the decoder's
   input and output as ours, but drawn per step, ``nn.Linear``, Adam),
@@ -14,6 +18,7 @@ window (3 x forward) over the float32 GEMM rate measured in the same run on a
 (512 x 256) @ (256 x 768) product.
 
     python benchmarks/train_throughput.py [--batches 30] [--repeats 3] [--dropout 0.2]
+        [--out benchmarks/results/train-throughput.csv]
 
 With dropout 0.2 the plain loop draws ``nn.Dropout`` masks at every step, ours one
 time-locked mask per window; ``--dropout 0`` compares the two paths without dropout.
@@ -25,9 +30,11 @@ import argparse
 import statistics
 import time
 import warnings
+from pathlib import Path
 
 import lightning.pytorch as pl
 import numpy as np
+import pandas as pd
 import torch
 from torch import nn
 
@@ -36,6 +43,7 @@ from hpo_nowcast.model import CELL_TYPES, Seq2Seq
 from hpo_nowcast.training import NowcastModule, make_trainer
 from hpo_nowcast.windows import MinMaxScaler, Segment, WindowSet
 
+RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
 GATES = {"rnn": 1, "gru": 3, "lstm": 4}
 VARIABLES, ENCODER, DECODER, HIDDEN, BATCH = 10, 25, 30, 100, 512
 
@@ -81,10 +89,14 @@ def window_set(batches: int) -> WindowSet:
     return WindowSet([Segment("run", 0, values)], scaler, names, names, ENCODER, DECODER)
 
 
-def ours(cell: str, windows: WindowSet, warmup: int, dropout: float) -> float:
+def ours(
+    cell: str, windows: WindowSet, warmup: int, dropout: float, constant_input: bool = True
+) -> float:
     torch.manual_seed(0)
     config = ModelConfig(cell=cell, hidden_units=HIDDEN, dropout=dropout)
-    module = NowcastModule(Seq2Seq(VARIABLES, VARIABLES, ENCODER, DECODER, config), 1e-3)
+    model = Seq2Seq(VARIABLES, VARIABLES, ENCODER, DECODER, config)
+    model.constant_input_training = constant_input
+    module = NowcastModule(model, 1e-3)
     timer = _Timer(warmup)
     trainer = make_trainer(
         TrainingConfig(max_epochs=1), [timer], progress=False, limit_val_batches=0
@@ -137,6 +149,7 @@ def main() -> None:
     parser.add_argument(
         "--dropout", type=float, default=0.2, help="0 compares the frameworks alone (0.2)"
     )
+    parser.add_argument("--out", default=str(RESULTS / "train-throughput.csv"))
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
     import logging
@@ -146,26 +159,39 @@ def main() -> None:
     generator = torch.Generator().manual_seed(0)
     order = torch.randperm(len(windows), generator=generator).tolist()
     batches = [windows[order[i : i + BATCH]] for i in range(0, len(order), BATCH)]
-    print(
-        "| threads | cell | ours (windows/s) | plain (windows/s) | ours / plain | "
-        "FLOP bound (windows/s) | ours / bound |"
-    )
-    print("|---|---|---|---|---|---|---|")
+    rows = []
     for threads in (1, 2):
         torch.set_num_threads(threads)
         rate = gemm_rate()
         for cell in ("rnn", "gru", "lstm"):
-            ours_runs, plain_runs = [], []
-            for _ in range(args.repeats):
-                ours_runs.append(ours(cell, windows, args.warmup, args.dropout))
-                plain_runs.append(plain(cell, batches, args.warmup, args.dropout))
-            a, b = statistics.median(ours_runs), statistics.median(plain_runs)
+            runs: dict[str, list[float]] = {"ours": [], "before": [], "plain": []}
+            for _ in range(args.repeats):  # alternating, so drifts in load hit all three
+                runs["ours"].append(ours(cell, windows, args.warmup, args.dropout))
+                runs["before"].append(ours(cell, windows, args.warmup, args.dropout, False))
+                runs["plain"].append(plain(cell, batches, args.warmup, args.dropout))
+            rate_of = {name: statistics.median(values) for name, values in runs.items()}
             bound = rate / training_flops_per_window(cell)
-            print(
-                f"| {threads} | {cell} | {a:,.0f} | {b:,.0f} | {a / b:.2f} | {bound:,.0f} | "
-                f"{a / bound:.2f} |"
+            rows.append(
+                {
+                    "threads": threads,
+                    "cell": cell,
+                    "ours (windows/s)": round(rate_of["ours"]),
+                    "before (windows/s)": round(rate_of["before"]),
+                    "plain (windows/s)": round(rate_of["plain"]),
+                    "ours / before": round(rate_of["ours"] / rate_of["before"], 2),
+                    "ours / plain": round(rate_of["ours"] / rate_of["plain"], 2),
+                    "FLOP bound (windows/s)": round(bound),
+                    "ours / bound": round(rate_of["ours"] / bound, 2),
+                    "before / bound": round(rate_of["before"] / bound, 2),
+                    "GEMM GFLOP/s": round(rate / 1e9, 1),
+                }
             )
-        print(f"| {threads} | GEMM rate | {rate / 1e9:.1f} GFLOP/s | | | | |")
+            print(rows[-1], flush=True)
+    table = pd.DataFrame(rows)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    table.to_csv(args.out, index=False)
+    print(table.to_markdown(index=False))
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -323,26 +323,13 @@ def _load_study(paths: RunPaths, name: str):
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """MC-dropout evaluation of a study's best trials: tables, figures, calibration, artifacts."""
-    import resource
+    from hpo_nowcast.refit import best_trials, refit_rows, refit_study
+    from hpo_nowcast.report import markdown
+    from hpo_nowcast.study_evaluation import EvaluationOptions, complete_trial, evaluate_study
 
-    import numpy as np
-    import optuna
-    from optuna.artifacts import FileSystemArtifactStore, get_all_artifact_meta
-    from tqdm import tqdm
-
-    from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
-    from hpo_nowcast.evaluation import evaluate_model, fraction
-    from hpo_nowcast.paths import REPORT, ReportPaths, record_calibrated
-    from hpo_nowcast.refit import best_trials, refit_study
-    from hpo_nowcast.report import write_study_report, write_trial_report
-    from hpo_nowcast.study import attach_to_trial
-    from hpo_nowcast.training import model_label
-    from hpo_nowcast.windows import prepare_data
-
-    started = time.perf_counter()
     paths = _paths(args)
     study, storage = _load_study(paths, args.study)
-    chosen = best_trials(study, args.top) if args.trial is None else [_trial(study, args.trial)]
+    reseed = None
     if args.reseed:  # the same code as hpo-nowcast refit
         refit = refit_study(
             study,
@@ -353,201 +340,42 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             paths=study_paths(study, paths),
             accelerator=args.accelerator,
         )
-        study = optuna.load_study(study_name=args.study, storage=storage)
-    sources = {t.number: _model_source(study, t, args.refit_seed) for t in chosen}
-    report_paths = (
-        ReportPaths(Path(args.out).absolute()) if args.out else study_paths(study, paths).report
+        study, storage = _load_study(paths, args.study)
+        reseed = refit_rows(refit.record)
+    chosen = (
+        best_trials(study, args.top) if args.trial is None else [complete_trial(study, args.trial)]
     )
-    folder = report_paths.folder
-    store_folder = paths.artifacts or recorded(study, ARTIFACT_STORE) or paths.artifact_store
-    store_folder.mkdir(parents=True, exist_ok=True)
-    store = FileSystemArtifactStore(store_folder)
-    prepared: dict = {}
-    evaluations = []
-    for trial in chosen:
-        source, taken = sources[trial.number]
-        print(f"evaluating trial {trial.number}: {taken}")
-        checkpoint = load_checkpoint(source)
-        config = checkpoint.config.replace("data", train_stride=1, validation_stride=1)
-        key = repr(config.data)
-        if key not in prepared:
-            prepared[key] = prepare_data(config.data)
-        data = prepared[key]
-        trained_on = checkpoint.scaler
-        if trained_on.variables != data.scaler.variables or not np.allclose(
-            trained_on.minimum, data.scaler.minimum
-        ):
-            raise NowcastError(
-                f"trial {trial.number}: the data differ from those it was trained on "
-                "(another scaler); evaluate it on the study's data"
-            )
-        label = f"{model_label(checkpoint.config.model)} trial {trial.number}"
-        total = (
-            -(-len(data.train) // args.train_stride)
-            + -(-len(data.validation) // args.validation_stride)
-            + len(data.test)
-        )
-        with tqdm(
-            total=total,
-            desc=f"{label}: {args.samples} MC samples",
-            unit="window",
-            disable=args.no_progress,
-        ) as bar:
-            evaluation = evaluate_model(
-                checkpoint.model,
-                data,
-                label,
-                trial.number,
-                trial.params,
-                args.samples,
-                args.seed,
-                args.train_stride,
-                args.validation_stride,
-                progress=bar.update,
-                calibration=args.calibration,
-                linear_ridge=checkpoint.config.baselines.linear_ridge,
-                accelerator=args.accelerator or "cpu",
-            )
-        files = write_trial_report(evaluation, report_paths.trial(trial.number))
-        extra = {
-            **checkpoint.extra,
-            "calibration": evaluation.calibration.to_dict(),
-            "mc_samples": args.samples,
-            "study": args.study,
-            "trial": trial.number,
-            "source": str(source),  # export takes this calibration only for this model
-        }
-        calibrated = save_checkpoint(
-            report_paths.calibrated(trial.number),
-            checkpoint.model,
-            checkpoint.config,
-            checkpoint.data,
-            extra,
-        )
-        record_calibrated(study, trial.number, calibrated)  # where export takes it from
-        attached = {
-            m.filename: m.artifact_id for m in get_all_artifact_meta(trial, storage=storage)
-        }
-        for path in files:
-            if path.name in attached:  # evaluating again replaces the file, attaches nothing twice
-                with path.open("rb") as content:
-                    store.write(attached[path.name], content)
-            else:
-                attach_to_trial(storage, trial, store, path)
-        scores = evaluation.scores
-        print(
-            f"{label}: {evaluation.seconds:.0f} s; test NRMSE (MC mean) "
-            f"{scores.loc['mean', 'nrmse']:.4f}; band coverage on test "
-            f"{fraction(scores.loc['mean', 'coverage'])} -> "
-            f"{fraction(scores.loc['mean', 'coverage_calibrated'])} calibrated "
-            f"(per variable {fraction(scores['coverage_calibrated'].drop('mean').min())} to "
-            f"{fraction(scores['coverage_calibrated'].drop('mean').max())}); adaptive "
-            f"{fraction(scores['coverage_adaptive'].drop('mean').min())} to "
-            f"{fraction(scores['coverage_adaptive'].drop('mean').max())}; "
-            f"calibrated model {calibrated}"
-        )
-        evaluations.append(evaluation)
-    record(study, REPORT, folder)
-    record(study, ARTIFACT_STORE, store_folder)
-    reseed = _refit_rows(refit.record) if args.reseed else None
-    cell = args.study.split("-", 1)
-    siblings = {}
-    if len(cell) == 2 and cell[0] in CELLS:
-        for other in CELLS:
-            name = f"{other}-{cell[1]}"
-            table = None if other == cell[0] else _evaluated_table2(storage, name)
-            if table is not None:
-                siblings[name] = table
-    peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    options = EvaluationOptions(
+        samples=args.samples,
+        seed=args.seed,
+        train_stride=args.train_stride,
+        validation_stride=args.validation_stride,
+        calibration=args.calibration,
+        accelerator=args.accelerator or "cpu",
+    )
     command = "hpo-nowcast " + " ".join(sys.argv[1:]) if sys.argv[1:] else "hpo-nowcast evaluate"
-    report = write_study_report(
-        args.study,
-        evaluations,
-        folder,
-        siblings,
-        command,
-        time.perf_counter() - started,
-        peak_mib,
-        reseed,
+    result = evaluate_study(
+        study,
+        storage,
+        paths,
+        chosen,
+        options,
+        refit_seed=args.refit_seed,
+        out=Path(args.out) if args.out else None,
+        reseed=reseed,
+        command=command,
+        progress=not args.no_progress,
     )
-    from hpo_nowcast.report import markdown, table2
-
     print(f"NRMSE (MC mean; every {args.train_stride}th training window, every test window):")
-    print(markdown(table2(evaluations, siblings)))
+    print(markdown(result.table2))
     if reseed is not None:
         print(reseed.to_markdown(index=False, floatfmt=".5f"))
     print(
-        f"report: {report} ({time.perf_counter() - started:.0f} s, peak memory "
-        f"{peak_mib:.0f} MiB); artifacts in {store_folder}"
+        f"report: {result.report} ({result.seconds:.0f} s, peak memory "
+        f"{result.peak_mib:.0f} MiB); artifacts in {result.store}"
     )
     print(f"dashboard: hpo-nowcast dashboard --study {args.study}")
     return 0
-
-
-def _evaluated_table2(storage, name: str) -> Path | None:
-    """The Table 2 that ``evaluate`` wrote for study ``name`` of this storage, if any."""
-    import optuna
-
-    from hpo_nowcast.paths import REPORT, ReportPaths
-
-    try:
-        study = optuna.load_study(study_name=name, storage=storage)
-    except KeyError:
-        return None
-    folder = recorded(study, REPORT)
-    try:  # a study evaluated before the report was recorded: where evaluate wrote it
-        report = ReportPaths(folder) if folder else study_paths(study).report
-    except NowcastError:
-        return None
-    return report.table2 if report.table2.is_file() else None
-
-
-def _trial(study, number: int):
-    """A complete trial of a study by number."""
-    matching = [t for t in study.get_trials(deepcopy=False) if t.number == number]
-    if not matching or matching[0].state.name != "COMPLETE":
-        raise NowcastError(f"study '{study.study_name}': no complete trial {number}")
-    return matching[0]
-
-
-def _model_source(study, trial, seed: int | None) -> tuple[Path, str]:
-    """The model a command takes for a trial: its refit model where there is one (the seed
-    with the lowest validation loss, or ``seed``), else the trial's own checkpoint."""
-    from hpo_nowcast.refit import describe, refit_record
-
-    record = refit_record(study)
-    if record is not None and record.of_trial(trial.number):
-        run = record.choose(trial.number, seed)
-        return Path(run.checkpoint), describe(record, run)
-    if seed is not None:
-        raise NowcastError(f"trial {trial.number} has no refit models (run hpo-nowcast refit)")
-    path = Path(trial.user_attrs.get("checkpoint", ""))
-    if not path.is_file():
-        raise NowcastError(
-            f"study '{study.study_name}': no checkpoint file for trial {trial.number} (a study "
-            "keeps only its keep_best best checkpoints; ask for fewer with --top)"
-        )
-    return path, (
-        f"the trial's search-budget checkpoint {path} (no refit model; "
-        f"hpo-nowcast refit --study {study.study_name} trains the final one)"
-    )
-
-
-def _refit_rows(record):
-    import pandas as pd
-
-    return pd.DataFrame(
-        [
-            {
-                "trial": r.trial,
-                "seed": r.seed,
-                "epochs": r.epochs,
-                "val_loss": r.val_loss,
-                "test_nrmse_mean": r.test_nrmse_mean,
-            }
-            for r in record.runs
-        ]
-    )
 
 
 def cmd_refit(args: argparse.Namespace) -> int:
@@ -579,6 +407,29 @@ def cmd_refit(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    """The paper's experiment: grid per cell at the multi-fidelity paper budget, refit, MC."""
+    import optuna
+
+    from hpo_nowcast.report import markdown
+    from hpo_nowcast.reproduce import plan_reproduction, reproduce
+    from hpo_nowcast.study_evaluation import EvaluationOptions
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    plan = plan_reproduction(
+        args.horizon,
+        tuple(args.cells),
+        seeds=args.seeds,
+        evaluation=EvaluationOptions(samples=args.samples),
+        jobs=args.jobs,
+    )
+    result = reproduce(plan, _paths(args), Path(args.results), progress=not args.no_progress)
+    print(markdown(result.table2))
+    print(f"report: {result.report}; copied to {result.results}")
+    print(f"{result.record.seconds() / 3600:.2f} h in all, summed over resumed calls")
+    return 0
+
+
 def cmd_score(args: argparse.Namespace) -> int:
     """Score a saved model on other records, next to the baselines fitted as it was."""
     from hpo_nowcast.scoring import score_model
@@ -587,12 +438,11 @@ def cmd_score(args: argparse.Namespace) -> int:
         raise NowcastError("score: give --model PATH or --study NAME (its final model)")
     model = args.model
     if args.study is not None:
-        from hpo_nowcast.refit import best_trials, refit_record
+        from hpo_nowcast.study_evaluation import final_trial, model_source
 
         study, _ = _load_study(_paths(args), args.study)
-        record = refit_record(study)
-        trial = _trial(study, record.choose().trial) if record else best_trials(study, 1)[0]
-        model, taken = _model_source(study, trial, None)
+        trial = final_trial(study)
+        model, taken = model_source(study, trial, None)
         print(f"scoring trial {trial.number}: {taken}")
     records = _config(args.config).data
     result = score_model(model, records)
@@ -660,18 +510,12 @@ def cmd_export(args: argparse.Namespace) -> int:
     from hpo_nowcast.checkpoint import load_checkpoint
     from hpo_nowcast.export import FORMATS, export_model, format_of, load_model
     from hpo_nowcast.paths import calibrated_model
-    from hpo_nowcast.refit import best_trials, refit_record
+    from hpo_nowcast.study_evaluation import final_trial, model_source
 
     paths = _paths(args)
     study, _ = _load_study(paths, args.study)
-    record = refit_record(study)
-    if args.trial is not None:
-        trial = _trial(study, args.trial)
-    elif record is not None and record.runs:  # the best refit configuration
-        trial = _trial(study, record.choose().trial)
-    else:
-        trial = best_trials(study, 1)[0]
-    model_source, taken = _model_source(study, trial, args.seed)
+    trial = final_trial(study, args.trial)
+    source_path, taken = model_source(study, trial, args.seed)
     if args.out:
         out = Path(args.out)
     else:
@@ -687,10 +531,10 @@ def cmd_export(args: argparse.Namespace) -> int:
     evaluated = (
         source is not None
         and source.is_file()
-        and load_checkpoint(source).extra.get("source") == str(model_source)
+        and load_checkpoint(source).extra.get("source") == str(source_path)
     )
     if not evaluated:
-        source = model_source
+        source = source_path
         print(
             f"note: this model of trial {trial.number} has not been evaluated, so it has no "
             f"band calibration; run: hpo-nowcast evaluate --study {args.study}"
@@ -1076,6 +920,31 @@ def _parser() -> argparse.ArgumentParser:
     )
     refit.add_argument("--no-progress", action="store_true")
 
+    reproduce = commands.add_parser(
+        "reproduce",
+        help="the paper's experiment in full: each cell's grid, its winner refit, evaluated",
+        parents=[with_store],
+        epilog=PRECEDENCE,
+    )
+    reproduce.add_argument(
+        "--horizon",
+        default="3.5",
+        choices=("3.5", "3.5-runs", "20"),
+        help="3.5 (default): the paper's windows and split; 3.5-runs: the same windows on "
+        "whole runs 6/1/1; 20: 20.9 s ahead on whole runs 6/1/1",
+    )
+    reproduce.add_argument("--cells", nargs="+", choices=CELLS, default=list(CELLS))
+    reproduce.add_argument("--seeds", type=int, default=3, help="refit seeds of each winner (3)")
+    reproduce.add_argument("--samples", type=int, default=200, help="MC realizations (200)")
+    reproduce.add_argument("--jobs", type=int, default=1, help="worker processes for the grid")
+    reproduce.add_argument(
+        "--results",
+        default="benchmarks/results",
+        help="where the tables and figures are copied for committing "
+        "(default ./benchmarks/results; the copy goes to reproduce-<horizon>/)",
+    )
+    reproduce.add_argument("--no-progress", action="store_true")
+
     score = commands.add_parser(
         "score",
         help="score a saved model on other records (a fresh sea), with the baselines",
@@ -1155,6 +1024,7 @@ _COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "evaluate": cmd_evaluate,
     "dashboard": cmd_dashboard,
     "refit": cmd_refit,
+    "reproduce": cmd_reproduce,
     "score": cmd_score,
     "export": cmd_export,
     "nowcast": cmd_nowcast,

@@ -80,6 +80,10 @@ class Seq2Seq(nn.Module):
             nn.init.zeros_(self.head.weight)
             nn.init.zeros_(self.head.bias)
         self.mc_dropout = False  # the switch that keeps dropout on at inference
+        # Training too runs the first decoder layer with z_T's input projection computed once
+        # (a third fewer FLOPs for one layer; benchmarks/train_throughput.py measures it
+        # against torch's kernels, which recompute it at every step: set this False).
+        self.constant_input_training = True
 
     def set_linear_map(self, weights: torch.Tensor, bias: torch.Tensor) -> None:
         """Start the hybrid's linear part from a fitted map (T*D -> T'*K); freeze it if asked."""
@@ -191,8 +195,9 @@ class Seq2Seq(nn.Module):
         d = z_last  # (batch, 1, hidden): z_T, fed at every decoder step
         for i, layer in enumerate(self.decoder):
             d = _masked(d, masks, f"decoder_input.{i}")
-            if i == 0 and not self.training and not (masks and "decoder_state.0" in masks):
-                # Inference: the input projection of z_T is computed once, not per step.
+            constant_input = self.constant_input_training or not self.training
+            if i == 0 and constant_input and not (masks and "decoder_state.0" in masks):
+                # The input projection of z_T is computed once, not per step.
                 d = _constant_input_layer(layer, d[:, 0], linear, states[0], self.decoder_steps)
                 continue
             if i == 0:

@@ -14,6 +14,9 @@ A study's folder holds what its commands write::
     <study>/report/trial-N/model.safetensors    evaluate (or --out DIR): the calibrated model
     <study>/exports/trial-N.<format>            export, where --out is not given
 
+and ``reproduce-<horizon>/`` holds a reproduction of the paper (its record, tables, figures
+and ``reproduce.md``), copied to ``benchmarks/results/reproduce-<horizon>/`` for committing.
+
 Commands record what they write as study user attributes, with absolute paths, and later
 commands read the records instead of deriving the paths again: ``study`` records its run
 folder, ``refit`` its record (``refit``), ``evaluate`` its report folder, the artifact store
@@ -186,6 +189,15 @@ class RunPaths:
     def comparison(self, cell: str, budget: str) -> Path:
         """``compare``'s default output folder."""
         return self.root / f"compare-{cell}-{budget}"
+
+    def reproduction(self, horizon: str) -> Path:
+        """``reproduce``'s folder: its record, tables, figures and ``reproduce.md``."""
+        return self.root / f"reproduce-{horizon}"
+
+
+#: Where the tables and small figures that are committed go, under the working directory
+#: (``reproduce --results`` moves it): the README takes its tables from there.
+RESULTS = Path("benchmarks", "results")
 
 
 def record(study: optuna.Study, key: str, path: Path) -> None:

@@ -32,7 +32,7 @@ from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
 from hpo_nowcast.config import RunConfig
 from hpo_nowcast.errors import NowcastError
 from hpo_nowcast.paths import StudyPaths, study_paths
-from hpo_nowcast.search import BUDGETS
+from hpo_nowcast.search import BUDGETS, Budget
 from hpo_nowcast.training import nrmse_table, train
 from hpo_nowcast.windows import PreparedData, prepare_data
 
@@ -162,26 +162,31 @@ def refit_study(
     study: optuna.Study,
     top: int = 1,
     seeds: int = 1,
-    budget: str = "paper",
+    budget: str | Budget = "paper",
     progress: bool = True,
     paths: StudyPaths | None = None,
     accelerator: str | None = None,
 ) -> RefitResult:
-    """Retrain the best ``top`` configurations at ``budget`` with seeds 0 .. ``seeds`` - 1.
+    """Retrain the best ``top`` configurations at ``budget`` (a name of
+    :data:`~hpo_nowcast.search.BUDGETS`, or a budget) with seeds 0 .. ``seeds`` - 1.
 
     Resumable: seeds already in the record are not trained again. ``paths``: the study's
     folder (default: the one the study recorded, :func:`hpo_nowcast.paths.study_paths`).
     """
     paths = paths or study_paths(study)
+    budget = budget if isinstance(budget, Budget) else BUDGETS[budget]
     path = paths.refit_record
-    record = RefitRecord.load(path) if path.is_file() else RefitRecord(study.study_name, budget)
-    if record.budget != budget:
+    record = (
+        RefitRecord.load(path) if path.is_file() else RefitRecord(study.study_name, budget.name)
+    )
+    if record.budget != budget.name:
         raise NowcastError(
-            f"{path}: refit at budget '{record.budget}', not '{budget}'; delete it to start over"
+            f"{path}: refit at budget '{record.budget}', not '{budget.name}'; delete it to "
+            "start over"
         )
     study.set_user_attr(REFIT_ATTRIBUTE, str(path))
     chosen = best_trials(study, top)
-    configs = {t.number: BUDGETS[budget].apply(trial_config(t)) for t in chosen}
+    configs = {t.number: budget.apply(trial_config(t)) for t in chosen}
     pending = [(t, s) for t in configs for s in range(seeds) if not record.done(t, s)]
     prepared: dict[str, PreparedData] = {}
     trained = 0
@@ -191,23 +196,32 @@ def refit_study(
             if accelerator is not None:  # where it trains, not what: the record stays valid
                 config = config.replace("training", accelerator=accelerator)
             data = _data(prepared, config)
-            bar.set_description(f"refit trial {number} seed {seed}")
-            result = train(config, data, progress=False, callbacks=[_EpochPostfix(bar)])
+            trial = next(t for t in chosen if t.number == number)
+            if trained_as(trial, config):  # the trial's own training is this very run
+                bar.set_description(f"refit trial {number} seed {seed}: the trial's own model")
+                model = load_checkpoint(Path(trial.user_attrs["checkpoint"])).model
+                val_loss, epochs = float(trial.value), int(trial.user_attrs.get("epochs", 0))
+                seconds = float(trial.user_attrs.get("train_seconds", 0.0))
+            else:
+                bar.set_description(f"refit trial {number} seed {seed}")
+                result = train(config, data, progress=False, callbacks=[_EpochPostfix(bar)])
+                model, val_loss, epochs = result.model, result.best_val_loss, result.epochs
+                seconds = result.seconds
             table = nrmse_table(
-                result.model, data, parts=("test",), linear_ridge=config.baselines.linear_ridge
+                model, data, parts=("test",), linear_ridge=config.baselines.linear_ridge
             )
             checkpoint = save_checkpoint(
                 paths.refit_model(number, seed),
-                result.model,
+                model,
                 config,
                 data.describe(),
                 {
                     "study": study.study_name,
                     "trial": number,
                     "refit_seed": seed,
-                    "budget": budget,
-                    "best_val_loss": result.best_val_loss,
-                    "epochs": result.epochs,
+                    "budget": budget.name,
+                    "best_val_loss": val_loss,
+                    "epochs": epochs,
                     "linear_baseline": table.attrs["linear"],
                 },
             )
@@ -217,9 +231,9 @@ def refit_study(
                     trial=number,
                     seed=seed,
                     checkpoint=str(checkpoint),
-                    val_loss=result.best_val_loss,
-                    epochs=result.epochs,
-                    seconds=round(result.seconds, 1),
+                    val_loss=val_loss,
+                    epochs=epochs,
+                    seconds=round(seconds, 1),
                     test_nrmse=columns.iloc[:, 0].astype(float).to_dict(),
                 )
             )
@@ -237,6 +251,23 @@ def refit_study(
             tables[number] = record.table(number)
             tables[number].to_csv(paths.refit_table(number))
     return RefitResult(record, path, tables, trained)
+
+
+def trained_as(trial: optuna.trial.FrozenTrial, config: RunConfig) -> bool:
+    """Whether the trial's checkpoint was trained exactly as ``config`` would train it (same
+    data, model, budget and seed; threads and accelerator aside): a ladder's finalist trains
+    to the paper's early stopping, so its refit with the study's seed is the trial itself."""
+    path = Path(trial.user_attrs.get("checkpoint", ""))
+    if not path.is_file() or trial.value is None:
+        return False
+
+    def what(c: RunConfig) -> dict:
+        fields = c.to_dict()
+        for key in ("threads", "accelerator"):
+            fields["training"].pop(key, None)
+        return fields
+
+    return what(load_checkpoint(path).config) == what(config)
 
 
 def _data(prepared: dict[str, PreparedData], config: RunConfig) -> PreparedData:
@@ -263,4 +294,20 @@ def describe(record: RefitRecord, run: RefitRun) -> str:
     return (
         f"refit model of trial {run.trial}, seed {run.seed} ({record.budget} budget, "
         f"{run.epochs} epochs, validation loss {run.val_loss:.5f}): {run.checkpoint}"
+    )
+
+
+def refit_rows(record: RefitRecord) -> pd.DataFrame:
+    """One row per refit model: trial, seed, epochs, validation loss, test NRMSE mean."""
+    return pd.DataFrame(
+        [
+            {
+                "trial": r.trial,
+                "seed": r.seed,
+                "epochs": r.epochs,
+                "val_loss": r.val_loss,
+                "test_nrmse_mean": r.test_nrmse_mean,
+            }
+            for r in record.runs
+        ]
     )

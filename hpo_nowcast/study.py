@@ -173,7 +173,7 @@ def plan_study(
     config: RunConfig,
     cell: str,
     sampler: str,
-    budget: str,
+    budget: str | Budget,
     seed: int = 0,
     space: str | Path | None = None,
     paths: RunPaths | None = None,
@@ -192,7 +192,8 @@ def plan_study(
     config = config.replace("model", cell=cell)
     if sampler == "grid":
         config = config.replace("model", skip="none")  # the paper's model, exactly
-    plan_budget = BUDGETS[budget]
+    plan_budget = budget if isinstance(budget, Budget) else BUDGETS[budget]
+    budget = plan_budget.name
     if plan_budget.ladder is not None and sampler != "grid":
         raise ConfigError(f"budget {budget}: rungs of the grid's points; use --sampler grid")
     config = plan_budget.apply(config).replace("training", seed=seed)
@@ -596,7 +597,7 @@ def _climb(
     """
     if plan.sampler != "grid":
         raise ConfigError(f"budget {plan.budget.name}: rungs of the grid's points; use the grid")
-    started, done_before, seen = time.perf_counter(), _rungs_done(study), None
+    started, done_before, seen = time.perf_counter(), rungs_done(study), None
     while True:
         state = ladder_progress(study, plan)
         drop_unneeded_states(study, state)
@@ -604,7 +605,7 @@ def _climb(
         if rung is None:
             _logger.info("ladder: finished; finalists %s", list(state.rungs[-1].points))
             return study
-        ran = _rungs_done(study) - done_before
+        ran = rungs_done(study) - done_before
         left = None if timeout is None else timeout - (time.perf_counter() - started)
         if (n_trials is not None and ran >= n_trials) or (left is not None and left <= 0):
             return study
@@ -649,7 +650,7 @@ def _rung_epochs(plan: StudyPlan, rung: Rung) -> int:
     return plan.budget.ladder.epochs(rung.number, plan.budget.max_epochs)
 
 
-def _rungs_done(study: optuna.Study) -> int:
+def rungs_done(study: optuna.Study) -> int:
     return sum(RUNG in t.user_attrs and _done(t) for t in study.get_trials(deepcopy=False))
 
 

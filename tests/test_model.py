@@ -42,9 +42,11 @@ def test_lstm_hands_h_and_c_to_the_decoder():
 
 
 def test_decoder_is_fed_z_T_at_every_step():
-    # Training mode runs torch's decoder layer, so a hook sees its input (inference computes
-    # the same layer step by step: test_inference_decoder_matches_torchs_kernels).
+    # With torch's kernels the decoder layer is an nn.GRU call, so a hook sees its input (by
+    # default it runs step by step with z_T's projection computed once:
+    # test_the_constant_input_decoder_matches_torchs_kernels).
     model = make("gru", 1, dropout=0.0).train()
+    model.constant_input_training = False
     fed = []
     model.decoder[0].register_forward_hook(lambda m, inputs, out: fed.append(inputs[0]))
     x = torch.randn(2, 25, 10)
@@ -89,7 +91,8 @@ def test_explicit_masks_reproduce_a_realization(recurrent):
 
 
 def test_observations_are_not_masked_by_default():
-    model = make(dropout=0.5).train()  # torch's decoder layer, so the hook sees its input
+    model = make(dropout=0.5).train()
+    model.constant_input_training = False  # torch's decoder layer, so the hook sees its input
     assert "encoder_input.0" not in model.draw_masks(1)
     seen, fed = [], []
     model.encoder[0].register_forward_hook(lambda m, inputs, out: seen.append(inputs[0]))
@@ -132,9 +135,10 @@ def test_sample_equals_the_full_forward_of_every_realization(cell, layers, recur
 
 @pytest.mark.parametrize("cell", CELLS)
 @pytest.mark.parametrize("hybrid", [False, True])
-def test_inference_decoder_matches_torchs_kernels(cell, hybrid):
-    # Training mode runs the decoder with torch's fused kernels; inference runs the first
-    # layer step by step with z_T's projection computed once. Both must give one output.
+def test_the_constant_input_decoder_matches_torchs_kernels(cell, hybrid):
+    # The first decoder layer runs step by step with z_T's projection computed once, in
+    # training and inference; torch's kernels (constant_input_training False, training mode)
+    # must give the same output and the same gradients.
     torch.manual_seed(1)
     config = ModelConfig(
         cell=cell, num_layers=2, hidden_units=16, dropout=0.3, skip="linear" if hybrid else "none"
@@ -145,9 +149,19 @@ def test_inference_decoder_matches_torchs_kernels(cell, hybrid):
     x = torch.randn(6, 25, 10)
     masks = model.draw_masks(6, torch.Generator().manual_seed(2))
     with torch.no_grad():
-        fused = model.train()(x, masks)
         stepped = model.eval()(x, masks)
-    torch.testing.assert_close(stepped, fused, rtol=1e-5, atol=1e-5)
+    gradients = {}
+    for constant_input in (False, True):
+        model.constant_input_training = constant_input
+        model.zero_grad()
+        out = model.train()(x, masks)
+        torch.testing.assert_close(out, stepped, rtol=1e-5, atol=1e-5)
+        out.square().mean().backward()
+        gradients[constant_input] = [
+            p.grad.clone() for p in model.parameters() if p.grad is not None
+        ]
+    for torchs, ours in zip(gradients[False], gradients[True], strict=True):
+        torch.testing.assert_close(ours, torchs, rtol=1e-4, atol=1e-6)
 
 
 def test_masks_are_drawn_on_the_inputs_device():

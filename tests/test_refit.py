@@ -30,11 +30,17 @@ def test_refit_trains_each_seed_once_and_resumes_after_a_kill(tmp_path, monkeypa
         calls.append(args[0].training.seed)
         return real_train(*args, **kwargs)
 
+    # Refit at the study's own budget: seed 0 of each trial is the trial itself (trained
+    # exactly so), not trained again; seeds 1 and 2 train.
     monkeypatch.setattr(refit_module, "train", killed_after_two)
     with pytest.raises(KeyboardInterrupt):
-        refit_study(study, top=2, seeds=2, budget="quick", progress=False)
+        refit_study(study, top=2, seeds=3, budget="quick", progress=False)
     record = refit_record(load(tmp_path))
-    assert len(record.runs) == 2  # written after each seed
+    assert len(record.runs) == 4  # written after each seed: 0 (the trial), 1, 2, then 0
+    values = {t.number: t.value for t in study.trials}
+    for run in record.runs:
+        if run.seed == 0:
+            assert run.val_loss == values[run.trial]
     monkeypatch.setattr(refit_module, "train", real_train)
     trained = []
     monkeypatch.setattr(
@@ -42,10 +48,10 @@ def test_refit_trains_each_seed_once_and_resumes_after_a_kill(tmp_path, monkeypa
         "train",
         lambda *a, **k: trained.append(a[0].training.seed) or real_train(*a, **k),
     )
-    result = refit_study(load(tmp_path), top=2, seeds=2, budget="quick", progress=False)
-    assert result.trained == 2 and len(trained) == 2
+    result = refit_study(load(tmp_path), top=2, seeds=3, budget="quick", progress=False)
+    assert result.trained == 2 and trained == [1, 2]
     assert sorted((r.trial, r.seed) for r in result.record.runs) == sorted(
-        (t.number, s) for t in refit_module.best_trials(study, 2) for s in (0, 1)
+        (t.number, s) for t in refit_module.best_trials(study, 2) for s in (0, 1, 2)
     )
     table = result.tables[result.record.runs[0].trial]
     assert list(table.columns) == ["refit mean", "refit std", "linear", "persistence"]

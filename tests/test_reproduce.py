@@ -1,0 +1,136 @@
+"""The paper's experiment, on a tiny config: grid ladder, refit, evaluation, tables, resume."""
+
+import json
+
+import pandas as pd
+import pytest
+from test_cli import write_records_config, write_runs
+from test_ladder import BUDGET
+
+from hpo_nowcast import refit as refit_module
+from hpo_nowcast import study as study_module
+from hpo_nowcast.config import load_config
+from hpo_nowcast.paths import RunPaths
+from hpo_nowcast.reproduce import HORIZONS, PAPER_TABLE2, plan_reproduction, reproduce
+from hpo_nowcast.seakeeping import VARIABLES
+from hpo_nowcast.study_evaluation import EvaluationOptions
+
+GRID = """sampler: grid
+pruner: none
+space:
+  hidden_units: {choices: [4, 6, 8]}
+  dropout: {choices: [0.1, 0.3]}
+"""
+
+
+def tiny_plan(tmp_path, cells=("rnn", "gru")):
+    write_runs(tmp_path / "runs", samples=600)
+    config = load_config(write_records_config(tmp_path / "run.yaml", str(tmp_path / "runs")))
+    (tmp_path / "grid.yaml").write_text(GRID)
+    return plan_reproduction(
+        "3.5",
+        cells,
+        config=config,
+        budget=BUDGET,  # 6 points -> 2 -> 1 finalist
+        grid=tmp_path / "grid.yaml",
+        seeds=2,
+        evaluation=EvaluationOptions(samples=4, train_stride=4, validation_stride=2),
+    )
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    """A reproduction killed in the first cell's rung 1, then run again to its end."""
+    tmp_path = tmp_path_factory.mktemp("reproduce")
+    plan = tiny_plan(tmp_path)
+    paths = RunPaths(tmp_path / "studies")
+    real_train, calls = study_module.train, []
+
+    def killed_in_rung_1(config, data, **kwargs):
+        calls.append(1)
+        if len(calls) == 7:  # rung 0 trained all 6 points
+            raise SystemExit(1)  # what Lightning does on Ctrl-C
+        return real_train(config, data, **kwargs)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(study_module, "train", killed_in_rung_1)
+        with pytest.raises(KeyboardInterrupt):
+            reproduce(plan, paths, tmp_path / "results", progress=False)
+    refits = []
+    real_refit_train = refit_module.train
+    with pytest.MonkeyPatch.context() as patch:
+
+        def counted(config, data, **kwargs):
+            refits.append(config.training.seed)
+            return real_refit_train(config, data, **kwargs)
+
+        patch.setattr(refit_module, "train", counted)
+        result = reproduce(plan, paths, tmp_path / "results", progress=False)
+    return tmp_path, plan, paths, result, refits
+
+
+def test_a_killed_reproduction_resumes_and_runs_no_grid_point_twice(reproduced):
+    tmp_path, plan, paths, result, _ = reproduced
+    import optuna
+
+    storage = optuna.storages.RDBStorage(paths.storage_url)
+    for cell in plan.cells:
+        study = optuna.load_study(study_name=result.record.cells[cell]["study"], storage=storage)
+        ran = [
+            (t.user_attrs["point"], t.user_attrs["rung"])
+            for t in study.trials
+            if not t.user_attrs.get("interrupted")
+        ]
+        assert len(ran) == len(set(ran)) == 6 + 2 + 1
+    assert result.record.cells["rnn"]["seconds"]["grid"] > 0  # both calls' parts summed
+    assert set(result.grid.cell) == {"rnn", "gru"} and len(result.grid) == 12
+    assert result.grid.winner.sum() == 2
+
+
+def test_the_refit_trains_only_the_new_seeds_the_finalist_is_seed_0(reproduced):
+    _, plan, _, result, refits = reproduced
+    assert refits == [1, 1]  # seed 0 of each cell is its winning finalist, not trained again
+    winners = result.grid[result.grid.winner]
+    for cell in plan.cells:
+        rows = result.refit[result.refit.cell == cell]
+        assert sorted(rows.seed) == [0, 1]
+        finalist = winners[winners.cell == cell].iloc[0]
+        assert rows[rows.seed == 0].val_loss.iloc[0] == pytest.approx(finalist.val_loss)
+
+
+def test_the_reproduction_writes_table_2_figures_and_a_copy_for_committing(reproduced):
+    tmp_path, plan, paths, result, _ = reproduced
+    table2 = pd.read_csv(result.report.parent / "table2.csv", header=[0, 1], index_col=0)
+    assert [c for c in table2.columns if c[0] == "test"] == [
+        ("test", "RNN"),
+        ("test", "GRU"),
+        ("test", "persistence"),
+        ("test", "linear"),
+    ]
+    assert list(table2.index) == ["a", "b", "c", "mean"]
+    copy = tmp_path / "results" / "reproduce-3.5"
+    for name in ("table2.csv", "grid.csv", "refit.csv", "reproduce.md", "fig5-examples.png"):
+        assert (copy / name).is_file(), name
+    record = json.loads((copy / "reproduce.json").read_text())
+    assert set(record["cells"]) == {"rnn", "gru"}
+    text = result.report.read_text()
+    assert "x the tuned linear map" in text and "summed over resumed calls" in text
+
+
+def test_a_finished_reproduction_runs_nothing_again(reproduced, monkeypatch):
+    tmp_path, plan, paths, result, _ = reproduced
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("trained again")
+
+    monkeypatch.setattr(study_module, "train", no_training)
+    monkeypatch.setattr(refit_module, "train", no_training)
+    again = reproduce(plan, paths, None, progress=False)
+    assert again.table2.equals(result.table2) and again.results is None
+
+
+def test_the_horizons_match_their_committed_configs():
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    for horizon, file in (("20", "embedded-20s.yaml"), ("3.5-runs", "embedded-runs.yaml")):
+        assert HORIZONS[horizon].config().data == load_config(root / "configs" / file).data
+    assert list(PAPER_TABLE2) == [*VARIABLES, "mean"]
