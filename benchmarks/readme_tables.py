@@ -1,6 +1,7 @@
-"""Put the measured tables into the README from the files the benchmarks and commands wrote.
+"""Put the measured tables into the README and docs/ from the files the benchmarks and
+commands wrote.
 
-The README marks each included table with a pair of comments::
+The README and each page of ``docs/`` mark each included table with a pair of comments::
 
     <!-- table: benchmarks/results/resampling-50hz.csv -->
     ... (generated: the file as a Markdown table) ...
@@ -8,10 +9,10 @@ The README marks each included table with a pair of comments::
 
 A ``.md`` file is included as it is; a ``.csv`` file becomes a Markdown table with its cells
 exactly as written. ``tests/test_readme_tables.py`` checks that the README agrees with the
-files, so a figure is never retyped by hand.
+files, so a figure is never retyped by hand. Paths are relative to the repository's root.
 
-    python benchmarks/readme_tables.py          # rewrite README.md's tables
-    python benchmarks/readme_tables.py --check  # exit 1 where the README is stale
+    python benchmarks/readme_tables.py          # rewrite the tables of README.md and docs/
+    python benchmarks/readme_tables.py --check  # exit 1 where one is stale
 """
 
 from __future__ import annotations
@@ -50,23 +51,29 @@ def render(text: str, root: Path = ROOT) -> str:
     return BLOCK.sub(replace, text)
 
 
+def pages(root: Path = ROOT) -> list[Path]:
+    """The README and the docs pages, which may include tables."""
+    return [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--check", action="store_true", help="only check; exit 1 if stale")
-    parser.add_argument("--readme", default=str(ROOT / "README.md"))
     args = parser.parse_args()
-    readme = Path(args.readme)
-    text = readme.read_text()
-    fresh = render(text)
-    if args.check:
-        if fresh != text:
-            print(f"{readme}: tables differ from benchmarks/results; run {sys.argv[0]}")
-            return 1
-        return 0
-    readme.write_text(fresh)
-    print(f"{readme}: {len(BLOCK.findall(text))} tables from their files")
+    stale = []
+    for page in pages():
+        text = page.read_text()
+        fresh = render(text)
+        if fresh == text:
+            continue
+        stale.append(page)
+        if not args.check:
+            page.write_text(fresh)
+            print(f"{page}: {len(BLOCK.findall(text))} tables from their files")
+    if args.check and stale:
+        print(f"{', '.join(map(str, stale))}: tables differ from their files; run {sys.argv[0]}")
+        return 1
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

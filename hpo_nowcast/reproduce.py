@@ -396,8 +396,10 @@ def write_reproduction(
     refit = pd.concat(refits, ignore_index=True)
     refit = refit[["cell", *[c for c in refit.columns if c != "cell"]]]
     files = [folder / name for name in ("table2.csv", "table2-vs-paper.csv", "grid.csv")]
-    table2.to_csv(files[0], float_format="%.5g")
-    versus.to_csv(files[1], float_format="%.4g")
+    flat = table2.copy()
+    flat.columns = [f"{part} {label}" for part, label in flat.columns]  # as the README shows
+    flat.to_csv(files[0], float_format="%.4g", index_label="variable")
+    versus.to_csv(files[1], float_format="%.4g", index_label="variable")
     grid.to_csv(files[2], index=False, float_format="%.5g")
     files.append(folder / "refit.csv")
     refit.to_csv(files[-1], index=False, float_format="%.5g")

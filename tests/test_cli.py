@@ -6,56 +6,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import HAKUSAN, make_runs
+from conftest import HAKUSAN, write_records_config, write_runs
 
 from hpo_nowcast.checkpoint import load_checkpoint
 from hpo_nowcast.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def write_runs(folder: Path, **runs) -> None:
-    """make_runs(samples=1000, or ``runs``) as CSV records with a time column, in ``folder``."""
-    folder.mkdir()
-    for record in make_runs(**{"samples": 1000, **runs}):
-        t = np.arange(len(record.values)) / record.rate_hz
-        np.savetxt(
-            folder / f"{record.name}.csv",
-            np.column_stack([t, record.values]),
-            delimiter=",",
-            header="time,a,b,c",
-            comments="",
-        )
-
-
-def write_records_config(
-    path: Path,
-    folder: str = "runs",
-    windows: str = "encoder_steps: 10\n  decoder_steps: 5",
-    model: str = "{hidden_units: 8}",
-    training: str = "{batch_size: 64, max_epochs: 2, threads: 1}",
-) -> Path:
-    """A run config over the CSV runs of write_runs, at 5 Hz."""
-    path.write_text(
-        f"data:\n  source: records\n  records: {{folder: {folder}}}\n  rate_hz: 5.0\n"
-        f"  {windows}\nmodel: {model}\ntraining: {training}\n"
-    )
-    return path
-
-
-def run_tiny_grid_study(folder: Path, monkeypatch, hidden: tuple[int, ...] = (4, 8)) -> str:
-    """Run, from ``folder``, the quick grid study of tiny GRUs on write_runs records."""
-    monkeypatch.chdir(folder)
-    write_runs(folder / "records")
-    write_records_config(
-        folder / "run.yaml", folder="records", training="{batch_size: 64, threads: 1}"
-    )
-    (folder / "tiny-grid.yaml").write_text(
-        f"sampler: grid\npruner: none\nspace:\n  hidden_units: {{choices: {list(hidden)}}}\n"
-    )
-    arguments = ["study", "--sampler", "grid", "--config", "run.yaml", "--space", "tiny-grid.yaml"]
-    assert main([*arguments, "--no-progress"]) == 0
-    return "gru-grid-quick-tiny-run"
 
 
 def test_train_from_a_config_of_user_records(tmp_path, capsys):

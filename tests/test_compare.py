@@ -3,7 +3,7 @@
 import math
 
 import pandas as pd
-from test_cli import write_records_config, write_runs
+from conftest import write_records_config, write_runs
 
 from hpo_nowcast import compare
 from hpo_nowcast.cli import main

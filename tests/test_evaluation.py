@@ -175,7 +175,7 @@ def test_trial_report_writes_tables_and_valid_pngs(tmp_path, data):
 
 
 def test_evaluate_command_reports_calibrates_and_attaches_artifacts(tmp_path, monkeypatch, capsys):
-    from test_cli import run_tiny_grid_study
+    from conftest import run_tiny_grid_study
 
     from hpo_nowcast.checkpoint import load_checkpoint
     from hpo_nowcast.cli import main

@@ -274,7 +274,7 @@ def test_nowcast_command_and_its_bad_inputs(tmp_path, capsys):
 
 
 def test_cli_export_of_a_study_trial(tmp_path, monkeypatch, capsys):
-    from test_cli import run_tiny_grid_study
+    from conftest import run_tiny_grid_study
 
     from hpo_nowcast.cli import main
 

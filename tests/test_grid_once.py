@@ -6,7 +6,7 @@ import warnings
 
 import optuna
 import pytest
-from test_study import TINY_BUDGET, plan_for, postgres_or_skip
+from conftest import TINY_BUDGET, plan_for, postgres_or_skip
 
 from hpo_nowcast import study as study_module
 from hpo_nowcast.search import study_definition_from_dict

@@ -80,7 +80,7 @@ def test_hybrid_checkpoint_rebuilds_the_model(runs, hybrid_config, tmp_path):
 
 
 def test_cli_trains_the_hybrid_next_to_the_plain_model(tmp_path, capsys):
-    from test_cli import write_records_config, write_runs
+    from conftest import write_records_config, write_runs
 
     from hpo_nowcast.cli import main
 

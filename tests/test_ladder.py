@@ -3,7 +3,7 @@
 import math
 
 import pytest
-from conftest import make_runs
+from conftest import TINY_LADDER_BUDGET, make_runs
 
 from hpo_nowcast import ladder as ladder_module
 from hpo_nowcast import study as study_module
@@ -12,7 +12,6 @@ from hpo_nowcast.errors import ConfigError
 from hpo_nowcast.ladder import RungResult, ladder_state
 from hpo_nowcast.search import (
     BUDGETS,
-    Budget,
     Ladder,
     apply_params,
     load_study_definition,
@@ -22,9 +21,6 @@ from hpo_nowcast.study import StudyPlan, default_storage_url, plan_study, run_st
 from hpo_nowcast.training import train
 from hpo_nowcast.windows import prepare_data
 
-# 9 points -> 3 -> 1: rung 0 trains 1 epoch, rung 1 to 2 in all, the finalist to 4 at most.
-LADDER = Ladder(rung_epochs=1, reduction=3, growth=2, finalists=1)
-BUDGET = Budget("tiny-ladder", max_epochs=4, patience=2, train_stride=4, ladder=LADDER)
 GRID = study_definition_from_dict(
     {
         "sampler": "grid",
@@ -44,7 +40,14 @@ CONFIG = RunConfig(
 
 def ladder_plan(folder, name="ladder"):
     return StudyPlan(
-        name, CONFIG, GRID, "grid", BUDGET, 0, default_storage_url(folder), folder / name
+        name,
+        CONFIG,
+        GRID,
+        "grid",
+        TINY_LADDER_BUDGET,
+        0,
+        default_storage_url(folder),
+        folder / name,
     )
 
 
@@ -125,7 +128,7 @@ def test_a_continued_rung_trains_on_from_the_rung_before(climbed, data):
     that of 1 epoch from scratch (what training the extra epoch alone would give)."""
     _, study = climbed
     trial = next(t for t in study.trials if t.user_attrs["rung"] == 1)
-    config = BUDGET.apply(apply_params(CONFIG, trial.params))
+    config = TINY_LADDER_BUDGET.apply(apply_params(CONFIG, trial.params))
     one_run = train(config.replace("training", max_epochs=2), data, progress=False)
     scratch = train(config.replace("training", max_epochs=1), data, progress=False)
     assert trial.value == one_run.best_val_loss != scratch.best_val_loss

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import optuna
 import pytest
-from test_cli import run_tiny_grid_study, write_records_config, write_runs
+from conftest import run_tiny_grid_study, write_records_config, write_runs
 
 from hpo_nowcast.checkpoint import load_checkpoint
 from hpo_nowcast.cli import _parser, main

@@ -15,11 +15,19 @@ def _generator():
     return module
 
 
-def test_the_readme_tables_equal_their_files():
+def test_the_readme_and_docs_tables_equal_their_files():
     generator = _generator()
+    texts = {page.name: page.read_text() for page in generator.pages()}
+    assert "measured.md" in texts and any(generator.BLOCK.search(t) for t in texts.values())
+    for name, text in texts.items():
+        assert generator.render(text) == text, f"{name}: run python benchmarks/readme_tables.py"
+
+
+def test_the_readme_is_a_quick_start_and_links_every_docs_page():
     text = (ROOT / "README.md").read_text()
-    assert generator.BLOCK.search(text), "the README includes no generated table"
-    assert generator.render(text) == text, "run: python benchmarks/readme_tables.py"
+    assert len(text.splitlines()) <= 220
+    for page in sorted((ROOT / "docs").glob("*.md")):
+        assert f"(docs/{page.name}" in text, f"the README does not link docs/{page.name}"
 
 
 def test_a_csv_becomes_a_markdown_table_with_its_cells_as_written(tmp_path):

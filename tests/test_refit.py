@@ -4,7 +4,7 @@ import json
 
 import optuna
 import pytest
-from test_cli import run_tiny_grid_study
+from conftest import run_tiny_grid_study
 
 from hpo_nowcast import refit as refit_module
 from hpo_nowcast.checkpoint import load_checkpoint

@@ -4,8 +4,7 @@ import json
 
 import pandas as pd
 import pytest
-from test_cli import write_records_config, write_runs
-from test_ladder import BUDGET
+from conftest import TINY_LADDER_BUDGET, write_records_config, write_runs
 
 from hpo_nowcast import refit as refit_module
 from hpo_nowcast import study as study_module
@@ -31,7 +30,7 @@ def tiny_plan(tmp_path, cells=("rnn", "gru")):
         "3.5",
         cells,
         config=config,
-        budget=BUDGET,  # 6 points -> 2 -> 1 finalist
+        budget=TINY_LADDER_BUDGET,  # 6 points -> 2 -> 1 finalist
         grid=tmp_path / "grid.yaml",
         seeds=2,
         evaluation=EvaluationOptions(samples=4, train_stride=4, validation_stride=2),
@@ -100,14 +99,17 @@ def test_the_refit_trains_only_the_new_seeds_the_finalist_is_seed_0(reproduced):
 
 def test_the_reproduction_writes_table_2_figures_and_a_copy_for_committing(reproduced):
     tmp_path, plan, paths, result, _ = reproduced
-    table2 = pd.read_csv(result.report.parent / "table2.csv", header=[0, 1], index_col=0)
-    assert [c for c in table2.columns if c[0] == "test"] == [
-        ("test", "RNN"),
-        ("test", "GRU"),
-        ("test", "persistence"),
-        ("test", "linear"),
+    table2 = pd.read_csv(result.report.parent / "table2.csv", index_col=0)
+    assert [c for c in table2.columns if c.startswith("test")] == [
+        "test RNN",
+        "test GRU",
+        "test persistence",
+        "test linear",
     ]
     assert list(table2.index) == ["a", "b", "c", "mean"]
+    assert table2.loc["mean", "test GRU"] == pytest.approx(
+        result.table2.loc["mean", ("test", "GRU")], rel=1e-3
+    )
     copy = tmp_path / "results" / "reproduce-3.5"
     for name in ("table2.csv", "grid.csv", "refit.csv", "reproduce.md", "fig5-examples.png"):
         assert (copy / name).is_file(), name

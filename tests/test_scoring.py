@@ -4,7 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_cli import write_records_config, write_runs
+from conftest import write_records_config, write_runs
 
 from hpo_nowcast.cli import main
 from hpo_nowcast.config import load_config

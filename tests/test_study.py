@@ -6,27 +6,13 @@ from pathlib import Path
 
 import optuna
 import pytest
+from conftest import TINY_BUDGET, plan_for, postgres_or_skip
 
 from hpo_nowcast import study as study_module
 from hpo_nowcast.errors import ConfigError
-from hpo_nowcast.search import BUDGETS, Budget, load_study_definition, study_definition_from_dict
+from hpo_nowcast.search import BUDGETS, load_study_definition, study_definition_from_dict
 from hpo_nowcast.study import StudyPlan, default_storage_url, plan_study, run_study
 from hpo_nowcast.windows import prepare_data
-
-TINY_BUDGET = Budget("tiny", max_epochs=2, patience=2, train_stride=4)
-
-
-def plan_for(tmp_path, config, sampler, definition, name="s", seed=0):
-    return StudyPlan(
-        name,
-        config,
-        definition,
-        sampler,
-        TINY_BUDGET,
-        seed,
-        default_storage_url(tmp_path),
-        tmp_path / name,
-    )
 
 
 @pytest.fixture
@@ -129,7 +115,9 @@ def test_bayesian_and_random_samplers_run(tmp_path, tiny_config, data, sampler):
         assert study.sampler._multivariate is True and study.sampler._constant_liar is True
     if sampler == "gp":
         assert study.sampler._n_startup_trials == 1
-    assert len({t.params["hidden_units"] for t in study.trials}) >= 1
+    for trial in study.trials:  # every trial sampled inside the space
+        assert 4 <= trial.params["hidden_units"] <= 12 and 0.05 <= trial.params["dropout"] <= 0.4
+    assert len({t.params["dropout"] for t in study.trials}) == 3  # and no point twice
     again = run_study(plan, data, n_trials=3, timeout=None, progress=False)
     assert len(again.trials) == 3  # the total was reached: resuming adds nothing
 
@@ -191,7 +179,7 @@ def test_a_study_resumes_from_moved_records_and_with_another_thread_count(tmp_pa
     import dataclasses
     import shutil
 
-    from test_cli import write_records_config, write_runs
+    from conftest import write_records_config, write_runs
 
     from hpo_nowcast.config import load_config
 
@@ -233,7 +221,7 @@ def test_budgets_describe_themselves():
 
 
 def test_study_command_runs_and_resumes(tmp_path, monkeypatch, capsys):
-    from test_cli import write_records_config, write_runs
+    from conftest import write_records_config, write_runs
 
     from hpo_nowcast.cli import main
 
@@ -343,20 +331,6 @@ def test_an_interrupted_trial_runs_again_on_resume(tmp_path, tiny_config, data, 
     assert len(interrupted) == 1 and interrupted[0].state.name == "FAIL"
 
 
-POSTGRES = "postgresql://postgres@127.0.0.1:5432/test"
-
-
-def postgres_or_skip() -> str:
-    sqlalchemy = pytest.importorskip("sqlalchemy")
-    pytest.importorskip("psycopg", reason="the postgres extra (psycopg) is not installed")
-    try:
-        with sqlalchemy.create_engine(POSTGRES).connect():
-            pass
-    except Exception as error:  # no server, or it refuses us
-        pytest.skip(f"no PostgreSQL server answers at {POSTGRES} ({type(error).__name__})")
-    return POSTGRES
-
-
 def test_postgresql_storage_runs_two_workers(tmp_path, tiny_config, data):
     url = postgres_or_skip()
     definition = study_definition_from_dict(
@@ -383,6 +357,8 @@ import sys, time
 sys.path.insert(0, {tests!r})
 from pathlib import Path
 from conftest import make_runs
+from conftest import TINY_BUDGET, plan_for, postgres_or_skip
+
 from hpo_nowcast import study as study_module
 from hpo_nowcast.config import DataConfig, ModelConfig, RunConfig, TrainingConfig
 from hpo_nowcast.search import Budget, study_definition_from_dict

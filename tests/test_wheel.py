@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_cli import write_records_config, write_runs
+from conftest import write_records_config, write_runs
 
 from hpo_nowcast.checkpoint import load_checkpoint
 
