@@ -15,6 +15,7 @@ import numpy as np
 COVERAGE_TARGET = 0.95
 #: Step of the adaptive band's log width per model-rate step, per unit of coverage error.
 ADAPTIVE_GAIN = 0.03
+CALIBRATIONS = ("per-variable", "per-step")  # a variance scale per variable, or per step too
 
 
 @dataclass(frozen=True)

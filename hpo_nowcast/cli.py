@@ -21,6 +21,7 @@ from hpo_nowcast.paths import (
     ARTIFACT_STORE,
     DEFAULT_RUNS,
     PRECEDENCE,
+    RESULTS,
     RUNS_VARIABLE,
     STORAGE_FILE,
     RunPaths,
@@ -85,33 +86,12 @@ def _ridge(text: str) -> float | str:
 
 def cmd_data_generate(args: argparse.Namespace) -> int:
     """Write the embedded surrogate's runs as CSV records, in the format users bring."""
-    import numpy as np
+    from hpo_nowcast.records import surrogate_records, write_records
 
-    from hpo_nowcast import seakeeping
-    from hpo_nowcast.records import Record, resample
-
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    runs = seakeeping.generate(seakeeping.SurrogateConfig(seed=args.seed))
-    for i, values in enumerate(runs):
-        record = Record(f"run{i + 1}", seakeeping.GENERATOR_RATE_HZ, seakeeping.VARIABLES, values)
-        if args.rate_hz is not None:
-            record = resample(record, args.rate_hz)
-        path = out / f"{record.name}.csv"
-        if path.exists() and not args.overwrite:
-            raise NowcastError(f"{path}: exists; pass --overwrite to replace it")
-        # true times: a resampled run starts at the raw instant its first sample holds
-        time_s = record.start_s + np.arange(len(record.values)) / record.rate_hz
-        header = ",".join(("time",) + record.variables)
-        np.savetxt(
-            path,
-            np.column_stack([time_s, record.values]),
-            delimiter=",",
-            header=header,
-            comments="",
-            fmt="%.8g",
-        )
-        print(f"wrote {path} ({len(record.values)} samples at {record.rate_hz:.4g} Hz)")
+    runs = surrogate_records(args.seed, args.rate_hz)
+    written = write_records(runs, Path(args.out), args.overwrite)
+    for run, path in zip(runs, written, strict=True):
+        print(f"wrote {path} ({len(run.values)} samples at {run.rate_hz:.4g} Hz)")
     return 0
 
 
@@ -137,69 +117,15 @@ def cmd_data_stats(args: argparse.Namespace) -> int:
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Train one network and report its NRMSE next to persistence and the linear map."""
-    from hpo_nowcast.checkpoint import save_checkpoint
-    from hpo_nowcast.model import parameter_count
-    from hpo_nowcast.training import build_model, format_table, model_label, nrmse_table, train
-    from hpo_nowcast.windows import prepare_data
+    from hpo_nowcast.training import format_table, train_run
 
     config = _run_config(args)
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     out = Path(args.out) if args.out else _paths(args).train(config.model.cell, stamp)
-    checkpoint_path = out / "model.safetensors"
-    if checkpoint_path.exists():
-        raise NowcastError(f"{checkpoint_path}: exists; choose another --out")
-    data = prepare_data(config.data)
-    m, t = config.model, config.training
-    print(
-        f"data: {len(data.runs)} runs at {config.data.rate_hz:.4g} Hz, windows "
-        f"{data.config.encoder_length} -> {data.config.decoder_length} steps; "
-        f"train/validation/test windows {len(data.train)}/{len(data.validation)}/"
-        f"{len(data.test)}; inputs {len(data.inputs)}, targets {len(data.targets)}"
-    )
-    print(
-        f"model: {model_label(m)}, {m.num_layers} layer(s) x {m.hidden_units} units, dropout "
-        f"{m.dropout}, {parameter_count(build_model(m, data))} parameters; batch "
-        f"{t.batch_size}, lr {t.learning_rate:g}, at most {t.max_epochs} epochs, patience "
-        f"{t.patience}, seed {t.seed}"
-        + (f"; linear part {m.skip_training}, ridge {m.skip_ridge}" if m.skip != "none" else "")
-    )
-    configs = {model_label(m): config}
-    if m.skip != "none" and not args.no_plain:
-        plain = config.replace("model", skip="none")
-        configs[model_label(plain.model)] = plain  # the plain model, same settings, to compare
-    results = {}
-    for label, run_config in configs.items():
-        print(f"training {label}")
-        result = results[label] = train(run_config, data, progress=not args.no_progress)
-        print(
-            f"{label}: {result.epochs} epochs in {result.seconds:.1f} s "
-            f"({result.seconds_per_epoch:.2f} s per epoch); best validation loss "
-            f"{result.best_val_loss:.5f} at epoch {result.best_epoch + 1}"
-            + ("; stopped early" if result.stopped_early else "")
-        )
-    result = results[model_label(m)]
-    table = nrmse_table(
-        {label: r.model for label, r in results.items()},
-        data,
-        linear_ridge=config.baselines.linear_ridge,
-    )
-    out.mkdir(parents=True, exist_ok=True)
-    extra = {
-        "best_val_loss": result.best_val_loss,
-        "best_epoch": result.best_epoch,
-        "epochs": result.epochs,
-        "train_seconds": result.seconds,
-        "seconds_per_epoch": result.seconds_per_epoch,
-        "created": stamp,
-        "linear_baseline": table.attrs["linear"],
-    }
-    save_checkpoint(checkpoint_path, result.model, config, data.describe(), extra)
-    table.to_csv(out / "nrmse.csv")
-    markdown = format_table(table)
-    (out / "nrmse.md").write_text(markdown + "\n")
+    run = train_run(config, out, not args.no_plain, not args.no_progress, stamp=stamp)
     print("NRMSE (the paper's definition; dropout off):")
-    print(markdown)
-    print(f"checkpoint: {checkpoint_path}")
+    print(format_table(run.table))
+    print(f"checkpoint: {run.checkpoint}")
     return 0
 
 
@@ -269,40 +195,28 @@ def cmd_compare(args: argparse.Namespace) -> int:
     """Grid against TPE, GP and random search at one budget: table, CSV and figure."""
     import optuna
 
-    from hpo_nowcast.compare import (
-        ComparisonPlan,
-        comparison_table,
-        plot_histories,
-        run_comparison,
-        runs_table,
-    )
+    from hpo_nowcast.compare import ComparisonPlan, run_comparison, write_comparison
 
-    config = _with_accelerator(_config(args.config), args)
     plan = ComparisonPlan(
-        args.cell,
-        args.budget,
-        tuple(range(args.seeds)),
-        tuple(args.samplers),
-        tuple(args.spaces),
-        args.n_trials,
+        cell=args.cell,
+        budget=args.budget,
+        seeds=tuple(range(args.seeds)),
+        samplers=tuple(args.samplers),
+        spaces=tuple(args.spaces),
+        n_trials=args.n_trials,
     )
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     started = time.perf_counter()
     paths = _paths(args)
+    config = _with_accelerator(_config(args.config), args)
     histories = run_comparison(
         plan, config, paths, progress=not args.no_progress, report_only=args.report_only
     )
     out = Path(args.out) if args.out else paths.comparison(args.cell, args.budget)
-    out.mkdir(parents=True, exist_ok=True)
-    table = comparison_table(histories, within=args.n_trials)
-    table.to_csv(out / "comparison.csv", index=False)
-    runs_table(histories, within=args.n_trials).to_csv(out / "runs.csv", index=False)
-    markdown = table.to_markdown(index=False)
-    (out / "comparison.md").write_text(markdown + "\n")
-    figure = plot_histories(histories, out / "history.png", within=args.n_trials)
+    files = write_comparison(histories, out, within=args.n_trials)
     print(f"{len(histories)} studies in {time.perf_counter() - started:.0f} s (this run)")
-    print(markdown)
-    print(f"wrote {out / 'comparison.csv'}, {out / 'comparison.md'}, {out / 'runs.csv'}, {figure}")
+    print(files[1].read_text().strip())
+    print(f"wrote {', '.join(map(str, files))}")
     return 0
 
 
@@ -506,135 +420,66 @@ def _recorded_store(storage, study: str | None) -> Path | None:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """Export a study's best (or given) trial: self-describing, loadable without the study."""
-
-    from hpo_nowcast.checkpoint import load_checkpoint
-    from hpo_nowcast.export import FORMATS, export_model, format_of, load_model
-    from hpo_nowcast.paths import calibrated_model
-    from hpo_nowcast.study_evaluation import final_trial, model_source
+    from hpo_nowcast.export import export_study_model, format_of
 
     paths = _paths(args)
     study, _ = _load_study(paths, args.study)
-    trial = final_trial(study, args.trial)
-    source_path, taken = model_source(study, trial, args.seed)
-    if args.out:
-        out = Path(args.out)
-    else:
-        suffix = FORMATS[args.format or "ckpt"]
-        out = study_paths(study, paths).export(trial.number, suffix, args.seed)
-    if args.format is not None and not out.name.endswith(FORMATS[args.format]):
-        out = out.with_name(out.name + FORMATS[args.format])
-    format_of(out)  # a clear error for an unknown suffix, before any work
-    if out.exists() and not args.overwrite:
-        raise NowcastError(f"{out}: exists; choose another --out or pass --overwrite")
-    print(f"exporting trial {trial.number}: {taken}")
-    source = calibrated_model(study, trial.number)  # where evaluate recorded it
-    evaluated = (
-        source is not None
-        and source.is_file()
-        and load_checkpoint(source).extra.get("source") == str(source_path)
+    result = export_study_model(
+        study,
+        paths,
+        trial=args.trial,
+        seed=args.seed,
+        out=Path(args.out) if args.out else None,
+        kind=args.format,
+        overwrite=args.overwrite,
     )
-    if not evaluated:
-        source = source_path
-        print(
-            f"note: this model of trial {trial.number} has not been evaluated, so it has no "
-            f"band calibration; run: hpo-nowcast evaluate --study {args.study}"
-        )
-    checkpoint = load_checkpoint(source)
-    provenance = {
-        "study": args.study,
-        "trial": trial.number,
-        "params": trial.params,
-        "val_loss": trial.value,
-        "source": str(source),
-        "storage": paths.storage_url,
-    }
-    path = export_model(checkpoint, out, provenance)
-    load_model(path)  # it loads on its own
+    path = result.path
     print(
-        f"exported trial {trial.number} of {args.study} ({trial.params}) as {format_of(path)}: "
+        f"exported trial {result.trial} of {args.study} ({result.params}) as {format_of(path)}: "
         f"{path} ({path.stat().st_size / 1024:.0f} KiB)"
-        + ("; band calibrated" if checkpoint.calibration else "")
+        + ("; band calibrated" if result.calibrated else "")
     )
     return 0
 
 
 def cmd_nowcast(args: argparse.Namespace) -> int:
     """Replay a record through an exported model, as a live stream; write the forecasts."""
-    import numpy as np
-    import pandas as pd
     from tqdm import tqdm
 
-    from hpo_nowcast.config import RecordsConfig
-    from hpo_nowcast.nowcaster import Nowcaster
-    from hpo_nowcast.records import read_record
+    from hpo_nowcast.replay import ReplayOptions, forecast_frame, plot_replay, replay_record
 
     for existing in filter(None, (args.out, args.plot)):
         if Path(existing).exists() and not args.overwrite:
             raise NowcastError(f"{existing}: exists; choose another file or pass --overwrite")
-    nowcaster = Nowcaster.load(args.model, samples=args.samples, seed=args.seed, threads=1)
-    path = Path(args.input)
-    records = RecordsConfig(
-        files=(str(path),),
+    options = ReplayOptions(
+        samples=args.samples,
+        seed=args.seed,
+        adapt=not args.static_band,
         time_column=None if args.no_time_column else args.time_column,
         sample_rate_hz=args.sample_rate_hz,
     )
-    if not path.is_file():
-        raise NowcastError(f"{path}: no such input file")
-    wanted = set(nowcaster.inputs) | set(nowcaster.targets)
-    record = read_record(path, records, wanted)
-    missing = [v for v in nowcaster.inputs if v not in record.variables]
-    if missing:
-        raise NowcastError(
-            f"{path}: missing column(s) {', '.join(missing)} that the model reads "
-            f"(it has: {', '.join(record.variables)})"
-        )
-    nowcaster = Nowcaster(
-        nowcaster.model, record.rate_hz, args.samples, args.seed, adapt=not args.static_band
-    )
-    values = record.values[:, [record.variables.index(v) for v in nowcaster.inputs]]
-    times = record.start_s + np.arange(len(values)) / record.rate_hz  # the record's clock
+    with tqdm(unit="sample", disable=args.no_progress) as bar:
+        replay = replay_record(args.model, args.input, options, progress=bar.update)
+    record, nowcaster, forecasts = replay.record, replay.nowcaster, replay.forecasts
     print(
-        f"{path}: {len(values)} samples at {record.rate_hz:g} Hz -> model rate "
+        f"{args.input}: {len(record.values)} samples at {record.rate_hz:g} Hz -> model rate "
         f"{nowcaster.model_rate_hz:.4g} Hz; {nowcaster.samples} MC samples per forecast"
         + ("" if nowcaster.calibrated else "; no calibration in the model (raw MC band)")
         + ("; the band adapts online" if nowcaster.adaptive else "")
     )
-    started = time.perf_counter()
-    forecasts = []
-    block = max(1, int(round(record.rate_hz)))  # one second at a time, as a stream would come
-    with tqdm(total=len(values), unit="sample", disable=args.no_progress) as bar:
-        for start in range(0, len(values), block):
-            forecasts += nowcaster.push(values[start : start + block], times[start : start + block])
-            bar.update(min(block, len(values) - start))
-    seconds = time.perf_counter() - started
-    if not forecasts:
-        raise NowcastError(f"{path}: too short for one window of {nowcaster.encoder_steps} steps")
     steps = nowcaster.decoder_steps
-    horizons = np.array([f.horizon_s for f in forecasts])
     print(
-        f"effective horizon {np.median(horizons):.3f} s past the latest raw sample "
+        f"effective horizon {replay.horizon_s:.3f} s past the latest raw sample "
         f"({steps} steps of {1 / nowcaster.model_rate_hz:.3f} s from the window's latest "
         f"sample, which holds the raw signal {nowcaster.delay_s:.3f} s earlier: the "
         "anti-aliasing filter's delay; forecast times are true times)"
     )
-    columns = {
-        "issued_s": np.repeat([f.issued_s for f in forecasts], steps),
-        "origin_s": np.repeat([f.time_s for f in forecasts], steps),
-        "time_s": np.concatenate([f.times_s for f in forecasts]),
-        "step": np.tile(np.arange(1, steps + 1), len(forecasts)),
-    }
-    for k, variable in enumerate(nowcaster.targets):
-        for name, part in (("mean", "mean"), ("lower", "lower"), ("upper", "upper")):
-            columns[f"{variable}_{name}"] = np.concatenate(
-                [getattr(f, part)[:, k] for f in forecasts]
-            )
-    frame = pd.DataFrame(columns)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    frame.to_csv(out, index=False, float_format="%.6g")
+    forecast_frame(forecasts, nowcaster.targets).to_csv(out, index=False, float_format="%.6g")
     print(
-        f"wrote {out}: {len(forecasts)} forecasts of {steps} steps ({seconds:.1f} s, "
-        f"{1000 * seconds / len(forecasts):.1f} ms per forecast)"
+        f"wrote {out}: {len(forecasts)} forecasts of {steps} steps ({replay.seconds:.1f} s, "
+        f"{1000 * replay.seconds / len(forecasts):.1f} ms per forecast)"
     )
     if nowcaster.verifies:
         held = ", ".join(
@@ -642,88 +487,22 @@ def cmd_nowcast(args: argparse.Namespace) -> int:
         )
         print(f"band coverage over the replay (% of truths inside +-2 sigma): {held}")
     if args.plot:
-        plot = _plot_replay(record, nowcaster, forecasts, Path(args.plot), args.plot_step)
-        print(f"plot: {plot}")
+        print(f"plot: {plot_replay(replay, Path(args.plot), args.plot_step)}")
     return 0
 
 
-def _plot_replay(record, nowcaster, forecasts, path: Path, step: int) -> Path:
-    """Forecasts made ``step`` steps ahead against the record's truth, per target."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    step = min(max(step, 1), nowcaster.decoder_steps) - 1
-    times = np.array([f.times_s[step] for f in forecasts])
-    truth_t = record.start_s + np.arange(len(record.values)) / record.rate_hz
-    count = len(nowcaster.targets)
-    columns = 2
-    rows = -(-count // columns)
-    figure, axes = plt.subplots(rows, columns, figsize=(14, 2.2 * rows), sharex=True, squeeze=False)
-    for axis in axes.flat[count:]:
-        axis.set_visible(False)
-    for k, (axis, variable) in enumerate(zip(axes.flat, nowcaster.targets, strict=False)):
-        mean = np.array([f.mean[step, k] for f in forecasts])
-        low = np.array([f.lower[step, k] for f in forecasts])
-        high = np.array([f.upper[step, k] for f in forecasts])
-        if variable in record.variables:
-            axis.plot(
-                truth_t,
-                record.values[:, record.variables.index(variable)],
-                color="black",
-                linewidth=0.8,
-                label="truth",
-            )
-        axis.fill_between(times, low, high, color="tab:blue", alpha=0.25, label="+-2 sigma")
-        axis.plot(times, mean, color="tab:blue", linewidth=0.9, label="forecast")
-        axis.set_ylabel(variable)
-        axis.grid(True, alpha=0.3)
-    axes.flat[0].legend(fontsize=7, loc="upper right")
-    lead = (step + 1) / nowcaster.model_rate_hz
-    figure.suptitle(
-        f"{record.name}: forecasts {step + 1} steps ({lead:.1f} s) ahead against the truth"
-    )
-    for axis in axes[-1]:
-        axis.set_xlabel("time (s)")
-    figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=100)
-    plt.close(figure)
-    return path
+def _options(*specs: tuple) -> argparse.ArgumentParser:
+    """A parent parser of shared options, each ``(flag, help, keyword arguments)``."""
+    parent = argparse.ArgumentParser(add_help=False)
+    for flag, text, *extra in specs:
+        parent.add_argument(flag, help=text, **(extra[0] if extra else {}))
+    return parent
 
 
-def _path_options(storage: bool = True, artifacts: bool = False) -> argparse.ArgumentParser:
-    """The shared --runs, --storage and --artifacts options (see hpo_nowcast.paths)."""
-    options = argparse.ArgumentParser(add_help=False)
-    options.add_argument(
-        "--runs",
-        metavar="DIR",
-        help=f"runs root: storage, artifact store, a folder per study, train/ and compare-*/ "
-        f"(default: ${RUNS_VARIABLE}, else ./{DEFAULT_RUNS.as_posix()})",
-    )
-    if storage:
-        options.add_argument(
-            "--storage", help=f"Optuna storage URL (default: <runs root>/{STORAGE_FILE})"
-        )
-    if artifacts:
-        options.add_argument(
-            "--artifacts",
-            metavar="DIR",
-            help="Optuna artifact store (default: the one evaluate recorded, else next to an "
-            "SQLite storage, else <runs root>/artifacts)",
-        )
-    return options
-
-
-def _accelerator_option(command: argparse.ArgumentParser) -> None:
-    command.add_argument(
-        "--accelerator",
-        choices=ACCELERATORS,
-        help="where to train and sample: cpu (the default, what the 2-CPU budgets assume), "
-        "gpu (CUDA), or auto (a GPU where there is one)",
-    )
+def _add(command: argparse.ArgumentParser, *specs: tuple) -> argparse.ArgumentParser:
+    for flag, text, *extra in specs:
+        command.add_argument(flag, help=text, **(extra[0] if extra else {}))
+    return command
 
 
 def _with_accelerator(config: RunConfig, args: argparse.Namespace) -> RunConfig:
@@ -732,286 +511,247 @@ def _with_accelerator(config: RunConfig, args: argparse.Namespace) -> RunConfig:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from hpo_nowcast.band import CALIBRATIONS
+    from hpo_nowcast.compare import SPACES
+    from hpo_nowcast.reproduce import HORIZONS
+    from hpo_nowcast.runtime import FORMATS
+    from hpo_nowcast.search import BUDGETS, SAMPLERS
+
+    runs = (
+        "--runs",
+        f"runs root: storage, artifact store, a folder per study, train/ and compare-*/ "
+        f"(default: ${RUNS_VARIABLE}, else ./{DEFAULT_RUNS.as_posix()})",
+        {"metavar": "DIR"},
+    )
+    storage = ("--storage", f"Optuna storage URL (default: <runs root>/{STORAGE_FILE})")
+    store = (
+        "--artifacts",
+        "Optuna artifact store (default: the one evaluate recorded, else next to an SQLite "
+        "storage, else <runs root>/artifacts)",
+        {"metavar": "DIR"},
+    )
+    quiet = ("--no-progress", "no progress bar", {"action": "store_true"})
+    accelerator = (
+        "--accelerator",
+        "where to train and sample: cpu (the default, what the 2-CPU budgets assume), gpu "
+        "(CUDA), or auto (a GPU where there is one)",
+        {"choices": ACCELERATORS},
+    )
+    runs_only, paths, paths_store = (
+        _options(runs),
+        _options(runs, storage),
+        _options(runs, storage, store),
+    )
+    trains = _options(accelerator, quiet)
+    a_study = _options(("--study", "study name, e.g. gru-tpe-quick", {"required": True}))
+    config = ("--config", "YAML run config (default: embedded data, the paper's best model)")
+    refit_budgets = tuple(b for b, budget in BUDGETS.items() if budget.ladder is None)
     parser = argparse.ArgumentParser(
         prog="hpo-nowcast",
         description="Hyperparameter studies for recurrent seq2seq ship-motion nowcasting.",
         epilog=PRECEDENCE,
     )
-    runs_only = _path_options(storage=False)
-    storage = _path_options()
-    with_store = _path_options(artifacts=True)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     commands = parser.add_subparsers(dest="command", required=True)
 
+    def command(name: str, text: str, *parents, epilog: str = PRECEDENCE):
+        return commands.add_parser(name, help=text, parents=list(parents), epilog=epilog)
+
     data = commands.add_parser("data", help="the embedded sea-state-7 data set")
     data_commands = data.add_subparsers(dest="data_command", required=True)
-    generate = data_commands.add_parser(
-        "generate", help="write the surrogate's runs as CSV records (the users' format)"
+    generate = data_commands.add_parser("generate", help="write the surrogate's runs as CSV")
+    _add(
+        generate,
+        ("--out", "folder for run1.csv .. run8.csv", {"required": True}),
+        ("--seed", "random phases (5415)", {"type": int, "default": 5415}),
+        ("--rate-hz", "down-sample (causally) to this rate (129.2 Hz)", {"type": float}),
+        ("--overwrite", "replace existing files", {"action": "store_true"}),
     )
-    generate.add_argument("--out", required=True, help="folder for run1.csv .. run8.csv")
-    generate.add_argument("--seed", type=int, default=5415, help="random phases (5415)")
-    generate.add_argument(
-        "--rate-hz",
-        type=float,
-        default=None,
-        help="down-sample (causally) to this rate; default: 129.2 Hz as generated",
-    )
-    generate.add_argument("--overwrite", action="store_true", help="replace existing files")
     stats = data_commands.add_parser("stats", help="print the surrogate's statistics")
     stats.add_argument("--seed", type=int, default=5415)
 
-    train = commands.add_parser(
-        "train", help="train one network and report its NRMSE", parents=[runs_only]
+    _add(
+        command("train", "train one network and report its NRMSE", runs_only, trains),
+        ("--cell", "recurrent cell (default: the config's)", {"choices": CELLS}),
+        config,
+        (
+            "--skip",
+            "linear: the hybrid, a linear map plus the network",
+            {"choices": ("none", "linear")},
+        ),
+        ("--skip-training", "train the hybrid's linear part?", {"choices": ("frozen", "joint")}),
+        ("--skip-ridge", f"the hybrid's linear map: {RIDGE_HELP}", {"type": _ridge}),
+        ("--linear-ridge", f"the linear baseline: {RIDGE_HELP}", {"type": _ridge}),
+        ("--no-plain", "with --skip linear: not also the plain model", {"action": "store_true"}),
+        ("--max-epochs", "at most this many epochs (1000)", {"type": int}),
+        ("--patience", "early-stopping patience in epochs (20)", {"type": int}),
+        ("--seed", "training seed (0)", {"type": int}),
+        ("--threads", "torch threads (torch's default)", {"type": int}),
+        ("--out", "output folder (default <runs root>/train/<cell>-<time>)"),
     )
-    _accelerator_option(train)
-    train.add_argument("--cell", choices=CELLS, help="recurrent cell (default: the config's)")
-    train.add_argument(
-        "--config", help="YAML run config (default: embedded data, paper's best model)"
+    _add(
+        command(
+            "study",
+            "run or resume an Optuna study: the paper's grid, or Bayesian optimization",
+            paths_store,
+            trains,
+            epilog=PRECEDENCE + " The study's checkpoints go to <runs root>/<study name>/.",
+        ),
+        ("--cell", "recurrent cell (gru)", {"choices": CELLS, "default": "gru"}),
+        ("--sampler", "tpe (default), gp, random or grid", {"choices": SAMPLERS, "default": "tpe"}),
+        ("--n-trials", "sampled trials (default 24; grid: all)", {"type": int}),
+        ("--timeout", "stop starting trials after this many s", {"type": float}),
+        ("--study-name", "default <cell>-<sampler>-<budget>[-space][-config][-seedS]"),
+        config,
+        (
+            "--space",
+            "a packaged study definition by name (paper-grid, paper-space, wide-space) "
+            "or a YAML file (default: paper-grid for the grid, else paper-space)",
+        ),
+        (
+            "--budget",
+            "; ".join(b.describe() for b in BUDGETS.values()),
+            {"choices": tuple(BUDGETS), "default": "quick"},
+        ),
+        ("--seed", "the study's training and sampler seed (0)", {"type": int, "default": 0}),
+        ("--jobs", "worker processes of one torch thread each (1)", {"type": int, "default": 1}),
     )
-    train.add_argument(
-        "--skip",
-        choices=("none", "linear"),
-        help="linear: the hybrid, a linear map of the window plus the recurrent seq2seq",
+    _add(
+        command("compare", "the grid against seeded TPE, GP and random studies", paths, trains),
+        ("--cell", "recurrent cell (gru)", {"choices": CELLS, "default": "gru"}),
+        ("--seeds", "seeded studies per sampler (3)", {"type": int, "default": 3}),
+        ("--budget", "of every study (quick)", {"choices": ("quick", "paper"), "default": "quick"}),
+        (
+            "--samplers",
+            "Bayesian and random samplers",
+            {"nargs": "+", "choices": SAMPLERS[1:], "default": list(SAMPLERS[1:])},
+        ),
+        (
+            "--spaces",
+            "spaces searched",
+            {"nargs": "+", "choices": tuple(SPACES), "default": list(SPACES)},
+        ),
+        ("--n-trials", "trials per study (24)", {"type": int, "default": 24}),
+        config,
+        ("--out", "folder of the table and figure (default <runs root>/compare-CELL-BUDGET)"),
+        ("--report-only", "train nothing: the studies run so far", {"action": "store_true"}),
     )
-    train.add_argument(
-        "--skip-training", choices=("frozen", "joint"), help="train the hybrid's linear part?"
+    _add(
+        command(
+            "evaluate",
+            "MC-dropout evaluation of a study's best trials",
+            paths_store,
+            trains,
+            a_study,
+        ),
+        ("--top", "evaluate the best K trials (1)", {"type": int, "default": 1}),
+        ("--trial", "evaluate this trial instead", {"type": int}),
+        (
+            "--refit-seed",
+            "its refit model of this seed (default: lowest validation loss)",
+            {"type": int},
+        ),
+        ("--samples", "MC realizations (200)", {"type": int, "default": 200}),
+        ("--seed", "seed of the dropout masks (0)", {"type": int, "default": 0}),
+        ("--reseed", "first refit each trial with this many seeds", {"type": int, "default": 0}),
+        ("--refit-budget", "of --reseed", {"choices": refit_budgets, "default": "paper"}),
+        ("--train-stride", "every Nth training window (16)", {"type": int, "default": 16}),
+        (
+            "--validation-stride",
+            "every Nth validation window, for the calibration (4); test: every window",
+            {"type": int, "default": 4},
+        ),
+        (
+            "--calibration",
+            "band variance scale per variable, or per step too",
+            {"choices": CALIBRATIONS, "default": CALIBRATIONS[0]},
+        ),
+        ("--out", "report folder (default: the study's report/); recorded in the study"),
     )
-    train.add_argument("--skip-ridge", type=_ridge, help=f"the hybrid's linear map: {RIDGE_HELP}")
-    train.add_argument("--linear-ridge", type=_ridge, help=f"the linear baseline: {RIDGE_HELP}")
-    train.add_argument(
-        "--no-plain",
-        action="store_true",
-        help="with --skip linear: do not also train the plain model",
+    _add(
+        command(
+            "refit",
+            "retrain a study's best configurations at the full budget",
+            paths,
+            trains,
+            a_study,
+        ),
+        ("--top", "the best K configurations (1)", {"type": int, "default": 1}),
+        ("--seeds", "seeds 0 .. S-1 of each (1)", {"type": int, "default": 1}),
+        ("--budget", BUDGETS["paper"].describe(), {"choices": refit_budgets, "default": "paper"}),
     )
-    train.add_argument("--max-epochs", type=int, help="at most this many epochs (1000)")
-    train.add_argument("--patience", type=int, help="early-stopping patience in epochs (20)")
-    train.add_argument("--seed", type=int, help="training seed (0)")
-    train.add_argument("--threads", type=int, help="torch threads (torch's default)")
-    train.add_argument("--out", help="output folder (default <runs root>/train/<cell>-<time>)")
-    train.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-    study = commands.add_parser(
-        "study",
-        help="run or resume an Optuna study: the paper's grid, or Bayesian optimization",
-        parents=[with_store],
-        epilog=PRECEDENCE + " The study's checkpoints go to <runs root>/<study name>/.",
+    _add(
+        command(
+            "reproduce", "the paper's experiment in full, per cell", paths_store, _options(quiet)
+        ),
+        (
+            "--horizon",
+            "; ".join(f"{k}: {h.about}" for k, h in HORIZONS.items()).replace("%", "%%"),
+            {"choices": tuple(HORIZONS), "default": "3.5"},
+        ),
+        (
+            "--cells",
+            "the cells (all three)",
+            {"nargs": "+", "choices": CELLS, "default": list(CELLS)},
+        ),
+        ("--seeds", "refit seeds of each winner (3)", {"type": int, "default": 3}),
+        ("--samples", "MC realizations (200)", {"type": int, "default": 200}),
+        ("--jobs", "worker processes for the grid (1)", {"type": int, "default": 1}),
+        (
+            "--results",
+            "where the tables and figures are copied, to reproduce-<horizon>/",
+            {"default": str(RESULTS)},
+        ),
     )
-    _accelerator_option(study)
-    study.add_argument("--cell", choices=CELLS, default="gru")
-    study.add_argument("--sampler", choices=("grid", "tpe", "gp", "random"), default="tpe")
-    study.add_argument("--n-trials", type=int, help="sampled trials (default 24; grid: all)")
-    study.add_argument("--timeout", type=float, help="stop starting trials after this many s")
-    study.add_argument("--study-name", help="default <cell>-<sampler>-<budget>")
-    study.add_argument("--config", help="data and model config, as for train")
-    study.add_argument(
-        "--space",
-        help="study definition: a packaged one by name (paper-grid, paper-space, wide-space) "
-        "or a YAML file (default: paper-grid for the grid, else paper-space)",
+    _add(
+        command("score", "score a saved model on other records, with the baselines", paths),
+        ("--model", "a .safetensors checkpoint"),
+        ("--study", "or a study: its final (refit) model"),
+        ("--config", "YAML whose data section names the other records", {"required": True}),
+        ("--out", "CSV of the table"),
     )
-    study.add_argument(
-        "--budget",
-        choices=("quick", "paper", "paper-ladder"),
-        default="quick",
-        help="quick: at most 12 epochs, patience 5, every 8th training and 4th validation "
-        "window; paper: 1000 epochs, patience 20, every window; paper-ladder (grid only): "
-        "every point 40 epochs, the best half on to 120, the best 6 of those on to the "
-        "paper's early stopping",
+    _add(
+        command(
+            "export", "export a study's final model, loadable without the study", paths, a_study
+        ),
+        (
+            "--trial",
+            "trial number (default: the best refit configuration's, else the best)",
+            {"type": int},
+        ),
+        ("--seed", "its refit model of this seed (default: lowest validation loss)", {"type": int}),
+        (
+            "--format",
+            "ckpt: .safetensors; export: .pt2; onnx: .onnx (default: from --out)",
+            {"choices": tuple(FORMATS)},
+        ),
+        ("--out", "file to write (default: the study's exports/trial-N.<format>)"),
+        ("--overwrite", "replace an existing file", {"action": "store_true"}),
     )
-    study.add_argument("--seed", type=int, default=0)
-    study.add_argument(
-        "--jobs",
-        type=int,
-        default=1,
-        help="worker processes of one torch thread each (1: this process)",
+    _add(
+        command("nowcast", "replay a record through an exported model", _options(quiet), epilog=""),
+        ("--model", ".safetensors, .pt2 or .onnx", {"required": True}),
+        ("--input", "CSV or Parquet record, any rate", {"required": True}),
+        ("--out", "CSV of forecasts (one row per step)", {"required": True}),
+        ("--plot", "PNG of forecasts against the truth"),
+        ("--plot-step", "lead step to plot (30)", {"type": int, "default": 30}),
+        ("--samples", "MC realizations (the model's, 200)", {"type": int}),
+        ("--seed", "of the dropout masks (0)", {"type": int, "default": 0}),
+        (
+            "--static-band",
+            "keep the calibrated band fixed (default: it adapts online)",
+            {"action": "store_true"},
+        ),
+        ("--time-column", "the time column (time)", {"default": "time"}),
+        ("--no-time-column", "rows evenly spaced at --sample-rate-hz", {"action": "store_true"}),
+        ("--sample-rate-hz", "rate of a file without time", {"type": float}),
+        ("--overwrite", "replace existing outputs", {"action": "store_true"}),
     )
-    study.add_argument("--no-progress", action="store_true")
-
-    compare = commands.add_parser(
-        "compare",
-        help="the paper's grid against seeded TPE, GP and random studies, in two spaces",
-        parents=[storage],
-        epilog=PRECEDENCE,
+    _add(
+        command("dashboard", "serve optuna-dashboard on 127.0.0.1", paths_store),
+        ("--study", "print the URL of this study's page"),
+        ("--port", "(8080)", {"type": int, "default": 8080}),
     )
-    _accelerator_option(compare)
-    compare.add_argument("--cell", choices=CELLS, default="gru")
-    compare.add_argument("--seeds", type=int, default=3, help="seeded studies per sampler (3)")
-    compare.add_argument("--budget", choices=("quick", "paper"), default="quick")
-    compare.add_argument(
-        "--samplers", nargs="+", choices=("tpe", "gp", "random"), default=["tpe", "gp", "random"]
-    )
-    compare.add_argument(
-        "--spaces", nargs="+", choices=("paper", "wide"), default=["paper", "wide"]
-    )
-    compare.add_argument("--n-trials", type=int, default=24, help="trials per study (24)")
-    compare.add_argument("--config", help="data and model config, as for train")
-    compare.add_argument(
-        "--out", help="folder for the table and figure (default <runs root>/compare-CELL-BUDGET)"
-    )
-    compare.add_argument(
-        "--report-only",
-        action="store_true",
-        help="train nothing: the table and figure of the studies run so far",
-    )
-    compare.add_argument("--no-progress", action="store_true")
-
-    evaluate = commands.add_parser(
-        "evaluate",
-        help="MC-dropout evaluation of a study's best trials: report and figures",
-        parents=[with_store],
-        epilog=PRECEDENCE,
-    )
-    _accelerator_option(evaluate)
-    evaluate.add_argument("--study", required=True, help="study name, e.g. gru-tpe-quick")
-    evaluate.add_argument("--top", type=int, default=1, help="evaluate the best K trials (1)")
-    evaluate.add_argument("--trial", type=int, help="evaluate this trial instead")
-    evaluate.add_argument(
-        "--refit-seed",
-        type=int,
-        help="the refit model of this seed (default: the seed with the lowest validation loss)",
-    )
-    evaluate.add_argument("--samples", type=int, default=200, help="MC realizations (200)")
-    evaluate.add_argument("--seed", type=int, default=0, help="seed of the dropout masks (0)")
-    evaluate.add_argument(
-        "--reseed",
-        type=int,
-        default=0,
-        help="first refit each trial with this many seeds (as hpo-nowcast refit --seeds)",
-    )
-    evaluate.add_argument(
-        "--refit-budget", choices=("quick", "paper"), default="paper", help="of --reseed"
-    )
-    evaluate.add_argument(
-        "--train-stride", type=int, default=16, help="every Nth training window (16)"
-    )
-    evaluate.add_argument(
-        "--validation-stride",
-        type=int,
-        default=4,
-        help="every Nth validation window, for the calibration (4); test: every window",
-    )
-    evaluate.add_argument(
-        "--calibration",
-        choices=("per-variable", "per-step"),
-        default="per-variable",
-        help="band variance scale per variable (default) or per step and variable",
-    )
-    evaluate.add_argument(
-        "--out",
-        help="report folder (default: the study's folder's report/); recorded in the study, "
-        "so export takes the calibrated models from there",
-    )
-    evaluate.add_argument("--no-progress", action="store_true")
-
-    refit = commands.add_parser(
-        "refit",
-        help="retrain a study's best configurations at the full budget: its final model",
-        parents=[storage],
-        epilog=PRECEDENCE,
-    )
-    _accelerator_option(refit)
-    refit.add_argument("--study", required=True, help="study name, e.g. gru-tpe-quick")
-    refit.add_argument("--top", type=int, default=1, help="the best K configurations (1)")
-    refit.add_argument("--seeds", type=int, default=1, help="seeds 0 .. S-1 of each (1)")
-    refit.add_argument(
-        "--budget",
-        choices=("quick", "paper"),
-        default="paper",
-        help="paper (default): every training window, patience 20, at most 1000 epochs",
-    )
-    refit.add_argument("--no-progress", action="store_true")
-
-    reproduce = commands.add_parser(
-        "reproduce",
-        help="the paper's experiment in full: each cell's grid, its winner refit, evaluated",
-        parents=[with_store],
-        epilog=PRECEDENCE,
-    )
-    reproduce.add_argument(
-        "--horizon",
-        default="3.5",
-        choices=("3.5", "3.5-runs", "20"),
-        help="3.5 (default): the paper's windows and split; 3.5-runs: the same windows on "
-        "whole runs 6/1/1; 20: 20.9 s ahead on whole runs 6/1/1",
-    )
-    reproduce.add_argument("--cells", nargs="+", choices=CELLS, default=list(CELLS))
-    reproduce.add_argument("--seeds", type=int, default=3, help="refit seeds of each winner (3)")
-    reproduce.add_argument("--samples", type=int, default=200, help="MC realizations (200)")
-    reproduce.add_argument("--jobs", type=int, default=1, help="worker processes for the grid")
-    reproduce.add_argument(
-        "--results",
-        default="benchmarks/results",
-        help="where the tables and figures are copied for committing "
-        "(default ./benchmarks/results; the copy goes to reproduce-<horizon>/)",
-    )
-    reproduce.add_argument("--no-progress", action="store_true")
-
-    score = commands.add_parser(
-        "score",
-        help="score a saved model on other records (a fresh sea), with the baselines",
-        parents=[storage],
-        epilog=PRECEDENCE,
-    )
-    score.add_argument("--model", help="a .safetensors checkpoint")
-    score.add_argument("--study", help="or a study: its final (refit) model")
-    score.add_argument(
-        "--config", required=True, help="YAML whose data section names the other records"
-    )
-    score.add_argument("--out", help="CSV of the table")
-
-    export = commands.add_parser(
-        "export",
-        help="export a study's best (or given) trial, loadable without the study",
-        parents=[storage],
-        epilog=PRECEDENCE,
-    )
-    export.add_argument("--study", required=True)
-    export.add_argument(
-        "--trial",
-        type=int,
-        help="trial number (default: the best refit configuration, else the best trial)",
-    )
-    export.add_argument(
-        "--seed", type=int, help="its refit model of this seed (default: lowest validation loss)"
-    )
-    export.add_argument(
-        "--format",
-        choices=("ckpt", "export", "onnx"),
-        help="ckpt: .safetensors; export: torch.export .pt2; onnx: .onnx (default: from --out)",
-    )
-    export.add_argument(
-        "--out", help="file to write (default: the study's folder's exports/trial-N.<format>)"
-    )
-    export.add_argument("--overwrite", action="store_true", help="replace an existing file")
-
-    nowcast = commands.add_parser(
-        "nowcast", help="replay a record through an exported model and write its forecasts"
-    )
-    nowcast.add_argument("--model", required=True, help=".safetensors, .pt2 or .onnx")
-    nowcast.add_argument("--input", required=True, help="CSV or Parquet record, any rate")
-    nowcast.add_argument("--out", required=True, help="CSV of forecasts (one row per step)")
-    nowcast.add_argument("--plot", help="PNG of forecasts against the truth")
-    nowcast.add_argument("--plot-step", type=int, default=30, help="lead step to plot (30)")
-    nowcast.add_argument("--samples", type=int, help="MC realizations (the model's, 200)")
-    nowcast.add_argument("--seed", type=int, default=0)
-    nowcast.add_argument(
-        "--static-band",
-        action="store_true",
-        help="keep the calibrated band fixed (default: it adapts online to the verified truths)",
-    )
-    nowcast.add_argument("--time-column", default="time")
-    nowcast.add_argument("--no-time-column", action="store_true")
-    nowcast.add_argument("--sample-rate-hz", type=float, help="rate of a file without time")
-    nowcast.add_argument("--overwrite", action="store_true", help="replace existing outputs")
-    nowcast.add_argument("--no-progress", action="store_true")
-
-    dashboard = commands.add_parser(
-        "dashboard",
-        help="serve optuna-dashboard on 127.0.0.1",
-        parents=[with_store],
-        epilog=PRECEDENCE,
-    )
-    dashboard.add_argument("--study", help="print the URL of this study's page")
-    dashboard.add_argument("--port", type=int, default=8080)
     return parser
 
 

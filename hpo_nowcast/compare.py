@@ -271,3 +271,14 @@ def plot_histories(histories: list[RunHistory], path: Path, within: int = 24) ->
     figure.savefig(path, dpi=120)
     plt.close(figure)
     return path
+
+
+def write_comparison(histories: list[RunHistory], out: Path, within: int = 24) -> list[Path]:
+    """``comparison.csv`` and ``.md``, ``runs.csv`` and ``history.png`` under ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    table = comparison_table(histories, within=within)
+    table.to_csv(out / "comparison.csv", index=False)
+    (out / "comparison.md").write_text(table.to_markdown(index=False) + "\n")
+    runs_table(histories, within=within).to_csv(out / "runs.csv", index=False)
+    figure = plot_histories(histories, out / "history.png", within=within)
+    return [out / "comparison.csv", out / "comparison.md", out / "runs.csv", figure]

@@ -31,7 +31,13 @@ import numpy as np
 import pandas as pd
 import torch
 
-from hpo_nowcast.band import ADAPTIVE_GAIN, COVERAGE_TARGET, AdaptiveBand, Calibration
+from hpo_nowcast.band import (
+    ADAPTIVE_GAIN,
+    CALIBRATIONS,
+    COVERAGE_TARGET,
+    AdaptiveBand,
+    Calibration,
+)
 from hpo_nowcast.baselines import LinearBaseline, linear_baseline, persistence
 from hpo_nowcast.metrics import coverage, crps_gaussian, nrmse, nrmse_by_step
 from hpo_nowcast.model import Seq2Seq
@@ -144,8 +150,6 @@ def monte_carlo_forecast(
         segment=windows.segment_of[index],
     )
 
-
-CALIBRATIONS = ("per-variable", "per-step")
 
 
 def fit_calibration(

@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import json
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -217,3 +218,67 @@ def load_program(path: Path) -> ExportedModel:
         return module(torch.from_numpy(x), *(torch.from_numpy(masks[n]) for n in names)).numpy()
 
     return ExportedModel(path, "export", metadata, run)
+
+
+@dataclass(frozen=True)
+class StudyExport:
+    """What :func:`export_study_model` returns."""
+
+    path: Path
+    trial: int
+    params: dict
+    taken: str  # which model of the trial, in words
+    calibrated: bool  # whether the band's calibration from evaluate went with it
+
+
+def export_study_model(
+    study,
+    paths,
+    trial: int | None = None,
+    seed: int | None = None,
+    out: Path | None = None,
+    kind: str | None = None,
+    overwrite: bool = False,
+    announce=print,
+) -> StudyExport:
+    """``hpo-nowcast export``: the study's final model (the best refit configuration's best
+    seed, else the best trial), or the given ``trial`` and ``seed``, as one self-describing
+    file of format ``kind`` (default: ``out``'s suffix, else our checkpoint); calibrated where
+    ``evaluate`` calibrated exactly that model. Default ``out``: the study's ``exports/``."""
+    from hpo_nowcast.errors import NowcastError
+    from hpo_nowcast.paths import calibrated_model, study_paths
+    from hpo_nowcast.study_evaluation import final_trial, model_source
+
+    chosen = final_trial(study, trial)
+    source_path, taken = model_source(study, chosen, seed)
+    if out is None:
+        out = study_paths(study, paths).export(chosen.number, FORMATS[kind or "ckpt"], seed)
+    if kind is not None and not out.name.endswith(FORMATS[kind]):
+        out = out.with_name(out.name + FORMATS[kind])
+    format_of(out)  # a clear error for an unknown suffix, before any work
+    if out.exists() and not overwrite:
+        raise NowcastError(f"{out}: exists; choose another --out or pass --overwrite")
+    announce(f"exporting trial {chosen.number}: {taken}")
+    source = calibrated_model(study, chosen.number)  # where evaluate recorded it
+    if not (
+        source is not None
+        and source.is_file()
+        and load_checkpoint(source).extra.get("source") == str(source_path)
+    ):
+        source = source_path
+        announce(
+            f"note: this model of trial {chosen.number} has not been evaluated, so it has no "
+            f"band calibration; run: hpo-nowcast evaluate --study {study.study_name}"
+        )
+    checkpoint = load_checkpoint(source)
+    provenance = {
+        "study": study.study_name,
+        "trial": chosen.number,
+        "params": chosen.params,
+        "val_loss": chosen.value,
+        "source": str(source),
+        "storage": paths.storage_url,
+    }
+    path = export_model(checkpoint, out, provenance)
+    load_model(path)  # it loads on its own
+    return StudyExport(path, chosen.number, chosen.params, taken, bool(checkpoint.calibration))

@@ -67,14 +67,8 @@ def resample(record: Record, rate_hz: float) -> Record:
 def load_records(data: DataConfig) -> list[Record]:
     """All runs of a data config at the model's rate, restricted to the variables it uses."""
     if data.source == "embedded":
-        from hpo_nowcast import seakeeping
-
-        runs = seakeeping.generate(seakeeping.SurrogateConfig(seed=data.surrogate_seed))
-        raw = [
-            Record(f"run{i + 1}", seakeeping.GENERATOR_RATE_HZ, seakeeping.VARIABLES, values)
-            for i, values in enumerate(runs)
-        ]
-        available = seakeeping.VARIABLES
+        raw = surrogate_records(data.surrogate_seed)
+        available = raw[0].variables
     else:
         assert data.records is not None
         paths = record_paths(data.records)
@@ -267,3 +261,36 @@ def _rate_from_time(time: np.ndarray, path: Path, name: str) -> float:
     # The mean step over the whole span: exact to the precision of the first and last stamps,
     # where a median of rounded steps can be off enough to shift decimation by a sample.
     return (len(time) - 1) / float(time[-1] - time[0])
+
+
+def surrogate_records(seed: int = 5415, rate_hz: float | None = None) -> list[Record]:
+    """The embedded surrogate's 8 runs as records (at ``rate_hz``, causally resampled)."""
+    from hpo_nowcast import seakeeping
+
+    runs = seakeeping.generate(seakeeping.SurrogateConfig(seed=seed))
+    records = [
+        Record(f"run{i + 1}", seakeeping.GENERATOR_RATE_HZ, seakeeping.VARIABLES, values)
+        for i, values in enumerate(runs)
+    ]
+    return records if rate_hz is None else [resample(r, rate_hz) for r in records]
+
+
+def write_records(records: list[Record], folder: Path, overwrite: bool = False) -> list[Path]:
+    """Each record as ``<folder>/<name>.csv`` with a time column of true times (a resampled
+    run starts at the raw instant its first sample holds): the format users bring."""
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = [folder / f"{record.name}.csv" for record in records]
+    for path in paths:
+        if path.exists() and not overwrite:
+            raise RecordError(f"{path}: exists; pass --overwrite to replace it")
+    for record, path in zip(records, paths, strict=True):
+        time_s = record.start_s + np.arange(len(record.values)) / record.rate_hz
+        np.savetxt(
+            path,
+            np.column_stack([time_s, record.values]),
+            delimiter=",",
+            header=",".join(("time", *record.variables)),
+            comments="",
+            fmt="%.8g",
+        )
+    return paths

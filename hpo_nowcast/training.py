@@ -13,7 +13,9 @@ import copy
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import lightning.pytorch as pl
 import numpy as np
@@ -378,3 +380,80 @@ def format_table(frame: pd.DataFrame) -> str:
     if "linear" in frame.attrs:
         lines.append(f"\nlinear: the linear map, {frame.attrs['linear']}")
     return "\n".join(lines)
+
+
+@dataclass
+class TrainRun:
+    """What :func:`train_run` returns: each trained model's result, the NRMSE table of all
+    of them next to the baselines, and where the checkpoint went."""
+
+    data: PreparedData
+    results: dict[str, TrainResult]  # label -> result; the config's model first
+    table: pd.DataFrame
+    checkpoint: Path
+
+
+def train_run(
+    config: RunConfig,
+    out: Path,
+    with_plain: bool = True,
+    progress: bool = True,
+    announce: Callable[[str], None] = print,
+    stamp: str = "",
+) -> TrainRun:
+    """``hpo-nowcast train``: train ``config``'s network (and, for a hybrid with
+    ``with_plain``, the plain model with the same settings, to compare), write
+    ``out/model.safetensors``, ``nrmse.csv`` and ``nrmse.md``."""
+    from hpo_nowcast.checkpoint import save_checkpoint
+    from hpo_nowcast.model import parameter_count
+    from hpo_nowcast.windows import prepare_data
+
+    checkpoint_path = out / "model.safetensors"
+    if checkpoint_path.exists():
+        raise ConfigError(f"{checkpoint_path}: exists; choose another --out")
+    data = prepare_data(config.data)
+    m, t = config.model, config.training
+    announce(
+        f"data: {len(data.runs)} runs at {config.data.rate_hz:.4g} Hz, windows "
+        f"{data.config.encoder_length} -> {data.config.decoder_length} steps; "
+        f"train/validation/test windows {len(data.train)}/{len(data.validation)}/"
+        f"{len(data.test)}; inputs {len(data.inputs)}, targets {len(data.targets)}"
+    )
+    announce(
+        f"model: {model_label(m)}, {m.num_layers} layer(s) x {m.hidden_units} units, dropout "
+        f"{m.dropout}, {parameter_count(build_model(m, data))} parameters; batch "
+        f"{t.batch_size}, lr {t.learning_rate:g}, at most {t.max_epochs} epochs, patience "
+        f"{t.patience}, seed {t.seed}"
+        + (f"; linear part {m.skip_training}, ridge {m.skip_ridge}" if m.skip != "none" else "")
+    )
+    configs = {model_label(m): config}
+    if m.skip != "none" and with_plain:
+        plain = config.replace("model", skip="none")
+        configs[model_label(plain.model)] = plain
+    results = {}
+    for label, run_config in configs.items():
+        announce(f"training {label}")
+        result = results[label] = train(run_config, data, progress=progress)
+        announce(
+            f"{label}: {result.epochs} epochs in {result.seconds:.1f} s "
+            f"({result.seconds_per_epoch:.2f} s per epoch); best validation loss "
+            f"{result.best_val_loss:.5f} at epoch {result.best_epoch + 1}"
+            + ("; stopped early" if result.stopped_early else "")
+        )
+    result = results[model_label(m)]
+    models = {label: r.model for label, r in results.items()}
+    table = nrmse_table(models, data, linear_ridge=config.baselines.linear_ridge)
+    out.mkdir(parents=True, exist_ok=True)
+    extra = {
+        "best_val_loss": result.best_val_loss,
+        "best_epoch": result.best_epoch,
+        "epochs": result.epochs,
+        "train_seconds": result.seconds,
+        "seconds_per_epoch": result.seconds_per_epoch,
+        "created": stamp,
+        "linear_baseline": table.attrs["linear"],
+    }
+    save_checkpoint(checkpoint_path, result.model, config, data.describe(), extra)
+    table.to_csv(out / "nrmse.csv")
+    (out / "nrmse.md").write_text(format_table(table) + "\n")
+    return TrainRun(data, results, table, checkpoint_path)

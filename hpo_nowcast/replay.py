@@ -1,0 +1,146 @@
+"""A record replayed through an exported model as a live stream: ``hpo-nowcast nowcast``.
+
+:func:`replay_record` reads a record, pushes it into a :class:`~hpo_nowcast.nowcaster.Nowcaster`
+one second at a time, as a stream would come, and returns every forecast with the band;
+:func:`forecast_frame` lays them out as a table (one row per forecast and step) and
+:func:`plot_replay` draws the forecasts made some steps ahead against the record's truth.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from hpo_nowcast.errors import NowcastError
+from hpo_nowcast.nowcaster import Forecast, Nowcaster
+from hpo_nowcast.records import Record
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    """How a record is read and replayed (the command line's defaults)."""
+
+    samples: int = 200  # MC realizations per forecast
+    seed: int = 0
+    adapt: bool = True  # the band adapts online where the stream carries the targets
+    time_column: str | None = "time"  # None: rows are evenly spaced at sample_rate_hz
+    sample_rate_hz: float | None = None
+
+
+@dataclass
+class Replay:
+    """What :func:`replay_record` returns."""
+
+    record: Record
+    nowcaster: Nowcaster
+    forecasts: list[Forecast]
+    seconds: float  # wall time of the replay itself
+
+    @property
+    def horizon_s(self) -> float:
+        """The median effective horizon past the latest raw sample."""
+        return float(np.median([f.horizon_s for f in self.forecasts]))
+
+
+def replay_record(
+    model: str | Path,
+    path: str | Path,
+    options: ReplayOptions = ReplayOptions(),
+    progress: Callable[[int], None] | None = None,
+) -> Replay:
+    """Replay the record at ``path`` through the exported ``model``; ``progress`` is called
+    with the samples pushed at each block."""
+    from hpo_nowcast.config import RecordsConfig
+    from hpo_nowcast.records import read_record
+
+    path = Path(path)
+    loaded = Nowcaster.load(model, samples=options.samples, seed=options.seed, threads=1)
+    records = RecordsConfig(
+        files=(str(path),), time_column=options.time_column, sample_rate_hz=options.sample_rate_hz
+    )
+    if not path.is_file():
+        raise NowcastError(f"{path}: no such input file")
+    record = read_record(path, records, set(loaded.inputs) | set(loaded.targets))
+    missing = [v for v in loaded.inputs if v not in record.variables]
+    if missing:
+        raise NowcastError(
+            f"{path}: missing column(s) {', '.join(missing)} that the model reads "
+            f"(it has: {', '.join(record.variables)})"
+        )
+    nowcaster = Nowcaster(
+        loaded.model, record.rate_hz, options.samples, options.seed, adapt=options.adapt
+    )
+    values = record.values[:, [record.variables.index(v) for v in nowcaster.inputs]]
+    times = record.start_s + np.arange(len(values)) / record.rate_hz  # the record's clock
+    started = time.perf_counter()
+    forecasts: list[Forecast] = []
+    block = max(1, int(round(record.rate_hz)))  # one second at a time, as a stream would come
+    for start in range(0, len(values), block):
+        forecasts += nowcaster.push(values[start : start + block], times[start : start + block])
+        if progress is not None:
+            progress(min(block, len(values) - start))
+    if not forecasts:
+        raise NowcastError(f"{path}: too short for one window of {nowcaster.encoder_steps} steps")
+    return Replay(record, nowcaster, forecasts, time.perf_counter() - started)
+
+
+def forecast_frame(forecasts: list[Forecast], targets: tuple[str, ...]) -> pd.DataFrame:
+    """One row per forecast and step: when it was issued, its origin, the step's time, and
+    per target the mean and the band's lower and upper edges."""
+    steps = len(forecasts[0].times_s)
+    columns = {
+        "issued_s": np.repeat([f.issued_s for f in forecasts], steps),
+        "origin_s": np.repeat([f.time_s for f in forecasts], steps),
+        "time_s": np.concatenate([f.times_s for f in forecasts]),
+        "step": np.tile(np.arange(1, steps + 1), len(forecasts)),
+    }
+    for k, variable in enumerate(targets):
+        for name in ("mean", "lower", "upper"):
+            columns[f"{variable}_{name}"] = np.concatenate(
+                [getattr(f, name)[:, k] for f in forecasts]
+            )
+    return pd.DataFrame(columns)
+
+
+def plot_replay(replay: Replay, path: Path, step: int) -> Path:
+    """Forecasts made ``step`` steps ahead against the record's truth, per target."""
+    from hpo_nowcast.report import _pyplot
+
+    plt = _pyplot()
+    record, nowcaster, forecasts = replay.record, replay.nowcaster, replay.forecasts
+    step = min(max(step, 1), nowcaster.decoder_steps) - 1
+    times = np.array([f.times_s[step] for f in forecasts])
+    truth_t = record.start_s + np.arange(len(record.values)) / record.rate_hz
+    count = len(nowcaster.targets)
+    rows = -(-count // 2)
+    figure, axes = plt.subplots(rows, 2, figsize=(14, 2.2 * rows), sharex=True, squeeze=False)
+    for axis in axes.flat[count:]:
+        axis.set_visible(False)
+    for k, (axis, variable) in enumerate(zip(axes.flat, nowcaster.targets, strict=False)):
+        if variable in record.variables:
+            truth = record.values[:, record.variables.index(variable)]
+            axis.plot(truth_t, truth, color="black", linewidth=0.8, label="truth")
+        low = np.array([f.lower[step, k] for f in forecasts])
+        high = np.array([f.upper[step, k] for f in forecasts])
+        axis.fill_between(times, low, high, color="tab:blue", alpha=0.25, label="+-2 sigma")
+        mean = np.array([f.mean[step, k] for f in forecasts])
+        axis.plot(times, mean, color="tab:blue", linewidth=0.9, label="forecast")
+        axis.set_ylabel(variable)
+        axis.grid(True, alpha=0.3)
+    axes.flat[0].legend(fontsize=7, loc="upper right")
+    lead = (step + 1) / nowcaster.model_rate_hz
+    figure.suptitle(
+        f"{record.name}: forecasts {step + 1} steps ({lead:.1f} s) ahead against the truth"
+    )
+    for axis in axes[-1]:
+        axis.set_xlabel("time (s)")
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+    return path
