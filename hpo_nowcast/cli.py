@@ -7,6 +7,7 @@ Every command is a function ``(args) -> int``. Problems with the user's input
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 import time
@@ -15,22 +16,18 @@ from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
 
-from hpo_nowcast.config import ACCELERATORS, CELLS, RunConfig, load_config
+from hpo_nowcast.arguments import build_parser
+from hpo_nowcast.config import RunConfig, load_config
 from hpo_nowcast.errors import NowcastError
-from hpo_nowcast.paths import (
-    ARTIFACT_STORE,
-    DEFAULT_RUNS,
-    PRECEDENCE,
-    RESULTS,
-    RUNS_VARIABLE,
-    STORAGE_FILE,
-    RunPaths,
-    record,
-    recorded,
-    study_paths,
-)
+from hpo_nowcast.paths import ARTIFACT_STORE, RunPaths, record, recorded, study_paths
 
-_logger = logging.getLogger(__name__)
+
+def _from_args(cls, args: argparse.Namespace, **given):
+    """A ``cls`` (a dataclass of options) from the command's options of the same names."""
+    names = {f.name for f in dataclasses.fields(cls)} - set(given)
+    return cls(
+        **{n: getattr(args, n) for n in names if getattr(args, n, None) is not None}, **given
+    )
 
 
 def _paths(args: argparse.Namespace) -> RunPaths:
@@ -45,43 +42,19 @@ def _config(path: str | None) -> RunConfig:
     return load_config(Path(path).absolute()) if path else RunConfig()
 
 
+_OVERRIDES = {  # train's options that replace a config key, by section
+    "model": ("cell", "skip", "skip_training", "skip_ridge"),
+    "training": ("max_epochs", "seed", "patience", "threads"),
+    "baselines": ("linear_ridge",),
+}
+
+
 def _run_config(args: argparse.Namespace) -> RunConfig:
     config = _with_accelerator(_config(args.config), args)
-    model_changes = {
-        key: getattr(args, key)
-        for key in ("cell", "skip", "skip_training", "skip_ridge")
-        if getattr(args, key, None) is not None
-    }
-    if model_changes:
-        config = config.replace("model", **model_changes)
-    training_changes = {
-        key: getattr(args, key)
-        for key in ("max_epochs", "seed", "patience", "threads")
-        if getattr(args, key, None) is not None
-    }
-    if training_changes:
-        config = config.replace("training", **training_changes)
-    if getattr(args, "linear_ridge", None) is not None:
-        config = config.replace("baselines", linear_ridge=args.linear_ridge)
+    for section, keys in _OVERRIDES.items():
+        given = {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
+        config = config.replace(section, **given) if given else config
     return config
-
-
-RIDGE_HELP = (
-    "auto (the default): chosen on the validation windows, per target variable, over 0 "
-    "(least squares) and 1e-16 to 1e-1 in decades; or a number, which fixes it"
-)
-
-
-def _ridge(text: str) -> float | str:
-    if text == "auto":
-        return text
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"'auto' or a number, not {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError("a ridge is non-negative")
-    return value
 
 
 def cmd_data_generate(args: argparse.Namespace) -> int:
@@ -97,19 +70,10 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
 
 def cmd_data_stats(args: argparse.Namespace) -> int:
     """Print the statistics of the embedded surrogate's runs."""
-    from hpo_nowcast import seakeeping
+    from hpo_nowcast.seakeeping import describe
 
-    config = seakeeping.SurrogateConfig(seed=args.seed)
-    started = time.perf_counter()
-    runs = seakeeping.generate(config)
-    seconds = time.perf_counter() - started
-    table = seakeeping.statistics_table(runs, config.rate_hz)
-    total = sum(len(r) for r in runs) / config.rate_hz
-    print(
-        f"{len(runs)} runs, {total:.1f} s in all at {config.rate_hz:g} Hz "
-        f"(loaded or generated in {seconds:.1f} s); natural roll period "
-        f"{seakeeping.natural_roll_period_s(config.hull):.2f} s"
-    )
+    line, table = describe(args.seed)
+    print(line)
     blank = table.astype(object).where(table.notna(), None)  # NaN: not applicable
     print(blank.to_markdown(floatfmt=".3f", missingval=""))
     return 0
@@ -131,7 +95,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_study(args: argparse.Namespace) -> int:
     """Run or resume an Optuna study of one cell: the paper's grid or Bayesian optimization."""
-    from hpo_nowcast.study import plan_study, run_study, trials_table
+    from hpo_nowcast.study import plan_study, run_study, summarize
     from hpo_nowcast.windows import prepare_data
 
     config = _with_accelerator(_config(args.config), args)
@@ -162,23 +126,21 @@ def cmd_study(args: argparse.Namespace) -> int:
     )
     if paths.artifacts is not None:  # evaluate attaches its figures there
         record(study, ARTIFACT_STORE, paths.artifacts)
-    table = trials_table(study)
-    if len(table):
-        blank = table.astype(object).where(table.notna(), None)
+    summary = summarize(study)
+    if len(summary.table):
+        blank = summary.table.astype(object).where(summary.table.notna(), None)
         print(blank.to_markdown(index=False, floatfmt=".5g", missingval=""))
-    finished = [t for t in study.trials if t.state.name == "COMPLETE"]
-    baselines = study.user_attrs.get("baselines", {})
-    if finished:
-        best = study.best_trial
+    if summary.best is not None:
+        best = summary.best
         print(f"best trial {best.number}: validation loss {best.value:.5f}, {best.params}")
-    if baselines:
-        held = baselines["persistence"]
+    if summary.baselines:
+        linear, held = summary.baselines["linear"], summary.baselines["persistence"]
         print(
-            f"baselines on the same validation windows: linear map {baselines['linear']:.5f} "
-            f"({baselines['linear_ridge']}), persistence "
+            f"baselines on the same validation windows: linear map {linear:.5f} "
+            f"({summary.baselines['linear_ridge']}), persistence "
             + ("n/a" if held is None else f"{held:.5f}")
         )
-    if finished:
+    if summary.best is not None:
         print(
             f"next: hpo-nowcast refit --study {plan.name} --seeds 3 (the best trial trained "
             f"at the full budget: the study's final model), then evaluate and export"
@@ -221,18 +183,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _load_study(paths: RunPaths, name: str):
-    """The study ``name`` in the storage of ``paths``, and that storage."""
-    import optuna
+    from hpo_nowcast.study_evaluation import load_study
 
-    from hpo_nowcast.study import open_storage
-
-    storage_url = paths.existing_storage()
-    storage = open_storage(storage_url)
-    try:
-        return optuna.load_study(study_name=name, storage=storage), storage
-    except KeyError:
-        names = ", ".join(s.study_name for s in optuna.get_all_study_summaries(storage)) or "none"
-        raise NowcastError(f"no study '{name}' in {storage_url} (studies there: {names})") from None
+    return load_study(paths, name)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -259,21 +212,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     chosen = (
         best_trials(study, args.top) if args.trial is None else [complete_trial(study, args.trial)]
     )
-    options = EvaluationOptions(
-        samples=args.samples,
-        seed=args.seed,
-        train_stride=args.train_stride,
-        validation_stride=args.validation_stride,
-        calibration=args.calibration,
-        accelerator=args.accelerator or "cpu",
-    )
+    options = _from_args(EvaluationOptions, args)
     command = "hpo-nowcast " + " ".join(sys.argv[1:]) if sys.argv[1:] else "hpo-nowcast evaluate"
     result = evaluate_study(
-        study,
-        storage,
-        paths,
-        chosen,
-        options,
+        study=study,
+        storage=storage,
+        paths=paths,
+        trials=chosen,
+        options=options,
         refit_seed=args.refit_seed,
         out=Path(args.out) if args.out else None,
         reseed=reseed,
@@ -375,47 +321,10 @@ def cmd_score(args: argparse.Namespace) -> int:
 
 def cmd_dashboard(args: argparse.Namespace) -> int:
     """Serve optuna-dashboard on the studies' storage and artifact store, on 127.0.0.1."""
-    try:
-        import optuna_dashboard
-    except ImportError:
-        raise NowcastError(
-            "optuna-dashboard is not installed: pip install -c constraints.txt -e '.[dashboard]'"
-        ) from None
-    from optuna.artifacts import FileSystemArtifactStore
+    from hpo_nowcast.dashboard import serve
 
-    from hpo_nowcast.study import open_storage
-
-    paths = _paths(args)
-    storage_url = paths.create_storage()
-    storage = open_storage(storage_url)
-    path = "/dashboard"
-    if args.study:
-        try:
-            path += f"/studies/{storage.get_study_id_from_name(args.study)}"
-        except KeyError:
-            raise NowcastError(f"no study '{args.study}' in {storage_url}") from None
-    folder = paths.artifacts or _recorded_store(storage, args.study) or paths.artifact_store
-    folder.mkdir(parents=True, exist_ok=True)
-    print(
-        f"dashboard: http://127.0.0.1:{args.port}{path} (storage {storage_url}, artifacts "
-        f"{folder}); Ctrl-C stops it",
-        flush=True,
-    )
-    optuna_dashboard.run_server(
-        storage, host="127.0.0.1", port=args.port, artifact_store=FileSystemArtifactStore(folder)
-    )
+    serve(_paths(args), args.study, args.port)
     return 0
-
-
-def _recorded_store(storage, study: str | None) -> Path | None:
-    """The artifact store ``evaluate`` recorded: the given study's, else the one all the
-    storage's studies that recorded one agree on."""
-    stores = {
-        frozen.user_attrs[ARTIFACT_STORE]
-        for frozen in storage.get_all_studies()
-        if ARTIFACT_STORE in frozen.user_attrs and study in (None, frozen.study_name)
-    }
-    return Path(stores.pop()) if len(stores) == 1 else None
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -451,308 +360,34 @@ def cmd_nowcast(args: argparse.Namespace) -> int:
     for existing in filter(None, (args.out, args.plot)):
         if Path(existing).exists() and not args.overwrite:
             raise NowcastError(f"{existing}: exists; choose another file or pass --overwrite")
-    options = ReplayOptions(
-        samples=args.samples,
-        seed=args.seed,
+    options = _from_args(
+        ReplayOptions,
+        args,
         adapt=not args.static_band,
         time_column=None if args.no_time_column else args.time_column,
-        sample_rate_hz=args.sample_rate_hz,
     )
     with tqdm(unit="sample", disable=args.no_progress) as bar:
         replay = replay_record(args.model, args.input, options, progress=bar.update)
-    record, nowcaster, forecasts = replay.record, replay.nowcaster, replay.forecasts
-    print(
-        f"{args.input}: {len(record.values)} samples at {record.rate_hz:g} Hz -> model rate "
-        f"{nowcaster.model_rate_hz:.4g} Hz; {nowcaster.samples} MC samples per forecast"
-        + ("" if nowcaster.calibrated else "; no calibration in the model (raw MC band)")
-        + ("; the band adapts online" if nowcaster.adaptive else "")
-    )
-    steps = nowcaster.decoder_steps
-    print(
-        f"effective horizon {replay.horizon_s:.3f} s past the latest raw sample "
-        f"({steps} steps of {1 / nowcaster.model_rate_hz:.3f} s from the window's latest "
-        f"sample, which holds the raw signal {nowcaster.delay_s:.3f} s earlier: the "
-        "anti-aliasing filter's delay; forecast times are true times)"
-    )
+    print("\n".join(replay.describe()))
+    forecasts, steps = replay.forecasts, replay.nowcaster.decoder_steps
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    forecast_frame(forecasts, nowcaster.targets).to_csv(out, index=False, float_format="%.6g")
+    frame = forecast_frame(forecasts, replay.nowcaster.targets)
+    frame.to_csv(out, index=False, float_format="%.6g")
     print(
         f"wrote {out}: {len(forecasts)} forecasts of {steps} steps ({replay.seconds:.1f} s, "
         f"{1000 * replay.seconds / len(forecasts):.1f} ms per forecast)"
     )
-    if nowcaster.verifies:
-        held = ", ".join(
-            f"{v} {100 * c:.1f}" for v, c in zip(nowcaster.targets, nowcaster.coverage, strict=True)
-        )
-        print(f"band coverage over the replay (% of truths inside +-2 sigma): {held}")
+    if replay.coverage():
+        print(f"band coverage over the replay (% of truths inside +-2 sigma): {replay.coverage()}")
     if args.plot:
         print(f"plot: {plot_replay(replay, Path(args.plot), args.plot_step)}")
     return 0
 
 
-def _options(*specs: tuple) -> argparse.ArgumentParser:
-    """A parent parser of shared options, each ``(flag, help, keyword arguments)``."""
-    parent = argparse.ArgumentParser(add_help=False)
-    for flag, text, *extra in specs:
-        parent.add_argument(flag, help=text, **(extra[0] if extra else {}))
-    return parent
-
-
-def _add(command: argparse.ArgumentParser, *specs: tuple) -> argparse.ArgumentParser:
-    for flag, text, *extra in specs:
-        command.add_argument(flag, help=text, **(extra[0] if extra else {}))
-    return command
-
-
 def _with_accelerator(config: RunConfig, args: argparse.Namespace) -> RunConfig:
     accelerator = getattr(args, "accelerator", None)
     return config if accelerator is None else config.replace("training", accelerator=accelerator)
-
-
-def _parser() -> argparse.ArgumentParser:
-    from hpo_nowcast.band import CALIBRATIONS
-    from hpo_nowcast.compare import SPACES
-    from hpo_nowcast.reproduce import HORIZONS
-    from hpo_nowcast.runtime import FORMATS
-    from hpo_nowcast.search import BUDGETS, SAMPLERS
-
-    runs = (
-        "--runs",
-        f"runs root: storage, artifact store, a folder per study, train/ and compare-*/ "
-        f"(default: ${RUNS_VARIABLE}, else ./{DEFAULT_RUNS.as_posix()})",
-        {"metavar": "DIR"},
-    )
-    storage = ("--storage", f"Optuna storage URL (default: <runs root>/{STORAGE_FILE})")
-    store = (
-        "--artifacts",
-        "Optuna artifact store (default: the one evaluate recorded, else next to an SQLite "
-        "storage, else <runs root>/artifacts)",
-        {"metavar": "DIR"},
-    )
-    quiet = ("--no-progress", "no progress bar", {"action": "store_true"})
-    accelerator = (
-        "--accelerator",
-        "where to train and sample: cpu (the default, what the 2-CPU budgets assume), gpu "
-        "(CUDA), or auto (a GPU where there is one)",
-        {"choices": ACCELERATORS},
-    )
-    runs_only, paths, paths_store = (
-        _options(runs),
-        _options(runs, storage),
-        _options(runs, storage, store),
-    )
-    trains = _options(accelerator, quiet)
-    a_study = _options(("--study", "study name, e.g. gru-tpe-quick", {"required": True}))
-    config = ("--config", "YAML run config (default: embedded data, the paper's best model)")
-    refit_budgets = tuple(b for b, budget in BUDGETS.items() if budget.ladder is None)
-    parser = argparse.ArgumentParser(
-        prog="hpo-nowcast",
-        description="Hyperparameter studies for recurrent seq2seq ship-motion nowcasting.",
-        epilog=PRECEDENCE,
-    )
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    commands = parser.add_subparsers(dest="command", required=True)
-
-    def command(name: str, text: str, *parents, epilog: str = PRECEDENCE):
-        return commands.add_parser(name, help=text, parents=list(parents), epilog=epilog)
-
-    data = commands.add_parser("data", help="the embedded sea-state-7 data set")
-    data_commands = data.add_subparsers(dest="data_command", required=True)
-    generate = data_commands.add_parser("generate", help="write the surrogate's runs as CSV")
-    _add(
-        generate,
-        ("--out", "folder for run1.csv .. run8.csv", {"required": True}),
-        ("--seed", "random phases (5415)", {"type": int, "default": 5415}),
-        ("--rate-hz", "down-sample (causally) to this rate (129.2 Hz)", {"type": float}),
-        ("--overwrite", "replace existing files", {"action": "store_true"}),
-    )
-    stats = data_commands.add_parser("stats", help="print the surrogate's statistics")
-    stats.add_argument("--seed", type=int, default=5415)
-
-    _add(
-        command("train", "train one network and report its NRMSE", runs_only, trains),
-        ("--cell", "recurrent cell (default: the config's)", {"choices": CELLS}),
-        config,
-        (
-            "--skip",
-            "linear: the hybrid, a linear map plus the network",
-            {"choices": ("none", "linear")},
-        ),
-        ("--skip-training", "train the hybrid's linear part?", {"choices": ("frozen", "joint")}),
-        ("--skip-ridge", f"the hybrid's linear map: {RIDGE_HELP}", {"type": _ridge}),
-        ("--linear-ridge", f"the linear baseline: {RIDGE_HELP}", {"type": _ridge}),
-        ("--no-plain", "with --skip linear: not also the plain model", {"action": "store_true"}),
-        ("--max-epochs", "at most this many epochs (1000)", {"type": int}),
-        ("--patience", "early-stopping patience in epochs (20)", {"type": int}),
-        ("--seed", "training seed (0)", {"type": int}),
-        ("--threads", "torch threads (torch's default)", {"type": int}),
-        ("--out", "output folder (default <runs root>/train/<cell>-<time>)"),
-    )
-    _add(
-        command(
-            "study",
-            "run or resume an Optuna study: the paper's grid, or Bayesian optimization",
-            paths_store,
-            trains,
-            epilog=PRECEDENCE + " The study's checkpoints go to <runs root>/<study name>/.",
-        ),
-        ("--cell", "recurrent cell (gru)", {"choices": CELLS, "default": "gru"}),
-        ("--sampler", "tpe (default), gp, random or grid", {"choices": SAMPLERS, "default": "tpe"}),
-        ("--n-trials", "sampled trials (default 24; grid: all)", {"type": int}),
-        ("--timeout", "stop starting trials after this many s", {"type": float}),
-        ("--study-name", "default <cell>-<sampler>-<budget>[-space][-config][-seedS]"),
-        config,
-        (
-            "--space",
-            "a packaged study definition by name (paper-grid, paper-space, wide-space) "
-            "or a YAML file (default: paper-grid for the grid, else paper-space)",
-        ),
-        (
-            "--budget",
-            "; ".join(b.describe() for b in BUDGETS.values()),
-            {"choices": tuple(BUDGETS), "default": "quick"},
-        ),
-        ("--seed", "the study's training and sampler seed (0)", {"type": int, "default": 0}),
-        ("--jobs", "worker processes of one torch thread each (1)", {"type": int, "default": 1}),
-    )
-    _add(
-        command("compare", "the grid against seeded TPE, GP and random studies", paths, trains),
-        ("--cell", "recurrent cell (gru)", {"choices": CELLS, "default": "gru"}),
-        ("--seeds", "seeded studies per sampler (3)", {"type": int, "default": 3}),
-        ("--budget", "of every study (quick)", {"choices": ("quick", "paper"), "default": "quick"}),
-        (
-            "--samplers",
-            "Bayesian and random samplers",
-            {"nargs": "+", "choices": SAMPLERS[1:], "default": list(SAMPLERS[1:])},
-        ),
-        (
-            "--spaces",
-            "spaces searched",
-            {"nargs": "+", "choices": tuple(SPACES), "default": list(SPACES)},
-        ),
-        ("--n-trials", "trials per study (24)", {"type": int, "default": 24}),
-        config,
-        ("--out", "folder of the table and figure (default <runs root>/compare-CELL-BUDGET)"),
-        ("--report-only", "train nothing: the studies run so far", {"action": "store_true"}),
-    )
-    _add(
-        command(
-            "evaluate",
-            "MC-dropout evaluation of a study's best trials",
-            paths_store,
-            trains,
-            a_study,
-        ),
-        ("--top", "evaluate the best K trials (1)", {"type": int, "default": 1}),
-        ("--trial", "evaluate this trial instead", {"type": int}),
-        (
-            "--refit-seed",
-            "its refit model of this seed (default: lowest validation loss)",
-            {"type": int},
-        ),
-        ("--samples", "MC realizations (200)", {"type": int, "default": 200}),
-        ("--seed", "seed of the dropout masks (0)", {"type": int, "default": 0}),
-        ("--reseed", "first refit each trial with this many seeds", {"type": int, "default": 0}),
-        ("--refit-budget", "of --reseed", {"choices": refit_budgets, "default": "paper"}),
-        ("--train-stride", "every Nth training window (16)", {"type": int, "default": 16}),
-        (
-            "--validation-stride",
-            "every Nth validation window, for the calibration (4); test: every window",
-            {"type": int, "default": 4},
-        ),
-        (
-            "--calibration",
-            "band variance scale per variable, or per step too",
-            {"choices": CALIBRATIONS, "default": CALIBRATIONS[0]},
-        ),
-        ("--out", "report folder (default: the study's report/); recorded in the study"),
-    )
-    _add(
-        command(
-            "refit",
-            "retrain a study's best configurations at the full budget",
-            paths,
-            trains,
-            a_study,
-        ),
-        ("--top", "the best K configurations (1)", {"type": int, "default": 1}),
-        ("--seeds", "seeds 0 .. S-1 of each (1)", {"type": int, "default": 1}),
-        ("--budget", BUDGETS["paper"].describe(), {"choices": refit_budgets, "default": "paper"}),
-    )
-    _add(
-        command(
-            "reproduce", "the paper's experiment in full, per cell", paths_store, _options(quiet)
-        ),
-        (
-            "--horizon",
-            "; ".join(f"{k}: {h.about}" for k, h in HORIZONS.items()).replace("%", "%%"),
-            {"choices": tuple(HORIZONS), "default": "3.5"},
-        ),
-        (
-            "--cells",
-            "the cells (all three)",
-            {"nargs": "+", "choices": CELLS, "default": list(CELLS)},
-        ),
-        ("--seeds", "refit seeds of each winner (3)", {"type": int, "default": 3}),
-        ("--samples", "MC realizations (200)", {"type": int, "default": 200}),
-        ("--jobs", "worker processes for the grid (1)", {"type": int, "default": 1}),
-        (
-            "--results",
-            "where the tables and figures are copied, to reproduce-<horizon>/",
-            {"default": str(RESULTS)},
-        ),
-    )
-    _add(
-        command("score", "score a saved model on other records, with the baselines", paths),
-        ("--model", "a .safetensors checkpoint"),
-        ("--study", "or a study: its final (refit) model"),
-        ("--config", "YAML whose data section names the other records", {"required": True}),
-        ("--out", "CSV of the table"),
-    )
-    _add(
-        command(
-            "export", "export a study's final model, loadable without the study", paths, a_study
-        ),
-        (
-            "--trial",
-            "trial number (default: the best refit configuration's, else the best)",
-            {"type": int},
-        ),
-        ("--seed", "its refit model of this seed (default: lowest validation loss)", {"type": int}),
-        (
-            "--format",
-            "ckpt: .safetensors; export: .pt2; onnx: .onnx (default: from --out)",
-            {"choices": tuple(FORMATS)},
-        ),
-        ("--out", "file to write (default: the study's exports/trial-N.<format>)"),
-        ("--overwrite", "replace an existing file", {"action": "store_true"}),
-    )
-    _add(
-        command("nowcast", "replay a record through an exported model", _options(quiet), epilog=""),
-        ("--model", ".safetensors, .pt2 or .onnx", {"required": True}),
-        ("--input", "CSV or Parquet record, any rate", {"required": True}),
-        ("--out", "CSV of forecasts (one row per step)", {"required": True}),
-        ("--plot", "PNG of forecasts against the truth"),
-        ("--plot-step", "lead step to plot (30)", {"type": int, "default": 30}),
-        ("--samples", "MC realizations (the model's, 200)", {"type": int}),
-        ("--seed", "of the dropout masks (0)", {"type": int, "default": 0}),
-        (
-            "--static-band",
-            "keep the calibrated band fixed (default: it adapts online)",
-            {"action": "store_true"},
-        ),
-        ("--time-column", "the time column (time)", {"default": "time"}),
-        ("--no-time-column", "rows evenly spaced at --sample-rate-hz", {"action": "store_true"}),
-        ("--sample-rate-hz", "rate of a file without time", {"type": float}),
-        ("--overwrite", "replace existing outputs", {"action": "store_true"}),
-    )
-    _add(
-        command("dashboard", "serve optuna-dashboard on 127.0.0.1", paths_store),
-        ("--study", "print the URL of this study's page"),
-        ("--port", "(8080)", {"type": int, "default": 8080}),
-    )
-    return parser
 
 
 _COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
@@ -771,22 +406,30 @@ _COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
 }
 
 
+_NOISY_LOGGERS = {  # Lightning's banners, and the exporters' chatter: not our news
+    **dict.fromkeys(("lightning.pytorch", "lightning.fabric", "lightning"), logging.WARNING),
+    **dict.fromkeys(("torch.onnx", "torch.export", "torch._export", "onnxscript"), logging.ERROR),
+}
+_IGNORED_WARNINGS = (
+    {"module": "torch.onnx"},
+    {"module": "onnxscript"},
+    {"message": ".*does not have many workers.*"},
+    {"message": ".*LeafSpec.*"},
+    {"message": ".*experimental.*"},
+)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``hpo-nowcast`` script."""
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",
     )
-    for noisy in ("lightning.pytorch", "lightning.fabric", "lightning"):
-        logging.getLogger(noisy).setLevel(logging.WARNING)
-    for noisy in ("torch.onnx", "torch.export", "torch._export", "onnxscript"):
-        logging.getLogger(noisy).setLevel(logging.ERROR)  # exporter chatter, not our news
-    warnings.filterwarnings("ignore", module="torch.onnx")
-    warnings.filterwarnings("ignore", module="onnxscript")
-    warnings.filterwarnings("ignore", message=".*does not have many workers.*")
-    warnings.filterwarnings("ignore", message=".*LeafSpec.*")
-    warnings.filterwarnings("ignore", message=".*experimental.*")
+    for noisy, level in _NOISY_LOGGERS.items():
+        logging.getLogger(noisy).setLevel(level)
+    for filters in _IGNORED_WARNINGS:
+        warnings.filterwarnings("ignore", **filters)
     try:
         key = " ".join(filter(None, (args.command, getattr(args, "data_command", None))))
         return _COMMANDS[key](args)

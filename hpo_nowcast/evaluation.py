@@ -151,7 +151,6 @@ def monte_carlo_forecast(
     )
 
 
-
 def fit_calibration(
     forecast: MonteCarloForecast, target: float = COVERAGE_TARGET, kind: str = "per-variable"
 ) -> Calibration:

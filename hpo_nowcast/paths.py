@@ -244,3 +244,14 @@ def calibrated_model(study: optuna.Study, trial: int) -> Path | None:
         return study_paths(study).report.calibrated(trial)
     except NowcastError:
         return None
+
+
+def recorded_artifact_store(storage, study: str | None = None) -> Path | None:
+    """The artifact store ``evaluate`` recorded: the given study's, else the one all the
+    storage's studies that recorded one agree on."""
+    stores = {
+        frozen.user_attrs[ARTIFACT_STORE]
+        for frozen in storage.get_all_studies()
+        if ARTIFACT_STORE in frozen.user_attrs and study in (None, frozen.study_name)
+    }
+    return Path(stores.pop()) if len(stores) == 1 else None

@@ -197,46 +197,18 @@ def refit_study(
                 config = config.replace("training", accelerator=accelerator)
             data = _data(prepared, config)
             trial = next(t for t in chosen if t.number == number)
-            if trained_as(trial, config):  # the trial's own training is this very run
-                bar.set_description(f"refit trial {number} seed {seed}: the trial's own model")
-                model = load_checkpoint(Path(trial.user_attrs["checkpoint"])).model
-                val_loss, epochs = float(trial.value), int(trial.user_attrs.get("epochs", 0))
-                seconds = float(trial.user_attrs.get("train_seconds", 0.0))
-            else:
-                bar.set_description(f"refit trial {number} seed {seed}")
-                result = train(config, data, progress=False, callbacks=[_EpochPostfix(bar)])
-                model, val_loss, epochs = result.model, result.best_val_loss, result.epochs
-                seconds = result.seconds
-            table = nrmse_table(
-                model, data, parts=("test",), linear_ridge=config.baselines.linear_ridge
+            bar.set_description(f"refit trial {number} seed {seed}")
+            run, table = _refit_one(
+                study=study,
+                trial=trial,
+                config=config,
+                data=data,
+                budget=budget,
+                paths=paths,
+                bar=bar,
             )
-            checkpoint = save_checkpoint(
-                paths.refit_model(number, seed),
-                model,
-                config,
-                data.describe(),
-                {
-                    "study": study.study_name,
-                    "trial": number,
-                    "refit_seed": seed,
-                    "budget": budget.name,
-                    "best_val_loss": val_loss,
-                    "epochs": epochs,
-                    "linear_baseline": table.attrs["linear"],
-                },
-            )
+            record.runs.append(run)
             columns = table.drop(index="mean")
-            record.runs.append(
-                RefitRun(
-                    trial=number,
-                    seed=seed,
-                    checkpoint=str(checkpoint),
-                    val_loss=val_loss,
-                    epochs=epochs,
-                    seconds=round(seconds, 1),
-                    test_nrmse=columns.iloc[:, 0].astype(float).to_dict(),
-                )
-            )
             record.baselines = {
                 name: columns[("test", name)].astype(float).to_dict()
                 for name in ("linear", "persistence")
@@ -251,6 +223,55 @@ def refit_study(
             tables[number] = record.table(number)
             tables[number].to_csv(paths.refit_table(number))
     return RefitResult(record, path, tables, trained)
+
+
+def _refit_one(
+    study: optuna.Study,
+    trial: optuna.trial.FrozenTrial,
+    config: RunConfig,
+    data: PreparedData,
+    budget: Budget,
+    paths: StudyPaths,
+    bar: tqdm,
+) -> tuple[RefitRun, pd.DataFrame]:
+    """Train (or, where the trial trained exactly so, take) one refit model; save it and
+    score it on the test windows next to the baselines."""
+    seed = config.training.seed
+    if trained_as(trial, config):  # the trial's own training is this very run
+        bar.set_description(f"refit trial {trial.number} seed {seed}: the trial's own model")
+        model = load_checkpoint(Path(trial.user_attrs["checkpoint"])).model
+        val_loss, epochs = float(trial.value), int(trial.user_attrs.get("epochs", 0))
+        seconds = float(trial.user_attrs.get("train_seconds", 0.0))
+    else:
+        result = train(config, data, progress=False, callbacks=[_EpochPostfix(bar)])
+        model, val_loss, epochs = result.model, result.best_val_loss, result.epochs
+        seconds = result.seconds
+    table = nrmse_table(model, data, parts=("test",), linear_ridge=config.baselines.linear_ridge)
+    checkpoint = save_checkpoint(
+        paths.refit_model(trial.number, seed),
+        model,
+        config,
+        data.describe(),
+        {
+            "study": study.study_name,
+            "trial": trial.number,
+            "refit_seed": seed,
+            "budget": budget.name,
+            "best_val_loss": val_loss,
+            "epochs": epochs,
+            "linear_baseline": table.attrs["linear"],
+        },
+    )
+    run = RefitRun(
+        trial=trial.number,
+        seed=seed,
+        checkpoint=str(checkpoint),
+        val_loss=val_loss,
+        epochs=epochs,
+        seconds=round(seconds, 1),
+        test_nrmse=table.drop(index="mean").iloc[:, 0].astype(float).to_dict(),
+    )
+    return run, table
 
 
 def trained_as(trial: optuna.trial.FrozenTrial, config: RunConfig) -> bool:

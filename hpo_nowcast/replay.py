@@ -25,7 +25,7 @@ from hpo_nowcast.records import Record
 class ReplayOptions:
     """How a record is read and replayed (the command line's defaults)."""
 
-    samples: int = 200  # MC realizations per forecast
+    samples: int | None = None  # MC realizations per forecast (None: the model's)
     seed: int = 0
     adapt: bool = True  # the band adapts online where the stream carries the targets
     time_column: str | None = "time"  # None: rows are evenly spaced at sample_rate_hz
@@ -45,6 +45,29 @@ class Replay:
     def horizon_s(self) -> float:
         """The median effective horizon past the latest raw sample."""
         return float(np.median([f.horizon_s for f in self.forecasts]))
+
+    def describe(self) -> list[str]:
+        """What the replay read and how far ahead it forecast, in words."""
+        record, nowcaster = self.record, self.nowcaster
+        step_s = 1 / nowcaster.model_rate_hz
+        return [
+            f"{record.name}: {len(record.values)} samples at {record.rate_hz:g} Hz -> model "
+            f"rate {nowcaster.model_rate_hz:.4g} Hz; {nowcaster.samples} MC samples per "
+            "forecast"
+            + ("" if nowcaster.calibrated else "; no calibration in the model (raw MC band)")
+            + ("; the band adapts online" if nowcaster.adaptive else ""),
+            f"effective horizon {self.horizon_s:.3f} s past the latest raw sample "
+            f"({nowcaster.decoder_steps} steps of {step_s:.3f} s from the window's latest "
+            f"sample, which holds the raw signal {nowcaster.delay_s:.3f} s earlier: the "
+            "anti-aliasing filter's delay; forecast times are true times)",
+        ]
+
+    def coverage(self) -> str | None:
+        """The band's coverage over the replay per target, where the stream verified it."""
+        if not self.nowcaster.verifies:
+            return None
+        pairs = zip(self.nowcaster.targets, self.nowcaster.coverage, strict=True)
+        return ", ".join(f"{v} {100 * c:.1f}" for v, c in pairs)
 
 
 def replay_record(

@@ -223,6 +223,30 @@ class Reproduction:
     files: list[Path]
 
 
+@dataclass
+class _Run:
+    """What the parts of one :func:`reproduce` call share."""
+
+    plan: ReproductionPlan
+    paths: RunPaths
+    storage: optuna.storages.BaseStorage
+    record: ReproductionRecord
+    record_path: Path
+    bar: tqdm
+    data: object = None  # the prepared data, once a grid needs them (one data set)
+
+    def save(self) -> None:
+        self.record.save(self.record_path)
+
+    def timed(self, cell: str, part: str, started: float) -> None:
+        self.record.add_seconds(cell, part, time.perf_counter() - started)
+        self.save()
+
+    def show(self, cell: str, study_plan, what: str) -> None:
+        self.bar.n = _done_steps(self.plan, study_plan, self.storage, self.record, cell)
+        self.bar.set_description(f"reproduce {self.plan.horizon}: {cell} {what}")
+
+
 def reproduce(
     plan: ReproductionPlan,
     paths: RunPaths | None = None,
@@ -232,88 +256,106 @@ def reproduce(
 ) -> Reproduction:
     """Run (or resume) the reproduction of ``plan``; ``results``: where the tables and figures
     are copied for committing (None: no copy)."""
-    from hpo_nowcast.refit import refit_study
-    from hpo_nowcast.study import ladder_progress, open_storage, run_study
-    from hpo_nowcast.windows import prepare_data
+    from hpo_nowcast.study import open_storage
 
     paths = paths or RunPaths.resolve()
     folder = paths.reproduction(plan.horizon)
-    record_path = folder / "reproduce.json"
-    record = ReproductionRecord.load(record_path, plan.horizon)
+    record = ReproductionRecord.load(folder / "reproduce.json", plan.horizon)
     storage = open_storage(paths.create_storage())
-    data = None
-    with tqdm(
-        total=plan.steps() * len(plan.cells),
-        desc=f"reproduce {plan.horizon}",
-        unit="step",
-        disable=not progress,
-    ) as bar:
+    total = plan.steps() * len(plan.cells)
+    with tqdm(total=total, desc=f"reproduce {plan.horizon}", disable=not progress) as bar:
+        run = _Run(plan, paths, storage, record, folder / "reproduce.json", bar)
         for cell in plan.cells:
             study_plan = plan.study_plan(cell, paths)
-            entry = record.cell(cell, study_plan.name)
-            record.save(record_path)
-            study = _existing(study_plan.name, storage)
-            if study is None or not ladder_progress(study, study_plan).finished:
-                bar.set_description(f"reproduce {plan.horizon}: {cell} grid")
-                data = data or prepare_data(study_plan.config.data)
-                started = time.perf_counter()
-                count = functools.partial(_done_steps, plan, study_plan, storage, record, cell)
-                with _Watch(bar, count):
-                    run_study(study_plan, data, None, None, progress=False, jobs=plan.jobs)
-                record.add_seconds(cell, "grid", time.perf_counter() - started)
-                record.save(record_path)
-                study = optuna.load_study(study_name=study_plan.name, storage=storage)
-                if not ladder_progress(study, study_plan).finished:
-                    raise NowcastError(
-                        f"{study_plan.name}: the grid's last rung runs elsewhere; run "
-                        "reproduce again once it is done"
-                    )
-            bar.n = _done_steps(plan, study_plan, storage, record, cell)
-            bar.refresh()
-            bar.set_description(f"reproduce {plan.horizon}: {cell} refit")
-            for seeds in range(1, plan.seeds + 1):  # one seed at a time, for the bar
-                started = time.perf_counter()
-                refit = refit_study(
-                    study, 1, seeds, plan.refit_budget, progress=False, paths=study_plan.paths
-                )
-                if refit.trained:
-                    record.add_seconds(cell, "refit", time.perf_counter() - started)
-                    record.save(record_path)
-                    bar.update(refit.trained)
-            study = optuna.load_study(study_name=study_plan.name, storage=storage)
-            trial = final_trial(study)
-            source, _ = model_source(study, trial)
-            done = {"source": str(source), "samples": plan.evaluation.samples}
-            previous = entry.get("evaluated", {})
-            if {key: previous.get(key) for key in done} != done:
-                bar.set_description(f"reproduce {plan.horizon}: {cell} evaluate")
-                started = time.perf_counter()
-                evaluation = evaluate_study(
-                    study,
-                    storage,
-                    paths,
-                    [trial],
-                    plan.evaluation,
-                    command=f"hpo-nowcast reproduce --horizon {plan.horizon}",
-                    progress=False,
-                    announce=lambda line: None,
-                )
-                record.add_seconds(cell, "evaluate", time.perf_counter() - started)
-                entry["evaluated"] = {
-                    **done,
-                    "trial": trial.number,
-                    "params": trial.params,
-                    "report": str(ReportPaths(evaluation.report.parent).trial(trial.number)),
-                }
-                record.save(record_path)
-                bar.update()
-            bar.n = _done_steps(plan, study_plan, storage, record, cell)
-            bar.refresh()
+            record.cell(cell, study_plan.name)
+            run.save()
+            study = _grid(run, cell, study_plan)
+            _refit(run, cell, study_plan, study)
+            trial = _evaluate(run, cell, study_plan)
+            run.show(cell, study_plan, "done")
             announce(
                 f"{cell}: study {study_plan.name}, trial {trial.number} {trial.params}; "
                 f"{record.seconds(cell):.0f} s in all"
             )
     return write_reproduction(plan, record, storage, paths, folder, results)
+
+
+def _grid(run: _Run, cell: str, study_plan) -> optuna.Study:
+    """The cell's grid study, its ladder run (or resumed) to the end."""
+    from hpo_nowcast.study import ladder_progress, run_study
+    from hpo_nowcast.windows import prepare_data
+
+    study = _existing(study_plan.name, run.storage)
+    if study is not None and ladder_progress(study, study_plan).finished:
+        return study
+    run.show(cell, study_plan, "grid")
+    run.data = run.data or prepare_data(study_plan.config.data)
+    started = time.perf_counter()
+    count = functools.partial(_done_steps, run.plan, study_plan, run.storage, run.record, cell)
+    with _Watch(run.bar, count):
+        run_study(study_plan, run.data, None, None, progress=False, jobs=run.plan.jobs)
+    run.timed(cell, "grid", started)
+    study = optuna.load_study(study_name=study_plan.name, storage=run.storage)
+    if not ladder_progress(study, study_plan).finished:
+        raise NowcastError(
+            f"{study_plan.name}: the grid's last rung runs elsewhere; run reproduce again "
+            "once it is done"
+        )
+    return study
+
+
+def _refit(run: _Run, cell: str, study_plan, study: optuna.Study) -> None:
+    """The winner refit with the plan's seeds, one at a time (for the bar)."""
+    from hpo_nowcast.refit import refit_study
+
+    run.show(cell, study_plan, "refit")
+    for seeds in range(1, run.plan.seeds + 1):
+        started = time.perf_counter()
+        refit = refit_study(
+            study,
+            top=1,
+            seeds=seeds,
+            budget=run.plan.refit_budget,
+            progress=False,
+            paths=study_plan.paths,
+        )
+        if refit.trained:
+            run.timed(cell, "refit", started)
+            run.bar.update(refit.trained)
+
+
+def _evaluate(run: _Run, cell: str, study_plan) -> optuna.trial.FrozenTrial:
+    """The refit model evaluated with the plan's MC realizations, unless already done."""
+    study = optuna.load_study(study_name=study_plan.name, storage=run.storage)
+    trial = final_trial(study)
+    source, _ = model_source(study, trial)
+    entry = run.record.cells[cell]
+    done = {"source": str(source), "samples": run.plan.evaluation.samples}
+    previous = entry.get("evaluated", {})
+    if {key: previous.get(key) for key in done} == done:
+        return trial
+    run.show(cell, study_plan, "evaluate")
+    started = time.perf_counter()
+    evaluation = evaluate_study(
+        study=study,
+        storage=run.storage,
+        paths=run.paths,
+        trials=[trial],
+        options=run.plan.evaluation,
+        command=f"hpo-nowcast reproduce --horizon {run.plan.horizon}",
+        progress=False,
+        announce=lambda line: None,
+    )
+    report = ReportPaths(evaluation.report.parent).trial(trial.number)
+    entry["evaluated"] = {
+        **done,
+        "trial": trial.number,
+        "params": trial.params,
+        "report": str(report),
+    }
+    run.timed(cell, "evaluate", started)
+    run.bar.update()
+    return trial
 
 
 def _existing(name: str, storage) -> optuna.Study | None:

@@ -380,6 +380,10 @@ def simulate_run(config: SurrogateConfig, run_index: int) -> np.ndarray:
 
     Returns:
         ``(samples_per_run, 10)`` float64 in the order of ``VARIABLES`` at ``config.rate_hz``.
+
+    One long function on purpose: the time loop is the numerical kernel, and its state
+    (velocities, angles, the servo and the autopilot) stays in local variables, which is what
+    makes the pure-Python loop fast enough; split into helpers it would pass a dozen of them.
     """
     hull, ap = config.hull, config.autopilot
     rng = np.random.default_rng(np.random.SeedSequence([config.seed, run_index]))
@@ -557,3 +561,19 @@ def statistics_table(runs: list[np.ndarray], rate_hz: float) -> pandas.DataFrame
             row["saturated_fraction"] = float(np.mean(rows_sat))
         rows.append(row)
     return pd.DataFrame(rows).set_index("variable")
+
+
+def describe(seed: int = 5415) -> tuple[str, pandas.DataFrame]:
+    """The surrogate's runs of ``seed`` in one line, and their statistics table."""
+    import time
+
+    config = SurrogateConfig(seed=seed)
+    started = time.perf_counter()
+    runs = generate(config)
+    seconds = time.perf_counter() - started
+    total = sum(len(r) for r in runs) / config.rate_hz
+    line = (
+        f"{len(runs)} runs, {total:.1f} s in all at {config.rate_hz:g} Hz (loaded or generated "
+        f"in {seconds:.1f} s); natural roll period {natural_roll_period_s(config.hull):.2f} s"
+    )
+    return line, statistics_table(runs, config.rate_hz)

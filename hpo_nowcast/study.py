@@ -830,3 +830,17 @@ def _grid_table(trials: list[optuna.trial.FrozenTrial]) -> pd.DataFrame:
             }
         )
     return pd.DataFrame(rows)
+
+
+@dataclass(frozen=True)
+class StudySummary:
+    """What a study's run ends with: its trials table, best trial and baselines."""
+
+    table: pd.DataFrame  # trials_table
+    best: optuna.trial.FrozenTrial | None  # None before any trial completes
+    baselines: dict[str, Any]  # the tuned linear map's and persistence's objective
+
+
+def summarize(study: optuna.Study) -> StudySummary:
+    best = study.best_trial if _has_complete(study) else None
+    return StudySummary(trials_table(study), best, dict(study.user_attrs.get("baselines", {})))

@@ -61,6 +61,19 @@ class StudyEvaluation:
     peak_mib: float
 
 
+def load_study(paths: RunPaths, name: str) -> tuple[optuna.Study, optuna.storages.BaseStorage]:
+    """The study ``name`` in the storage of ``paths``, and that storage."""
+    from hpo_nowcast.study import open_storage
+
+    storage_url = paths.existing_storage()
+    storage = open_storage(storage_url)
+    try:
+        return optuna.load_study(study_name=name, storage=storage), storage
+    except KeyError:
+        names = ", ".join(s.study_name for s in optuna.get_all_study_summaries(storage)) or "none"
+        raise NowcastError(f"no study '{name}' in {storage_url} (studies there: {names})") from None
+
+
 def complete_trial(study: optuna.Study, number: int) -> optuna.trial.FrozenTrial:
     """A complete trial of a study by number."""
     matching = [t for t in study.get_trials(deepcopy=False) if t.number == number]
@@ -133,6 +146,112 @@ def sibling_tables(storage: optuna.storages.BaseStorage, name: str) -> dict[str,
     return siblings
 
 
+def _evaluate_trial(
+    study: optuna.Study,
+    trial: optuna.trial.FrozenTrial,
+    source: Path,
+    options: EvaluationOptions,
+    report_paths: ReportPaths,
+    prepared: dict,
+    progress: bool,
+) -> tuple[TrialEvaluation, Path]:
+    """One trial's MC forecasts, report files and calibrated model (recorded in the study)."""
+    from tqdm import tqdm
+
+    from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
+    from hpo_nowcast.report import write_trial_report
+    from hpo_nowcast.training import model_label
+    from hpo_nowcast.windows import prepare_data
+
+    checkpoint = load_checkpoint(source)
+    config = checkpoint.config.replace("data", train_stride=1, validation_stride=1)
+    key = repr(config.data)
+    if key not in prepared:  # the trials of one study share their data
+        prepared[key] = prepare_data(config.data)
+    data = prepared[key]
+    trained_on = checkpoint.scaler
+    if trained_on.variables != data.scaler.variables or not np.allclose(
+        trained_on.minimum, data.scaler.minimum
+    ):
+        raise NowcastError(
+            f"trial {trial.number}: the data differ from those it was trained on "
+            "(another scaler); evaluate it on the study's data"
+        )
+    label = f"{model_label(checkpoint.config.model)} trial {trial.number}"
+    total = (
+        -(-len(data.train) // options.train_stride)
+        + -(-len(data.validation) // options.validation_stride)
+        + len(data.test)
+    )
+    description = f"{label}: {options.samples} MC samples"
+    with tqdm(total=total, desc=description, unit="window", disable=not progress) as bar:
+        evaluation = evaluate_model(
+            checkpoint.model,
+            data,
+            label,
+            trial=trial.number,
+            params=trial.params,
+            samples=options.samples,
+            seed=options.seed,
+            train_stride=options.train_stride,
+            validation_stride=options.validation_stride,
+            progress=bar.update,
+            calibration=options.calibration,
+            linear_ridge=checkpoint.config.baselines.linear_ridge,
+            accelerator=options.accelerator,
+        )
+    write_trial_report(evaluation, report_paths.trial(trial.number))
+    extra = {
+        **checkpoint.extra,
+        "calibration": evaluation.calibration.to_dict(),
+        "mc_samples": options.samples,
+        "study": study.study_name,
+        "trial": trial.number,
+        "source": str(source),  # export takes this calibration only for this model
+    }
+    calibrated = save_checkpoint(
+        report_paths.calibrated(trial.number),
+        checkpoint.model,
+        checkpoint.config,
+        checkpoint.data,
+        extra,
+    )
+    record_calibrated(study, trial.number, calibrated)  # where export takes it from
+    return evaluation, calibrated
+
+
+def _attach(storage, store, trial: optuna.trial.FrozenTrial, path: Path) -> None:
+    """Attach ``path`` to the trial in the artifact store, or replace the file attached."""
+    from optuna.artifacts import get_all_artifact_meta
+
+    from hpo_nowcast.study import attach_to_trial
+
+    attached = {m.filename: m.artifact_id for m in get_all_artifact_meta(trial, storage=storage)}
+    if path.name in attached:
+        with path.open("rb") as content:
+            store.write(attached[path.name], content)
+    else:
+        attach_to_trial(storage, trial, store, path)
+
+
+def _summary(evaluation: TrialEvaluation, calibrated: Path) -> str:
+    from hpo_nowcast.evaluation import fraction
+
+    scores = evaluation.scores
+    calibrated_share = scores["coverage_calibrated"].drop("mean")
+    adaptive_share = scores["coverage_adaptive"].drop("mean")
+    return (
+        f"{evaluation.label}: {evaluation.seconds:.0f} s; test NRMSE (MC mean) "
+        f"{scores.loc['mean', 'nrmse']:.4f}; band coverage on test "
+        f"{fraction(scores.loc['mean', 'coverage'])} -> "
+        f"{fraction(scores.loc['mean', 'coverage_calibrated'])} calibrated "
+        f"(per variable {fraction(calibrated_share.min())} to "
+        f"{fraction(calibrated_share.max())}); adaptive "
+        f"{fraction(adaptive_share.min())} to {fraction(adaptive_share.max())}; "
+        f"calibrated model {calibrated}"
+    )
+
+
 def evaluate_study(
     study: optuna.Study,
     storage: optuna.storages.BaseStorage,
@@ -150,15 +269,9 @@ def evaluate_study(
     folder (default: the study's ``report/``), recorded in the study."""
     import resource
 
-    from optuna.artifacts import FileSystemArtifactStore, get_all_artifact_meta
-    from tqdm import tqdm
+    from optuna.artifacts import FileSystemArtifactStore
 
-    from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
-    from hpo_nowcast.evaluation import fraction
-    from hpo_nowcast.report import table2, write_study_report, write_trial_report
-    from hpo_nowcast.study import attach_to_trial
-    from hpo_nowcast.training import model_label
-    from hpo_nowcast.windows import prepare_data
+    from hpo_nowcast.report import table2, write_study_report
 
     started = time.perf_counter()
     sources = {t.number: model_source(study, t, refit_seed) for t in trials}
@@ -171,87 +284,19 @@ def evaluate_study(
     for trial in trials:
         source, taken = sources[trial.number]
         announce(f"evaluating trial {trial.number}: {taken}")
-        checkpoint = load_checkpoint(source)
-        config = checkpoint.config.replace("data", train_stride=1, validation_stride=1)
-        key = repr(config.data)
-        if key not in prepared:
-            prepared[key] = prepare_data(config.data)
-        data = prepared[key]
-        trained_on = checkpoint.scaler
-        if trained_on.variables != data.scaler.variables or not np.allclose(
-            trained_on.minimum, data.scaler.minimum
-        ):
-            raise NowcastError(
-                f"trial {trial.number}: the data differ from those it was trained on "
-                "(another scaler); evaluate it on the study's data"
-            )
-        label = f"{model_label(checkpoint.config.model)} trial {trial.number}"
-        total = (
-            -(-len(data.train) // options.train_stride)
-            + -(-len(data.validation) // options.validation_stride)
-            + len(data.test)
+        evaluation, calibrated = _evaluate_trial(
+            study=study,
+            trial=trial,
+            source=source,
+            options=options,
+            report_paths=report_paths,
+            prepared=prepared,
+            progress=progress,
         )
-        with tqdm(
-            total=total,
-            desc=f"{label}: {options.samples} MC samples",
-            unit="window",
-            disable=not progress,
-        ) as bar:
-            evaluation = evaluate_model(
-                checkpoint.model,
-                data,
-                label,
-                trial.number,
-                trial.params,
-                options.samples,
-                options.seed,
-                options.train_stride,
-                options.validation_stride,
-                progress=bar.update,
-                calibration=options.calibration,
-                linear_ridge=checkpoint.config.baselines.linear_ridge,
-                accelerator=options.accelerator,
-            )
-        files = write_trial_report(evaluation, report_paths.trial(trial.number))
-        extra = {
-            **checkpoint.extra,
-            "calibration": evaluation.calibration.to_dict(),
-            "mc_samples": options.samples,
-            "study": study.study_name,
-            "trial": trial.number,
-            "source": str(source),  # export takes this calibration only for this model
-        }
-        calibrated = save_checkpoint(
-            report_paths.calibrated(trial.number),
-            checkpoint.model,
-            checkpoint.config,
-            checkpoint.data,
-            extra,
-        )
-        record_calibrated(study, trial.number, calibrated)  # where export takes it from
+        for path in evaluation.files:  # evaluating again replaces a file, attaches it once
+            _attach(storage, store, trial, path)
         calibrated_models[trial.number] = calibrated
-        attached = {
-            m.filename: m.artifact_id for m in get_all_artifact_meta(trial, storage=storage)
-        }
-        for path in files:
-            if path.name in attached:  # evaluating again replaces the file, attaches nothing twice
-                with path.open("rb") as content:
-                    store.write(attached[path.name], content)
-            else:
-                attach_to_trial(storage, trial, store, path)
-        scores = evaluation.scores
-        calibrated_share = scores["coverage_calibrated"].drop("mean")
-        adaptive_share = scores["coverage_adaptive"].drop("mean")
-        announce(
-            f"{label}: {evaluation.seconds:.0f} s; test NRMSE (MC mean) "
-            f"{scores.loc['mean', 'nrmse']:.4f}; band coverage on test "
-            f"{fraction(scores.loc['mean', 'coverage'])} -> "
-            f"{fraction(scores.loc['mean', 'coverage_calibrated'])} calibrated "
-            f"(per variable {fraction(calibrated_share.min())} to "
-            f"{fraction(calibrated_share.max())}); adaptive "
-            f"{fraction(adaptive_share.min())} to {fraction(adaptive_share.max())}; "
-            f"calibrated model {calibrated}"
-        )
+        announce(_summary(evaluation, calibrated))
         evaluations.append(evaluation)
     record(study, REPORT, report_paths.folder)
     record(study, ARTIFACT_STORE, store_folder)

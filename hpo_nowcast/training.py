@@ -230,18 +230,7 @@ def train(
         model, training.learning_rate, None if paused is None else paused.optimizer
     )
     best, clock, pause = BestWeights(paused), EpochClock(), Pause(shuffle)
-    stopper = EarlyStopping(
-        monitor="val_loss", patience=training.patience, mode="min", check_finite=True
-    )
-    if paused is not None:
-        stopper.load_state_dict(
-            {
-                "wait_count": paused.wait_count,
-                "stopped_epoch": 0,
-                "best_score": torch.tensor(paused.best_loss),  # float32, as it was logged
-                "patience": training.patience,
-            }
-        )
+    stopper = _early_stopping(training.patience, paused)
     trainer = make_trainer(
         training,
         [best, clock, stopper, pause, *(callbacks or [])],
@@ -279,6 +268,21 @@ def train(
         stopped_early=stopped,
         state=state,
     )
+
+
+def _early_stopping(patience: int, paused: TrainingState | None) -> EarlyStopping:
+    """Early stopping on the validation loss; a paused training's counter carries on."""
+    stopper = EarlyStopping(monitor="val_loss", patience=patience, mode="min", check_finite=True)
+    if paused is not None:
+        stopper.load_state_dict(
+            {
+                "wait_count": paused.wait_count,
+                "stopped_epoch": 0,
+                "best_score": torch.tensor(paused.best_loss),  # float32, as it was logged
+                "patience": patience,
+            }
+        )
+    return stopper
 
 
 def _nothing_left(model: Seq2Seq, paused: TrainingState, seconds: float) -> TrainResult:

@@ -8,8 +8,9 @@ import optuna
 import pytest
 from conftest import run_tiny_grid_study, write_records_config, write_runs
 
+from hpo_nowcast.arguments import build_parser as _parser
 from hpo_nowcast.checkpoint import load_checkpoint
-from hpo_nowcast.cli import _parser, main
+from hpo_nowcast.cli import main
 from hpo_nowcast.errors import ConfigError
 from hpo_nowcast.paths import CALIBRATED, REPORT, RUN_FOLDER, RunPaths, StudyPaths
 from hpo_nowcast.search import definition_file, packaged_definitions

@@ -93,7 +93,7 @@ def test_foreign_and_tampered_checkpoints(runs, tiny_config, tmp_path):
 
 
 def test_every_command_that_trains_or_samples_takes_an_accelerator(tiny_config):
-    from hpo_nowcast.cli import _parser
+    from hpo_nowcast.arguments import build_parser as _parser
     from hpo_nowcast.errors import ConfigError
     from hpo_nowcast.training import device_of
 

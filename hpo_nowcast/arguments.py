@@ -1,0 +1,331 @@
+"""Every command's options: ``hpo-nowcast``'s argument parser.
+
+Shared options come from parent parsers (the paths of :mod:`hpo_nowcast.paths`, the
+accelerator, the progress bar, the study); every set of choices comes from the module that
+owns it.
+"""
+
+from __future__ import annotations
+
+import argparse
+from types import SimpleNamespace
+
+from hpo_nowcast.config import ACCELERATORS, CELLS
+from hpo_nowcast.paths import DEFAULT_RUNS, PRECEDENCE, RESULTS, RUNS_VARIABLE, STORAGE_FILE
+
+RIDGE_HELP = (
+    "auto (the default): chosen on the validation windows, per target variable, over 0 "
+    "(least squares) and 1e-16 to 1e-1 in decades; or a number, which fixes it"
+)
+
+
+def ridge(text: str) -> float | str:
+    if text == "auto":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'auto' or a number, not {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError("a ridge is non-negative")
+    return value
+
+
+def _options(*specs: tuple) -> argparse.ArgumentParser:
+    """A parent parser of shared options, each ``(flag, help, keyword arguments)``."""
+    parent = argparse.ArgumentParser(add_help=False)
+    for flag, text, *extra in specs:
+        parent.add_argument(flag, help=text, **(extra[0] if extra else {}))
+    return parent
+
+
+def _add(command: argparse.ArgumentParser, *specs: tuple) -> argparse.ArgumentParser:
+    for flag, text, *extra in specs:
+        command.add_argument(flag, help=text, **(extra[0] if extra else {}))
+    return command
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Every command and its options; ``p`` holds what several commands share."""
+    from hpo_nowcast.search import BUDGETS
+
+    runs = (
+        "--runs",
+        f"runs root: storage, artifact store, a folder per study, train/ and compare-*/ "
+        f"(default: ${RUNS_VARIABLE}, else ./{DEFAULT_RUNS.as_posix()})",
+        {"metavar": "DIR"},
+    )
+    storage = ("--storage", f"Optuna storage URL (default: <runs root>/{STORAGE_FILE})")
+    store = (
+        "--artifacts",
+        "Optuna artifact store (default: the one evaluate recorded, else next to an SQLite "
+        "storage, else <runs root>/artifacts)",
+        {"metavar": "DIR"},
+    )
+    quiet = ("--no-progress", "no progress bar", {"action": "store_true"})
+    accelerator = (
+        "--accelerator",
+        "where to train and sample: cpu (the default, what the 2-CPU budgets assume), gpu "
+        "(CUDA), or auto (a GPU where there is one)",
+        {"choices": ACCELERATORS},
+    )
+    p = SimpleNamespace(quiet=quiet)
+    p.runs_only, p.paths, p.paths_store = (
+        _options(runs),
+        _options(runs, storage),
+        _options(runs, storage, store),
+    )
+    p.trains = _options(accelerator, quiet)
+    p.a_study = _options(("--study", "study name, e.g. gru-tpe-quick", {"required": True}))
+    p.config = ("--config", "YAML run config (default: embedded data, the paper's best model)")
+    p.refit_budgets = tuple(b for b, budget in BUDGETS.items() if budget.ladder is None)
+    parser = argparse.ArgumentParser(
+        prog="hpo-nowcast",
+        description="Hyperparameter studies for recurrent seq2seq ship-motion nowcasting.",
+        epilog=PRECEDENCE,
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    def command(name: str, text: str, *parents, epilog: str = PRECEDENCE):
+        return commands.add_parser(name, help=text, parents=list(parents), epilog=epilog)
+
+    data = commands.add_parser("data", help="the embedded sea-state-7 data set")
+    data_commands = data.add_subparsers(dest="data_command", required=True)
+    generate = data_commands.add_parser("generate", help="write the surrogate's runs as CSV")
+    _add(
+        generate,
+        ("--out", "folder for run1.csv .. run8.csv", {"required": True}),
+        ("--seed", "random phases (5415)", {"type": int, "default": 5415}),
+        ("--rate-hz", "down-sample (causally) to this rate (129.2 Hz)", {"type": float}),
+        ("--overwrite", "replace existing files", {"action": "store_true"}),
+    )
+    stats = data_commands.add_parser("stats", help="print the surrogate's statistics")
+    stats.add_argument("--seed", type=int, default=5415)
+
+    _training_commands(command, p)
+    _model_commands(command, p)
+    _experiment_commands(command, p)
+    _deployment_commands(command, p)
+    return parser
+
+
+def _training_commands(command, p: SimpleNamespace) -> None:
+    """train, study and compare."""
+    from hpo_nowcast.compare import SPACES
+    from hpo_nowcast.search import BUDGETS, SAMPLERS
+
+    _add(
+        command("train", "train one network and report its NRMSE", p.runs_only, p.trains),
+        ("--cell", "recurrent cell (default: the config's)", {"choices": CELLS}),
+        p.config,
+        (
+            "--skip",
+            "linear: the hybrid, a linear map plus the network",
+            {"choices": ("none", "linear")},
+        ),
+        ("--skip-training", "train the hybrid's linear part?", {"choices": ("frozen", "joint")}),
+        ("--skip-ridge", f"the hybrid's linear map: {RIDGE_HELP}", {"type": ridge}),
+        ("--linear-ridge", f"the linear baseline: {RIDGE_HELP}", {"type": ridge}),
+        ("--no-plain", "with --skip linear: not also the plain model", {"action": "store_true"}),
+        ("--max-epochs", "at most this many epochs (1000)", {"type": int}),
+        ("--patience", "early-stopping patience in epochs (20)", {"type": int}),
+        ("--seed", "training seed (0)", {"type": int}),
+        ("--threads", "torch threads (torch's default)", {"type": int}),
+        ("--out", "output folder (default <runs root>/train/<cell>-<time>)"),
+    )
+    _add(
+        command(
+            "study",
+            "run or resume an Optuna study: the paper's grid, or Bayesian optimization",
+            p.paths_store,
+            p.trains,
+            epilog=PRECEDENCE + " The study's checkpoints go to <runs root>/<study name>/.",
+        ),
+        ("--cell", "recurrent cell (gru)", {"choices": CELLS, "default": "gru"}),
+        (
+            "--sampler",
+            "tpe (default), gp, random or grid",
+            {"choices": SAMPLERS, "default": "tpe"},
+        ),
+        ("--n-trials", "sampled trials (default 24; grid: all)", {"type": int}),
+        ("--timeout", "stop starting trials after this many s", {"type": float}),
+        ("--study-name", "default <cell>-<sampler>-<budget>[-space][-config][-seedS]"),
+        p.config,
+        (
+            "--space",
+            "a packaged study definition by name (paper-grid, paper-space, wide-space) "
+            "or a YAML file (default: paper-grid for the grid, else paper-space)",
+        ),
+        (
+            "--budget",
+            "; ".join(b.describe() for b in BUDGETS.values()),
+            {"choices": tuple(BUDGETS), "default": "quick"},
+        ),
+        ("--seed", "the study's training and sampler seed (0)", {"type": int, "default": 0}),
+        ("--jobs", "worker processes of one torch thread each (1)", {"type": int, "default": 1}),
+    )
+    _add(
+        command("compare", "the grid against seeded TPE, GP and random studies", p.paths, p.trains),
+        ("--cell", "recurrent cell (gru)", {"choices": CELLS, "default": "gru"}),
+        ("--seeds", "seeded studies per sampler (3)", {"type": int, "default": 3}),
+        ("--budget", "of every study (quick)", {"choices": ("quick", "paper"), "default": "quick"}),
+        (
+            "--samplers",
+            "Bayesian and random samplers",
+            {"nargs": "+", "choices": SAMPLERS[1:], "default": list(SAMPLERS[1:])},
+        ),
+        (
+            "--spaces",
+            "spaces searched",
+            {"nargs": "+", "choices": tuple(SPACES), "default": list(SPACES)},
+        ),
+        ("--n-trials", "trials per study (24)", {"type": int, "default": 24}),
+        p.config,
+        ("--out", "folder of the table and figure (default <runs root>/compare-CELL-BUDGET)"),
+        ("--report-only", "train nothing: the studies run so far", {"action": "store_true"}),
+    )
+
+
+def _model_commands(command, p: SimpleNamespace) -> None:
+    """evaluate and refit."""
+    from hpo_nowcast.band import CALIBRATIONS
+    from hpo_nowcast.search import BUDGETS
+
+    _add(
+        command(
+            "evaluate",
+            "MC-dropout evaluation of a study's best trials",
+            p.paths_store,
+            p.trains,
+            p.a_study,
+        ),
+        ("--top", "evaluate the best K trials (1)", {"type": int, "default": 1}),
+        ("--trial", "evaluate this trial instead", {"type": int}),
+        (
+            "--refit-seed",
+            "its refit model of this seed (default: lowest validation loss)",
+            {"type": int},
+        ),
+        ("--samples", "MC realizations (200)", {"type": int, "default": 200}),
+        ("--seed", "seed of the dropout masks (0)", {"type": int, "default": 0}),
+        ("--reseed", "first refit each trial with this many seeds", {"type": int, "default": 0}),
+        ("--refit-budget", "of --reseed", {"choices": p.refit_budgets, "default": "paper"}),
+        ("--train-stride", "every Nth training window (16)", {"type": int, "default": 16}),
+        (
+            "--validation-stride",
+            "every Nth validation window, for the calibration (4); test: every window",
+            {"type": int, "default": 4},
+        ),
+        (
+            "--calibration",
+            "band variance scale per variable, or per step too",
+            {"choices": CALIBRATIONS, "default": CALIBRATIONS[0]},
+        ),
+        ("--out", "report folder (default: the study's report/); recorded in the study"),
+    )
+    _add(
+        command(
+            "refit",
+            "retrain a study's best configurations at the full budget",
+            p.paths,
+            p.trains,
+            p.a_study,
+        ),
+        ("--top", "the best K configurations (1)", {"type": int, "default": 1}),
+        ("--seeds", "seeds 0 .. S-1 of each (1)", {"type": int, "default": 1}),
+        (
+            "--budget",
+            BUDGETS["paper"].describe(),
+            {"choices": p.refit_budgets, "default": "paper"},
+        ),
+    )
+
+
+def _experiment_commands(command, p: SimpleNamespace) -> None:
+    """reproduce and score."""
+    from hpo_nowcast.reproduce import HORIZONS
+
+    _add(
+        command(
+            "reproduce",
+            "the paper's experiment in full, per cell",
+            p.paths_store,
+            _options(p.quiet),
+        ),
+        (
+            "--horizon",
+            "; ".join(f"{k}: {h.about}" for k, h in HORIZONS.items()).replace("%", "%%"),
+            {"choices": tuple(HORIZONS), "default": "3.5"},
+        ),
+        (
+            "--cells",
+            "the cells (all three)",
+            {"nargs": "+", "choices": CELLS, "default": list(CELLS)},
+        ),
+        ("--seeds", "refit seeds of each winner (3)", {"type": int, "default": 3}),
+        ("--samples", "MC realizations (200)", {"type": int, "default": 200}),
+        ("--jobs", "worker processes for the grid (1)", {"type": int, "default": 1}),
+        (
+            "--results",
+            "where the tables and figures are copied, to reproduce-<horizon>/",
+            {"default": str(RESULTS)},
+        ),
+    )
+    _add(
+        command("score", "score a saved model on other records, with the baselines", p.paths),
+        ("--model", "a .safetensors checkpoint"),
+        ("--study", "or a study: its final (refit) model"),
+        ("--config", "YAML whose data section names the other records", {"required": True}),
+        ("--out", "CSV of the table"),
+    )
+
+
+def _deployment_commands(command, p: SimpleNamespace) -> None:
+    """export, nowcast and dashboard."""
+    from hpo_nowcast.runtime import FORMATS
+
+    _add(
+        command(
+            "export", "export a study's final model, loadable without the study", p.paths, p.a_study
+        ),
+        (
+            "--trial",
+            "trial number (default: the best refit configuration's, else the best)",
+            {"type": int},
+        ),
+        ("--seed", "its refit model of this seed (default: lowest validation loss)", {"type": int}),
+        (
+            "--format",
+            "ckpt: .safetensors; export: .pt2; onnx: .onnx (default: from --out)",
+            {"choices": tuple(FORMATS)},
+        ),
+        ("--out", "file to write (default: the study's exports/trial-N.<format>)"),
+        ("--overwrite", "replace an existing file", {"action": "store_true"}),
+    )
+    _add(
+        command(
+            "nowcast", "replay a record through an exported model", _options(p.quiet), epilog=""
+        ),
+        ("--model", ".safetensors, .pt2 or .onnx", {"required": True}),
+        ("--input", "CSV or Parquet record, any rate", {"required": True}),
+        ("--out", "CSV of forecasts (one row per step)", {"required": True}),
+        ("--plot", "PNG of forecasts against the truth"),
+        ("--plot-step", "lead step to plot (30)", {"type": int, "default": 30}),
+        ("--samples", "MC realizations (the model's, 200)", {"type": int}),
+        ("--seed", "of the dropout masks (0)", {"type": int, "default": 0}),
+        (
+            "--static-band",
+            "keep the calibrated band fixed (default: it adapts online)",
+            {"action": "store_true"},
+        ),
+        ("--time-column", "the time column (time)", {"default": "time"}),
+        ("--no-time-column", "rows evenly spaced at --sample-rate-hz", {"action": "store_true"}),
+        ("--sample-rate-hz", "rate of a file without time", {"type": float}),
+        ("--overwrite", "replace existing outputs", {"action": "store_true"}),
+    )
+    _add(
+        command("dashboard", "serve optuna-dashboard on 127.0.0.1", p.paths_store),
+        ("--study", "print the URL of this study's page"),
+        ("--port", "(8080)", {"type": int, "default": 8080}),
+    )
