@@ -38,6 +38,8 @@ import json
 import logging
 import math
 import multiprocessing
+import os
+import threading
 import time
 import warnings
 from dataclasses import dataclass
@@ -696,6 +698,7 @@ def trials_to_run(study: optuna.Study, plan: StudyPlan, n_trials: int | None) ->
 def _worker(
     plan: StudyPlan, data: PreparedData, n_trials: int | None, timeout: float | None, index: int
 ) -> None:
+    exit_with_parent()
     torch.set_num_threads(1)
     logging.basicConfig(level=logging.INFO, format=f"worker {index} %(levelname)s: %(message)s")
     for noisy in ("lightning.pytorch", "lightning.fabric", "lightning"):
@@ -709,6 +712,20 @@ def _worker(
         pruner=make_pruner(plan.definition.pruner if plan.sampler != "grid" else "none"),
     )
     _optimize(study, plan, data, n_trials, timeout, progress=False)
+
+
+def exit_with_parent(every_s: float = 1.0) -> None:
+    """End this worker process as soon as the process that started it is gone (killed, say,
+    with SIGTERM, which runs no clean-up): an orphan would train on unseen. Its running trial
+    is then failed as stale by the next run, and run again."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(every_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def _optimize(

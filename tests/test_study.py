@@ -357,8 +357,6 @@ import sys, time
 sys.path.insert(0, {tests!r})
 from pathlib import Path
 from conftest import make_runs
-from conftest import TINY_BUDGET, plan_for, postgres_or_skip
-
 from hpo_nowcast import study as study_module
 from hpo_nowcast.config import DataConfig, ModelConfig, RunConfig, TrainingConfig
 from hpo_nowcast.search import Budget, study_definition_from_dict
@@ -433,3 +431,52 @@ def test_where_a_study_trains_is_not_part_of_its_fingerprint(tmp_path, tiny_conf
     cpu = plan_for(tmp_path, tiny_config, "grid", definition)
     gpu = plan_for(tmp_path, tiny_config.replace("training", accelerator="gpu"), "grid", definition)
     assert cpu.fingerprint(data) == gpu.fingerprint(data)
+
+
+ORPHAN = """
+import multiprocessing, sys, time
+from hpo_nowcast.study import exit_with_parent
+
+def worker(path):
+    exit_with_parent(every_s=0.2)
+    open(path, "w").write(str(multiprocessing.current_process().pid))
+    time.sleep(600)  # a trial that never ends
+
+if __name__ == "__main__":
+    context = multiprocessing.get_context("spawn")
+    context.Process(target=worker, args=(sys.argv[1],)).start()
+    time.sleep(600)
+"""
+
+
+def test_a_worker_ends_when_the_process_that_started_it_is_killed(tmp_path):
+    """A study's worker whose parent dies without clean-up (SIGKILL, or SIGTERM) ends too,
+    instead of training on as an orphan."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    script, pid_file = tmp_path / "parent.py", tmp_path / "worker.pid"
+    script.write_text(ORPHAN)
+    parent = subprocess.Popen([sys.executable, str(script), str(pid_file)])
+    try:
+        deadline = time.time() + 60
+        while not (pid_file.is_file() and pid_file.read_text()) and time.time() < deadline:
+            time.sleep(0.1)
+        worker = int(pid_file.read_text())
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait()
+        deadline = time.time() + 10
+        while time.time() < deadline:
+            try:
+                os.kill(worker, 0)  # still there?
+            except ProcessLookupError:
+                break
+            time.sleep(0.1)
+        else:
+            os.kill(worker, signal.SIGKILL)
+            pytest.fail("the worker outlived its parent")
+    finally:
+        if parent.poll() is None:
+            parent.kill()
