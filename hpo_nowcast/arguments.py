@@ -267,6 +267,11 @@ def _experiment_commands(command, p: SimpleNamespace) -> None:
         ("--samples", "MC realizations (200)", {"type": int, "default": 200}),
         ("--jobs", "worker processes for the grid (1)", {"type": int, "default": 1}),
         (
+            "--train-stride",
+            "every Nth training window, grid and refit (1: every one, the paper's)",
+            {"type": int, "default": 1},
+        ),
+        (
             "--results",
             "where the tables and figures are copied, to reproduce-<horizon>/",
             {"default": str(RESULTS)},

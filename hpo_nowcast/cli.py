@@ -282,6 +282,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         seeds=args.seeds,
         evaluation=EvaluationOptions(samples=args.samples),
         jobs=args.jobs,
+        train_stride=args.train_stride,
     )
     result = reproduce(plan, _paths(args), Path(args.results), progress=not args.no_progress)
     print(markdown(result.table2))

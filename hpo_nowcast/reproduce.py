@@ -158,16 +158,26 @@ def plan_reproduction(
     horizon: str = "3.5",
     cells: tuple[str, ...] = CELLS,
     config: RunConfig | None = None,
+    train_stride: int = 1,
     **settings,
 ) -> ReproductionPlan:
     """The paper's experiment at ``horizon`` (a key of :data:`HORIZONS`); ``config`` replaces
-    the horizon's data config (what a user's own records would need)."""
+    the horizon's data config (what a user's own records would need). ``train_stride``: every
+    Nth training window for the grid and the refit alike (``benchmarks/train_stride.py``
+    measures what it costs); its studies and refit are then named for it (``-stride4``)."""
     if horizon not in HORIZONS:
         raise ConfigError(f"horizon {horizon!r}: one of {', '.join(HORIZONS)}")
     unknown = set(cells) - set(CELLS)
     if unknown or not cells:
         raise ConfigError(f"cells {sorted(unknown)}: choose among {', '.join(CELLS)}")
     chosen = HORIZONS[horizon]
+    if train_stride < 1:
+        raise ConfigError(f"train_stride {train_stride}: at least 1")
+    if train_stride > 1 and "budget" not in settings:
+        ladder = BUDGETS["paper-ladder"]
+        settings["budget"] = dataclasses.replace(
+            ladder, name=f"paper-stride{train_stride}-ladder", train_stride=train_stride
+        )
     return ReproductionPlan(
         horizon, config or chosen.config(), tuple(cells), label=chosen.label, **settings
     )

@@ -136,3 +136,14 @@ def test_the_horizons_match_their_committed_configs():
     for horizon, file in (("20", "embedded-20s.yaml"), ("3.5-runs", "embedded-runs.yaml")):
         assert HORIZONS[horizon].config().data == load_config(root / "configs" / file).data
     assert list(PAPER_TABLE2) == [*VARIABLES, "mean"]
+
+
+def test_a_strided_reproduction_trains_grid_and_refit_on_every_nth_window(tmp_path):
+    plan = plan_reproduction("20", ("gru",), train_stride=4)
+    assert plan.budget.train_stride == plan.refit_budget.train_stride == 4
+    assert plan.budget.ladder is not None and plan.refit_budget.ladder is None
+    assert plan.refit_budget.name == "paper-stride4"
+    assert plan.study_plan("gru", RunPaths(tmp_path)).name == (
+        "gru-grid-paper-stride4-ladder-20s"
+    )
+    assert plan_reproduction("20").refit_budget.name == "paper"  # the paper's, unstrided
