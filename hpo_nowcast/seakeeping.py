@@ -60,20 +60,10 @@ Immersion probes: ``max(0, eta(x_p, y_p, t) - z_p(t))`` with z_p from heave, rol
 swell-up; IP3 port side forward (x = +0.35 L, y = B/2, 1.7 m above the calm waterline), IP5
 starboard side aft (x = -0.45 L, y = -B/2, 2.0 m): each is wet 5-25 % of every default run.
 
-Parameters (H = 5415M particulars, /work/shared/data/5415M.md; P = seed paper; A = assumed
-or tuned here; the dataclasses below hold the same values):
-  sea: Hs 7 m P; Tp 9.2 s P; gamma 3.3 P/A; mu 300 deg P; N 200 A; omega 0.30-3.00 rad/s A;
-       wave probe at x 0, y +60 m (weather side, leads the motions) A.
-  hull: L 142 m, B 19.06 m, T 6.15 m, V 8424 m3, CB 0.507, GM 1.95 m, kxx 0.37 B,
-       kzz 0.25 L, 2 rudders x 30.8 m2, rate 9 deg/s: H; Fr 0.33 P (U = 12.33 m/s);
-       rho 1025 kg/m3, g 9.81 m/s2, KG 7.55 m, cwp 0.78, cil 0.60, A33/m 1.0, A55/I55 1.0,
-       zeta33 = zeta55 = 0.15, A44/Ixx 0.65 (T_roll 13.0 s; H: 11-13 s), zeta44 0.10 (bilge
-       keels + fixed fins at 24 kn), b2/I44 2.0 /rad, GZ softening s 0.35 /rad^2, r_eff 0.60,
-       A11/m 0.05, R 1.0 MN (CT ~ 4.5e-3), c_surge 0.5, c_yaw 0.45, CLa 2.2 /rad (Fujii,
-       aspect ~1.3), a_H 0.2, U_R/U 0.8, x_R -0.5 L, rudder depth 3.0 m, N'_phi -5e-4: A.
-  autopilot: kp 4, kd 20 s, servo 0.5 s, track washout 120 s: A (tuned); 35 deg A; 9 deg/s H.
-  run: 8 runs, 3323 s in all, 129.2 Hz: P; seed 5415 A. Each run draws its own frequencies and
-       phases from SeedSequence([seed, run_index]).
+Parameters: the dataclasses below hold every one, each with its source in its comment
+(H: the 5415M particulars, /work/shared/data/5415M.md; P: the seed paper; A: assumed or tuned
+here); :func:`parameter_table` lists them, and the docs' table is generated from it.
+Each run draws its own frequencies and phases from SeedSequence([seed, run_index]).
 """
 
 from __future__ import annotations
@@ -577,3 +567,47 @@ def describe(seed: int = 5415) -> tuple[str, pandas.DataFrame]:
         f"in {seconds:.1f} s); natural roll period {natural_roll_period_s(config.hull):.2f} s"
     )
     return line, statistics_table(runs, config.rate_hz)
+
+
+def parameter_table() -> pandas.DataFrame:
+    """Every parameter of the default surrogate: its group, name, value and the note its
+    definition carries (H: the 5415M particulars, P: the seed paper, A: assumed or tuned
+    here). Read from the dataclasses' own source, so the docs' table is the code's."""
+    import inspect
+    import io
+    import tokenize
+
+    import pandas as pd
+
+    rows = []
+    default = SurrogateConfig()
+    groups = {
+        "sea": (SeaState, default.sea),
+        "hull": (Hull, default.hull),
+        "autopilot": (Autopilot, default.autopilot),
+        "run": (SurrogateConfig, default),
+    }
+    for group, (cls, instance) in groups.items():
+        notes: dict[str, str] = {}
+        source = inspect.getsource(cls)
+        line_names = {}
+        for number, line in enumerate(source.splitlines(), start=1):
+            name = line.strip().split(":", 1)[0]
+            if line.startswith("    ") and not line.startswith("     ") and name.isidentifier():
+                line_names[number] = name
+        for token in tokenize.generate_tokens(io.StringIO(source).readline):
+            if token.type == tokenize.COMMENT and token.start[0] in line_names:
+                notes[line_names[token.start[0]]] = token.string.lstrip("# ").strip()
+        for item in dataclasses.fields(cls):
+            value = getattr(instance, item.name)
+            if dataclasses.is_dataclass(value):
+                continue  # a group of its own
+            rows.append(
+                {
+                    "group": group,
+                    "parameter": item.name,
+                    "value": value,
+                    "note": notes.get(item.name, ""),
+                }
+            )
+    return pd.DataFrame(rows)

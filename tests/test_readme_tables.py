@@ -38,3 +38,12 @@ def test_a_csv_becomes_a_markdown_table_with_its_cells_as_written(tmp_path):
         "before\n<!-- table: t.csv -->\n| a | b |\n|---|---|\n| 0.0100 | x y |\n"
         "<!-- end table -->\nafter\n"
     )
+
+
+def test_the_surrogates_parameters_table_is_the_codes():
+    from hpo_nowcast.seakeeping import Hull, parameter_table
+
+    table = parameter_table()
+    row = table[table.parameter == "gm_m"].iloc[0]
+    assert row.value == Hull().gm_m and row.note == "H"  # the value and its source, from code
+    assert "code:surrogate-parameters" in (ROOT / "docs" / "data.md").read_text()
