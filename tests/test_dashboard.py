@@ -69,6 +69,7 @@ def wait_for(url: str, seconds: float = 30) -> None:
     reason="headless Chromium is not installed (Debian packages chromium and chromium-driver; "
     ".ci/run installs them)",
 )
+@pytest.mark.slow
 def test_dashboard_shows_the_study_its_trials_and_an_uploaded_figure(tmp_path):
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service

@@ -86,7 +86,7 @@ def assert_each_point_ran_once(plan):
     return study
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
+@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.slow)])
 def grid_plan(request, tmp_path, tiny_config):
     if request.param == "sqlite":
         yield plan_for(tmp_path, tiny_config, "grid", GRID, name="grid")

@@ -143,7 +143,5 @@ def test_a_strided_reproduction_trains_grid_and_refit_on_every_nth_window(tmp_pa
     assert plan.budget.train_stride == plan.refit_budget.train_stride == 4
     assert plan.budget.ladder is not None and plan.refit_budget.ladder is None
     assert plan.refit_budget.name == "paper-stride4"
-    assert plan.study_plan("gru", RunPaths(tmp_path)).name == (
-        "gru-grid-paper-stride4-ladder-20s"
-    )
+    assert plan.study_plan("gru", RunPaths(tmp_path)).name == ("gru-grid-paper-stride4-ladder-20s")
     assert plan_reproduction("20").refit_budget.name == "paper"  # the paper's, unstrided

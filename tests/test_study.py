@@ -331,6 +331,7 @@ def test_an_interrupted_trial_runs_again_on_resume(tmp_path, tiny_config, data, 
     assert len(interrupted) == 1 and interrupted[0].state.name == "FAIL"
 
 
+@pytest.mark.slow
 def test_postgresql_storage_runs_two_workers(tmp_path, tiny_config, data):
     url = postgres_or_skip()
     definition = study_definition_from_dict(
@@ -375,6 +376,7 @@ run_study(plan, prepare_data(config.data, make_runs()), None, None, progress=Fal
 """
 
 
+@pytest.mark.slow
 def test_a_killed_worker_leaves_a_stale_trial_that_runs_again(tmp_path, monkeypatch):
     import os
     import signal
@@ -449,6 +451,7 @@ if __name__ == "__main__":
 """
 
 
+@pytest.mark.slow
 def test_a_worker_ends_when_the_process_that_started_it_is_killed(tmp_path):
     """A study's worker whose parent dies without clean-up (SIGKILL, or SIGTERM) ends too,
     instead of training on as an orphan."""
