@@ -3,6 +3,7 @@
 import math
 
 import pandas as pd
+import pytest
 from conftest import write_records_config, write_runs
 
 from hpo_nowcast import compare
@@ -45,6 +46,7 @@ def test_a_median_of_mostly_unreached_runs_is_not_reached():
     assert table.loc["random", "reached grid best"] == "1/3"
 
 
+@pytest.mark.slow
 def test_compare_command_writes_table_runs_and_figure(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     write_runs(tmp_path / "records")

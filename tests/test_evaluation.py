@@ -174,6 +174,7 @@ def test_trial_report_writes_tables_and_valid_pngs(tmp_path, data):
     assert "coverage_calibrated" in scores and "crps" in scores
 
 
+@pytest.mark.slow
 def test_evaluate_command_reports_calibrates_and_attaches_artifacts(tmp_path, monkeypatch, capsys):
     from conftest import run_tiny_grid_study
 

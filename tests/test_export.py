@@ -70,6 +70,7 @@ def test_exported_models_match_pytorch_off_and_mask_for_mask(tmp_path, cell, ski
     assert exported.metadata["data"]["targets"] == ["a", "b"]
 
 
+@pytest.mark.slow
 def test_every_format_carries_the_metadata_and_loads_alone(tmp_path):
     checkpoint = tiny_checkpoint("gru")
     checkpoint.extra["calibration"] = {
@@ -118,6 +119,7 @@ def test_foreign_and_tampered_model_files_are_refused(tmp_path):
         load_model(tmp_path / "foreign.onnx")
 
 
+@pytest.mark.slow
 def test_round_trip_export_load_nowcast_on_the_embedded_data(tmp_path):
     from hpo_nowcast import seakeeping
 
@@ -201,6 +203,7 @@ print(",".join(name for name in heavy if name in sys.modules) or "none")
 """
 
 
+@pytest.mark.slow
 def test_an_onnx_nowcaster_loads_no_training_stack(tmp_path):
     """A ship's computer runs the nowcaster with numpy, scipy and ONNX Runtime alone."""
     import subprocess
@@ -273,6 +276,7 @@ def test_nowcast_command_and_its_bad_inputs(tmp_path, capsys):
     assert "not an hpo-nowcast checkpoint" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_cli_export_of_a_study_trial(tmp_path, monkeypatch, capsys):
     from conftest import run_tiny_grid_study
 

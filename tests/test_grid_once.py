@@ -97,11 +97,13 @@ def grid_plan(request, tmp_path, tiny_config):
     optuna.delete_study(study_name=name, storage=url)
 
 
+@pytest.mark.slow
 def test_a_second_study_command_joining_a_running_grid_runs_each_point_once(grid_plan, data):
     run_side_by_side(grid_plan, data, first_begins_alone=True)
     assert_each_point_ran_once(grid_plan)
 
 
+@pytest.mark.slow
 def test_two_processes_that_both_enqueued_the_grid_run_each_point_once(grid_plan, data):
     study = open_study(grid_plan, data)
     for point in GRID.grid() * 2:  # as when two commands start at the same moment
@@ -123,6 +125,7 @@ def take_enqueued_trials(url, name, taken):
     taken.put(numbers)
 
 
+@pytest.mark.slow
 def test_two_processes_never_take_the_same_enqueued_trial(grid_plan, data):
     # Optuna takes an enqueued trial with SELECT ... FOR UPDATE, which SQLite ignores.
     study = open_study(grid_plan, data)
@@ -144,6 +147,7 @@ def test_two_processes_never_take_the_same_enqueued_trial(grid_plan, data):
     assert sorted(numbers) == list(range(ENQUEUED))
 
 
+@pytest.mark.slow
 def test_a_point_enqueued_twice_runs_once_in_one_process(tmp_path, tiny_config, data, monkeypatch):
     monkeypatch.setattr(study_module, "objective", quick_objective)
     plan = plan_for(tmp_path, tiny_config, "grid", GRID)
@@ -189,6 +193,7 @@ def add_stale_trial(study, point):
     )
 
 
+@pytest.mark.slow
 def test_a_point_that_keeps_killing_its_worker_is_done_after_its_retries(
     tmp_path, tiny_config, data, monkeypatch
 ):
@@ -219,6 +224,7 @@ def test_a_point_that_keeps_killing_its_worker_is_done_after_its_retries(
     assert enqueue_missing_grid_points(study, GRID) == 0
 
 
+@pytest.mark.slow
 def test_a_retried_stale_trial_is_no_duplicate_of_the_trial_it_retries(
     tmp_path, tiny_config, data, monkeypatch
 ):

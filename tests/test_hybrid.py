@@ -16,6 +16,7 @@ def hybrid_config(tiny_config):
     return tiny_config.replace("model", skip="linear")  # skip_ridge: auto
 
 
+@pytest.mark.slow
 def test_untrained_hybrid_is_the_tuned_linear_map_on_the_embedded_data():
     """Its weights reach 1e4 at the tiny ridges chosen there: the skip runs in float64."""
     config = RunConfig().replace("model", skip="linear", hidden_units=8)

@@ -94,6 +94,7 @@ def test_a_rung_promotes_the_best_third_rounded_up_ties_to_the_grid_order():
     assert ladder_state(ladder, 7, failed).finished  # no point left to promote
 
 
+@pytest.mark.slow
 def test_the_ladder_promotes_continues_and_reports_every_point(climbed, data):
     plan, study = climbed
     trials = study.get_trials(deepcopy=False)
@@ -123,6 +124,7 @@ def test_the_ladder_promotes_continues_and_reports_every_point(climbed, data):
     ]
 
 
+@pytest.mark.slow
 def test_a_continued_rung_trains_on_from_the_rung_before(climbed, data):
     """A point's loss after rung 1 is that of one uninterrupted training of 2 epochs, and not
     that of 1 epoch from scratch (what training the extra epoch alone would give)."""
@@ -134,6 +136,7 @@ def test_a_continued_rung_trains_on_from_the_rung_before(climbed, data):
     assert trial.value == one_run.best_val_loss != scratch.best_val_loss
 
 
+@pytest.mark.slow
 def test_the_ladder_does_not_depend_on_the_order_rung_0_ran_in(
     climbed, data, tmp_path, monkeypatch
 ):
@@ -147,6 +150,7 @@ def test_the_ladder_does_not_depend_on_the_order_rung_0_ran_in(
     assert outcome(study) == outcome(climbed[1])
 
 
+@pytest.mark.slow
 def test_a_killed_ladder_resumes_without_running_a_point_twice(
     climbed, data, tmp_path, monkeypatch
 ):

@@ -113,6 +113,7 @@ def test_no_run_path_is_joined_outside_the_paths_module():
     assert joined_run_paths(ROOT / "hpo_nowcast" / "paths.py")  # the check sees joins
 
 
+@pytest.mark.slow
 def test_evaluate_out_then_export_takes_the_calibrated_model_from_any_folder(
     tmp_path, monkeypatch, capsys
 ):

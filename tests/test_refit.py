@@ -19,6 +19,7 @@ def load(tmp_path) -> optuna.Study:
     return optuna.load_study(study_name=STUDY, storage=storage)
 
 
+@pytest.mark.slow
 def test_refit_trains_each_seed_once_and_resumes_after_a_kill(tmp_path, monkeypatch):
     run_tiny_grid_study(tmp_path, monkeypatch)
     study = load(tmp_path)
@@ -64,6 +65,7 @@ def test_refit_trains_each_seed_once_and_resumes_after_a_kill(tmp_path, monkeypa
         assert checkpoint.config.training.max_epochs == 12
 
 
+@pytest.mark.slow
 def test_evaluate_and_export_take_the_refit_model(tmp_path, monkeypatch, capsys):
     run_tiny_grid_study(tmp_path, monkeypatch)
     assert (

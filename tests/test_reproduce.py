@@ -68,6 +68,7 @@ def reproduced(tmp_path_factory):
     return tmp_path, plan, paths, result, refits
 
 
+@pytest.mark.slow
 def test_a_killed_reproduction_resumes_and_runs_no_grid_point_twice(reproduced):
     tmp_path, plan, paths, result, _ = reproduced
     import optuna
@@ -86,6 +87,7 @@ def test_a_killed_reproduction_resumes_and_runs_no_grid_point_twice(reproduced):
     assert result.grid.winner.sum() == 2
 
 
+@pytest.mark.slow
 def test_the_refit_trains_only_the_new_seeds_the_finalist_is_seed_0(reproduced):
     _, plan, _, result, refits = reproduced
     assert refits == [1, 1]  # seed 0 of each cell is its winning finalist, not trained again
@@ -97,6 +99,7 @@ def test_the_refit_trains_only_the_new_seeds_the_finalist_is_seed_0(reproduced):
         assert rows[rows.seed == 0].val_loss.iloc[0] == pytest.approx(finalist.val_loss)
 
 
+@pytest.mark.slow
 def test_the_reproduction_writes_table_2_figures_and_a_copy_for_committing(reproduced):
     tmp_path, plan, paths, result, _ = reproduced
     table2 = pd.read_csv(result.report.parent / "table2.csv", index_col=0)
@@ -119,6 +122,7 @@ def test_the_reproduction_writes_table_2_figures_and_a_copy_for_committing(repro
     assert "x the tuned linear map" in text and "summed over resumed calls" in text
 
 
+@pytest.mark.slow
 def test_a_finished_reproduction_runs_nothing_again(reproduced, monkeypatch):
     tmp_path, plan, paths, result, _ = reproduced
 

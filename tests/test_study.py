@@ -63,6 +63,7 @@ def test_a_default_study_name_tells_a_space_that_is_not_the_papers(
     assert grid.folder == tmp_path / "studies" / "runs" / "gru-grid-quick"
 
 
+@pytest.mark.slow
 def test_grid_runs_each_point_once_and_resumes_without_duplicates(tmp_path, tiny_config, data):
     definition = study_definition_from_dict(
         {
@@ -175,6 +176,7 @@ def test_a_changed_config_refuses_to_resume(tmp_path, tiny_config, data, runs):
         )
 
 
+@pytest.mark.slow
 def test_a_study_resumes_from_moved_records_and_with_another_thread_count(tmp_path):
     import dataclasses
     import shutil
@@ -273,6 +275,7 @@ def test_study_command_runs_and_resumes(tmp_path, monkeypatch, capsys):
     assert "missing.yaml: no such study file" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_two_workers_run_the_grid_once(tmp_path, tiny_config, data):
     definition = study_definition_from_dict(
         {
@@ -289,6 +292,7 @@ def test_two_workers_run_the_grid_once(tmp_path, tiny_config, data):
     assert all(t.state.name == "COMPLETE" for t in counted)
 
 
+@pytest.mark.slow
 def test_two_workers_reach_the_requested_number_of_sampled_trials(tmp_path, tiny_config, data):
     definition = study_definition_from_dict(
         {
@@ -303,6 +307,7 @@ def test_two_workers_reach_the_requested_number_of_sampled_trials(tmp_path, tiny
     assert len([t for t in study.trials if t.state.is_finished()]) == 4
 
 
+@pytest.mark.slow
 def test_an_interrupted_trial_runs_again_on_resume(tmp_path, tiny_config, data, monkeypatch):
     real_train = study_module.train
     calls = []
