@@ -8,6 +8,7 @@ owns it.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from types import SimpleNamespace
 
 from hpo_nowcast.config import ACCELERATORS, CELLS
@@ -333,4 +334,12 @@ def _deployment_commands(command, p: SimpleNamespace) -> None:
         command("dashboard", "serve optuna-dashboard on 127.0.0.1", p.paths_store),
         ("--study", "print the URL of this study's page"),
         ("--port", "(8080)", {"type": int, "default": 8080}),
+    )
+
+
+def options_from(cls, args: argparse.Namespace, **given):
+    """A ``cls`` (a dataclass of options) from the command's options of the same names."""
+    names = {f.name for f in dataclasses.fields(cls)} - set(given)
+    return cls(
+        **{n: getattr(args, n) for n in names if getattr(args, n, None) is not None}, **given
     )

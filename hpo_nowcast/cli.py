@@ -7,7 +7,6 @@ Every command is a function ``(args) -> int``. Problems with the user's input
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import sys
 import time
@@ -16,18 +15,10 @@ from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
 
-from hpo_nowcast.arguments import build_parser
+from hpo_nowcast.arguments import build_parser, options_from
 from hpo_nowcast.config import RunConfig, load_config
 from hpo_nowcast.errors import NowcastError
 from hpo_nowcast.paths import ARTIFACT_STORE, RunPaths, record, recorded, study_paths
-
-
-def _from_args(cls, args: argparse.Namespace, **given):
-    """A ``cls`` (a dataclass of options) from the command's options of the same names."""
-    names = {f.name for f in dataclasses.fields(cls)} - set(given)
-    return cls(
-        **{n: getattr(args, n) for n in names if getattr(args, n, None) is not None}, **given
-    )
 
 
 def _paths(args: argparse.Namespace) -> RunPaths:
@@ -103,9 +94,9 @@ def cmd_study(args: argparse.Namespace) -> int:
     plan = plan_study(
         config,
         args.cell,
-        args.sampler,
-        args.budget,
-        args.seed,
+        sampler=args.sampler,
+        budget=args.budget,
+        seed=args.seed,
         space=args.space,
         paths=paths,
         name=args.study_name,
@@ -122,7 +113,12 @@ def cmd_study(args: argparse.Namespace) -> int:
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)  # our log line per trial says it
     study = run_study(
-        plan, data, args.n_trials, args.timeout, progress=not args.no_progress, jobs=args.jobs
+        plan,
+        data,
+        n_trials=args.n_trials,
+        timeout=args.timeout,
+        progress=not args.no_progress,
+        jobs=args.jobs,
     )
     if paths.artifacts is not None:  # evaluate attaches its figures there
         record(study, ARTIFACT_STORE, paths.artifacts)
@@ -212,7 +208,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     chosen = (
         best_trials(study, args.top) if args.trial is None else [complete_trial(study, args.trial)]
     )
-    options = _from_args(EvaluationOptions, args)
+    options = options_from(EvaluationOptions, args)
     command = "hpo-nowcast " + " ".join(sys.argv[1:]) if sys.argv[1:] else "hpo-nowcast evaluate"
     result = evaluate_study(
         study=study,
@@ -361,7 +357,7 @@ def cmd_nowcast(args: argparse.Namespace) -> int:
     for existing in filter(None, (args.out, args.plot)):
         if Path(existing).exists() and not args.overwrite:
             raise NowcastError(f"{existing}: exists; choose another file or pass --overwrite")
-    options = _from_args(
+    options = options_from(
         ReplayOptions,
         args,
         adapt=not args.static_band,

@@ -88,7 +88,9 @@ class ComparisonPlan:
         self, config: RunConfig, paths: RunPaths | None = None
     ) -> list[tuple[str, str, int, StudyPlan]]:
         """(sampler, space, seed, plan) of every study, the grid first."""
-        grid = plan_study(config, self.cell, "grid", self.budget, 0, space=GRID, paths=paths)
+        grid = plan_study(
+            config, self.cell, sampler="grid", budget=self.budget, space=GRID, paths=paths
+        )
         plans = [("grid", "paper", 0, grid)]
         for sampler in self.samplers:
             for seed in self.seeds:
@@ -96,9 +98,9 @@ class ComparisonPlan:
                     plan = plan_study(
                         config,
                         self.cell,
-                        sampler,
-                        self.budget,
-                        seed,
+                        sampler=sampler,
+                        budget=self.budget,
+                        seed=seed,
                         space=SPACES[space],
                         paths=paths,
                         space_label="" if space == "paper" else space,
@@ -142,7 +144,7 @@ def run_comparison(
         else:
             announce(head)
             n_trials = None if sampler == "grid" else plan.n_trials
-            study = run_study(study_plan, data, n_trials, None, progress=progress)
+            study = run_study(study_plan, data, n_trials=n_trials, timeout=None, progress=progress)
             history = RunHistory.of(study, sampler, space, seed)
         histories.append(history)
     if not any(h.sampler == "grid" for h in histories):

@@ -284,7 +284,13 @@ def evaluate_model(
     try:
         forecasts = {
             part: monte_carlo_forecast(
-                model, data.part(part), data, samples, seed + i, indices[part], progress
+                model,
+                data.part(part),
+                data,
+                samples=samples,
+                seed=seed + i,
+                index=indices[part],
+                progress=progress,
             )
             for i, part in enumerate(("train", "validation", "test"))
         }

@@ -143,7 +143,13 @@ class ReproductionPlan:
         from hpo_nowcast.study import plan_study
 
         return plan_study(
-            self.config, cell, "grid", self.budget, 0, self.grid, paths, data_label=self.label
+            self.config,
+            cell,
+            sampler="grid",
+            budget=self.budget,
+            space=self.grid,
+            paths=paths,
+            data_label=self.label,
         )
 
     def steps(self) -> int:
@@ -287,7 +293,9 @@ def reproduce(
                 f"{cell}: study {study_plan.name}, trial {trial.number} {trial.params}; "
                 f"{record.seconds(cell):.0f} s in all"
             )
-    return write_reproduction(plan, record, storage, paths, folder, results)
+    return write_reproduction(
+        plan=plan, record=record, storage=storage, paths=paths, folder=folder, results=results
+    )
 
 
 def _grid(run: _Run, cell: str, study_plan) -> optuna.Study:
@@ -303,7 +311,9 @@ def _grid(run: _Run, cell: str, study_plan) -> optuna.Study:
     started = time.perf_counter()
     count = functools.partial(_done_steps, run.plan, study_plan, run.storage, run.record, cell)
     with _Watch(run.bar, count):
-        run_study(study_plan, run.data, None, None, progress=False, jobs=run.plan.jobs)
+        run_study(
+            study_plan, run.data, n_trials=None, timeout=None, progress=False, jobs=run.plan.jobs
+        )
     run.timed(cell, "grid", started)
     study = optuna.load_study(study_name=study_plan.name, storage=run.storage)
     if not ladder_progress(study, study_plan).finished:
@@ -463,7 +473,7 @@ def write_reproduction(
         plot_examples(forecasts, rate_hz, folder / "fig5-examples.png"),
     ]
     report = folder / "reproduce.md"
-    report.write_text(_markdown(plan, record, table2, versus, grid, refit))
+    report.write_text(_markdown(plan, record, table2=table2, versus=versus, grid=grid, refit=refit))
     files.append(report)
     copied = None
     if results is not None:

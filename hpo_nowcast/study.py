@@ -539,13 +539,24 @@ def run_study(
     # enqueues each again before we count what is left to run.
     optuna.storages.fail_stale_trials(study)
     if plan.budget.ladder is not None:
-        return _climb(study, plan, data, n_trials, timeout, progress, jobs)
+        return _climb(
+            study, plan, data, n_trials=n_trials, timeout=timeout, progress=progress, jobs=jobs
+        )
     count = trials_to_run(study, plan, n_trials)
     if count == 0:
         return study
     # None: until no grid point is waiting, as other processes may take some of them.
     limit = None if plan.sampler == "grid" and n_trials is None else count
-    return _run_trials(study, plan, data, count, limit, timeout, progress, jobs)
+    return _run_trials(
+        study,
+        plan,
+        data,
+        count=count,
+        limit=limit,
+        timeout=timeout,
+        progress=progress,
+        jobs=jobs,
+    )
 
 
 def _run_trials(
@@ -560,7 +571,7 @@ def _run_trials(
 ) -> optuna.Study:
     """Run ``limit`` trials (None: until no grid point waits) here or in ``jobs`` workers."""
     if jobs == 1:
-        _optimize(study, plan, data, limit, timeout, progress)
+        _optimize(study, plan, data, n_trials=limit, timeout=timeout, progress=progress)
         return study
     jobs = min(jobs, count)
     if limit is None:
@@ -628,7 +639,16 @@ def _climb(
             len(rung.waiting),
         )
         limit = None if n_trials is None else n_trials - ran
-        study = _run_trials(study, plan, data, waiting, limit, left, progress, jobs)
+        study = _run_trials(
+            study,
+            plan,
+            data,
+            count=waiting,
+            limit=limit,
+            timeout=left,
+            progress=progress,
+            jobs=jobs,
+        )
 
 
 def ladder_progress(study: optuna.Study, plan: StudyPlan) -> LadderState:
@@ -711,7 +731,7 @@ def _worker(
         sampler=make_sampler(plan.sampler, plan.definition.n_startup_trials, plan.seed + index),
         pruner=make_pruner(plan.definition.pruner if plan.sampler != "grid" else "none"),
     )
-    _optimize(study, plan, data, n_trials, timeout, progress=False)
+    _optimize(study, plan, data, n_trials=n_trials, timeout=timeout, progress=False)
 
 
 def exit_with_parent(every_s: float = 1.0) -> None:

@@ -305,12 +305,12 @@ def evaluate_study(
     report = write_study_report(
         study.study_name,
         evaluations,
-        report_paths.folder,
-        siblings,
-        command,
-        time.perf_counter() - started,
-        peak_mib,
-        reseed,
+        folder=report_paths.folder,
+        siblings=siblings,
+        command=command,
+        seconds=time.perf_counter() - started,
+        peak_mib=peak_mib,
+        reseed=reseed,
     )
     return StudyEvaluation(
         study=study.study_name,
