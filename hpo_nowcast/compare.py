@@ -49,7 +49,8 @@ class RunHistory:
         trials = [
             t
             for t in study.get_trials(deepcopy=False)
-            if t.state.is_finished() and "skipped" not in t.user_attrs  # grid duplicates
+            # not the grid's duplicates, nor a trial interrupted (it ran again, on resume)
+            if t.state.is_finished() and not {"skipped", "interrupted"} & set(t.user_attrs)
         ]
         trials.sort(key=lambda t: t.number)
         values = tuple(

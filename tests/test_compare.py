@@ -92,3 +92,18 @@ def test_compare_command_writes_table_runs_and_figure(tmp_path, monkeypatch, cap
     assert main([*args, "gp", "--n-trials", "2", "--report-only"]) == 0
     assert "gru-gp-quick: gp, paper space, seed 0: not run yet, left out" in capsys.readouterr().out
     assert "gp" not in set(pd.read_csv(folder / "comparison.csv")["sampler"])
+
+
+def test_a_history_leaves_out_skipped_and_interrupted_trials():
+    import optuna
+
+    study = optuna.create_study()
+    attrs = ({}, {"skipped": "a duplicate"}, {"interrupted": True}, {})
+    for value, user_attrs in zip((0.3, 0.1, 0.05, 0.2), attrs, strict=True):
+        study.add_trial(
+            optuna.trial.create_trial(
+                params={}, distributions={}, value=value, user_attrs=user_attrs
+            )
+        )
+    history = compare.RunHistory.of(study, "tpe", "paper", 0)
+    assert history.values == (0.3, 0.2)  # a skipped or interrupted trial is no result
