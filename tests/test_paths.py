@@ -141,8 +141,11 @@ def test_evaluate_out_then_export_takes_the_calibrated_model_from_any_folder(
     assert study.user_attrs[RUN_FOLDER] == str(runs / STUDY)
     assert study.user_attrs[REPORT] == str(out)
     assert study.user_attrs[CALIBRATED] == {"0": str(out / "trial-0" / "model.safetensors")}
+    capsys.readouterr()
     assert main(["refit", "--study", STUDY, "--budget", "quick", "--no-progress"]) == 0
     assert (runs / STUDY / "refit" / "refit.json").is_file()
+    printed = capsys.readouterr().out  # the printed form: the table and the model it hands over
+    assert "refit mean" in printed and "final model: refit model of trial" in printed
     write_runs(elsewhere / "records")
     config = write_records_config(elsewhere / "run.yaml", folder="records")
     assert main(["train", "--config", str(config), "--max-epochs", "1", "--no-progress"]) == 0

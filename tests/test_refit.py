@@ -8,7 +8,6 @@ from conftest import run_tiny_grid_study
 
 from hpo_nowcast import refit as refit_module
 from hpo_nowcast.checkpoint import load_checkpoint
-from hpo_nowcast.cli import main
 from hpo_nowcast.refit import REFIT_ATTRIBUTE, refit_record, refit_study
 
 STUDY = "gru-grid-quick-tiny-run"
@@ -66,24 +65,39 @@ def test_refit_trains_each_seed_once_and_resumes_after_a_kill(tmp_path, monkeypa
 
 
 @pytest.mark.slow
-def test_evaluate_and_export_take_the_refit_model(tmp_path, monkeypatch, capsys):
+def test_evaluate_and_export_take_the_refit_model(tmp_path, monkeypatch):
+    from hpo_nowcast.export import export_study_model
+    from hpo_nowcast.paths import RunPaths
+    from hpo_nowcast.study_evaluation import EvaluationOptions, evaluate_study, load_study
+
     run_tiny_grid_study(tmp_path, monkeypatch)
-    assert (
-        main(["refit", "--study", STUDY, "--seeds", "2", "--budget", "quick", "--no-progress"]) == 0
+    paths = RunPaths(tmp_path / "studies" / "runs")
+    study, storage = load_study(paths, STUDY)
+    result = refit_study(study, top=1, seeds=2, budget="quick", progress=False)
+    chosen = result.record.choose()
+    assert chosen.val_loss == min(r.val_loss for r in result.record.runs)
+    study, storage = load_study(paths, STUDY)
+    trial = next(t for t in study.trials if t.number == chosen.trial)
+    evaluation = evaluate_study(
+        study=study,
+        storage=storage,
+        paths=paths,
+        trials=[trial],
+        options=EvaluationOptions(samples=10),
+        progress=False,
+        announce=lambda line: None,
     )
-    printed = capsys.readouterr().out
-    assert "refit mean" in printed and "final model: refit model of trial" in printed
-    chosen = refit_record(load(tmp_path)).choose()
-    assert main(["evaluate", "--study", STUDY, "--samples", "10", "--no-progress"]) == 0
-    assert f"refit model of trial {chosen.trial}, seed {chosen.seed}" in capsys.readouterr().out
-    report = tmp_path / "studies" / "runs" / STUDY / "report" / f"trial-{chosen.trial}"
-    calibrated = load_checkpoint(report / "model.safetensors")
+    assert evaluation.sources[chosen.trial].startswith(
+        f"refit model of trial {chosen.trial}, seed {chosen.seed}"
+    )
+    calibrated = load_checkpoint(evaluation.calibrated[chosen.trial])
     assert calibrated.extra["source"] == chosen.checkpoint and calibrated.calibration
-    assert main(["export", "--study", STUDY, "--out", str(tmp_path / "m.safetensors")]) == 0
-    printed = capsys.readouterr().out
-    assert f"exporting trial {chosen.trial}: refit model" in printed and "note:" not in printed
-    assert load_checkpoint(tmp_path / "m.safetensors").calibration  # the evaluated refit model
-    other = 1 - chosen.seed
-    arguments = ["--seed", str(other), "--out", str(tmp_path / "other.safetensors")]
-    assert main(["export", "--study", STUDY, *arguments]) == 0
-    assert f"seed {other}" in capsys.readouterr().out  # not evaluated: no calibration, a note
+    exported = export_study_model(
+        study, paths, out=tmp_path / "m.safetensors", announce=lambda line: None
+    )
+    assert exported.trial == chosen.trial and exported.calibrated  # the evaluated refit model
+    assert exported.taken.startswith(f"refit model of trial {chosen.trial}")
+    other = export_study_model(
+        study, paths, seed=1 - chosen.seed, out=tmp_path / "o.safetensors", announce=print
+    )
+    assert f"seed {1 - chosen.seed}" in other.taken and not other.calibrated  # not evaluated
