@@ -247,9 +247,14 @@ def test_nowcast_command_and_its_bad_inputs(tmp_path, capsys):
     import pandas as pd
 
     printed = capsys.readouterr().out
-    assert "20 Hz" in printed  # the stream's rate, from the record's stamps
+    assert "20 Hz" in printed  # the printed form: the stream's rate, from the record's stamps
     delay = CausalResampler(20.0, 10.0, 1).delay_s
-    assert f"effective horizon {0.5 - delay:.3f} s" in printed  # 5 steps of 0.1 s, delayed
+    from hpo_nowcast.replay import ReplayOptions, replay_record
+
+    replay = replay_record(model, tmp_path / "run.csv", ReplayOptions(samples=8))
+    assert replay.record.rate_hz == pytest.approx(20.0)
+    assert replay.horizon_s == pytest.approx(0.5 - delay, abs=1e-6)  # 5 steps of 0.1 s, delayed
+    assert len(replay.forecasts) == 100 - 8 + 1
     frame = pd.read_csv(tmp_path / "out.csv")
     assert list(frame.columns[:4]) == ["issued_s", "origin_s", "time_s", "step"]
     np.testing.assert_allclose(frame["origin_s"], frame["issued_s"] - delay, atol=1e-5)
