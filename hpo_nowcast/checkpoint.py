@@ -93,7 +93,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         raise CheckpointError(
             f"{path}: not an hpo-nowcast checkpoint (not a safetensors file: {error})"
         ) from None
-    metadata = read_metadata(path, header.get(_KEY), FORMAT, VERSION, "checkpoint")
+    metadata = read_metadata(path, header.get(_KEY), FORMAT, version=VERSION, kind="checkpoint")
     if metadata.get("weights_sha256") != _digest(tensors):
         raise CheckpointError(
             f"{path}: the weights do not match their recorded digest (tampered or corrupted)"

@@ -77,7 +77,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     config = _run_config(args)
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     out = Path(args.out) if args.out else _paths(args).train(config.model.cell, stamp)
-    run = train_run(config, out, not args.no_plain, not args.no_progress, stamp=stamp)
+    run = train_run(config, out, not args.no_plain, progress=not args.no_progress, stamp=stamp)
     print("NRMSE (the paper's definition; dropout off):")
     print(format_table(run.table))
     print(f"checkpoint: {run.checkpoint}")

@@ -138,7 +138,7 @@ def run_comparison(
             except KeyError:
                 announce(f"{head}: not run yet, left out")
                 continue
-            history = RunHistory.of(study, sampler, space, seed)
+            history = RunHistory.of(study, sampler, space, seed=seed)
             expected = len(study_plan.definition.grid()) if sampler == "grid" else plan.n_trials
             if len(history.values) < expected:
                 announce(f"{head}: unfinished, {len(history.values)} of {expected} trials")
@@ -146,7 +146,7 @@ def run_comparison(
             announce(head)
             n_trials = None if sampler == "grid" else plan.n_trials
             study = run_study(study_plan, data, n_trials=n_trials, timeout=None, progress=progress)
-            history = RunHistory.of(study, sampler, space, seed)
+            history = RunHistory.of(study, sampler, space, seed=seed)
         histories.append(history)
     if not any(h.sampler == "grid" for h in histories):
         raise ConfigError("the grid study has not been run yet: run compare without --report-only")

@@ -179,7 +179,7 @@ def baseline_predictions(
 ) -> dict[str, np.ndarray | None]:
     """Persistence and the linear map on the same windows, in physical units."""
     x, _ = windows[index.tolist()]
-    held = persistence(x, data.inputs, data.targets, windows.decoder_steps)
+    held = persistence(x, data.inputs, data.targets, decoder_steps=windows.decoder_steps)
     return {
         "persistence": None if held is None else data.to_physical(held),
         "linear": data.to_physical(linear.predict(x)),
@@ -305,7 +305,7 @@ def evaluate_model(
     }
     linear = linear_baseline(data, linear_ridge)
     baselines = {
-        part: baseline_predictions(data, data.part(part), indices[part], linear)
+        part: baseline_predictions(data, data.part(part), indices[part], linear=linear)
         for part in ("train", "test")
     }
     x_test, _ = data.test.tensors()
@@ -322,9 +322,9 @@ def evaluate_model(
         calibration=fitted,
         observed_test=observed,
         adapted_test_std=adapted["test"],
-        scores=score_table(forecasts["test"], fitted, data.targets, adapted["test"]),
+        scores=score_table(forecasts["test"], fitted, data.targets, adapted=adapted["test"]),
         validation_scores=score_table(
-            forecasts["validation"], fitted, data.targets, adapted["validation"]
+            forecasts["validation"], fitted, data.targets, adapted=adapted["validation"]
         ),
         steps=step_table(forecasts["test"], data.targets, data.config.rate_hz),
         seconds=time.perf_counter() - started,

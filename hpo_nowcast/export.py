@@ -96,7 +96,9 @@ def export_model(
     metadata = export_metadata(checkpoint, provenance or {})
     if kind == "ckpt":
         extra = {**checkpoint.extra, "provenance": metadata["provenance"]}
-        return save_checkpoint(out, checkpoint.model, checkpoint.config, checkpoint.data, extra)
+        return save_checkpoint(
+            out, checkpoint.model, checkpoint.config, data=checkpoint.data, extra=extra
+        )
     program = MonteCarloProgram(checkpoint.model)
     example = example_inputs(checkpoint.model, samples=4)
     samples = torch.export.Dim("samples", min=2, max=65536)

@@ -135,7 +135,7 @@ class Seq2Seq(nn.Module):
         if masks is None and self.dropout_active:
             masks = self.draw_masks(x.shape[0], device=x.device)
         states, z_last = self._encode(x, masks)
-        return self._decode(states, z_last, self._linear(x), masks)
+        return self._decode(states, z_last, self._linear(x), masks=masks)
 
     def sample(
         self,
@@ -165,7 +165,7 @@ class Seq2Seq(nn.Module):
                 [_repeat_state(state, samples) for state in states],
                 z_last.repeat(samples, 1, 1),
                 None if linear is None else linear.repeat(samples, 1, 1),
-                masks,
+                masks=masks,
             )
         return out.view(samples, batch, self.decoder_steps, self.output_size)
 
@@ -180,7 +180,11 @@ class Seq2Seq(nn.Module):
         states, h = [], x
         for i, layer in enumerate(self.encoder):
             h, state = self._run(
-                layer, _masked(h, masks, f"encoder_input.{i}"), None, masks, f"encoder_state.{i}"
+                layer,
+                _masked(h, masks, f"encoder_input.{i}"),
+                None,
+                masks=masks,
+                state_mask_name=f"encoder_state.{i}",
             )
             states.append(state)
         return states, h[:, -1:, :]
@@ -198,13 +202,15 @@ class Seq2Seq(nn.Module):
             constant_input = self.constant_input_training or not self.training
             if i == 0 and constant_input and not (masks and "decoder_state.0" in masks):
                 # The input projection of z_T is computed once, not per step.
-                d = _constant_input_layer(layer, d[:, 0], linear, states[0], self.decoder_steps)
+                d = _constant_input_layer(
+                    layer, d[:, 0], linear, state=states[0], steps=self.decoder_steps
+                )
                 continue
             if i == 0:
                 d = d.expand(-1, self.decoder_steps, -1)
                 if linear is not None:
                     d = torch.cat([d, linear], dim=-1)  # (batch, T', hidden + K)
-            d, _ = self._run(layer, d, states[i], masks, f"decoder_state.{i}")
+            d, _ = self._run(layer, d, states[i], masks=masks, state_mask_name=f"decoder_state.{i}")
         out = self.head(_masked(d, masks, "output"))  # (batch, T', K)
         return out if linear is None else out + linear
 

@@ -251,8 +251,8 @@ def _refit_one(
         paths.refit_model(trial.number, seed),
         model,
         config,
-        data.describe(),
-        {
+        data=data.describe(),
+        extra={
             "study": study.study_name,
             "trial": trial.number,
             "refit_seed": seed,

@@ -259,7 +259,7 @@ class _Run:
         self.save()
 
     def show(self, cell: str, study_plan, what: str) -> None:
-        self.bar.n = _done_steps(self.plan, study_plan, self.storage, self.record, cell)
+        self.bar.n = _done_steps(self.plan, study_plan, self.storage, record=self.record, upto=cell)
         self.bar.set_description(f"reproduce {self.plan.horizon}: {cell} {what}")
 
 
@@ -286,7 +286,7 @@ def reproduce(
             record.cell(cell, study_plan.name)
             run.save()
             study = _grid(run, cell, study_plan)
-            _refit(run, cell, study_plan, study)
+            _refit(run, cell, study_plan, study=study)
             trial = _evaluate(run, cell, study_plan)
             run.show(cell, study_plan, "done")
             announce(

@@ -53,7 +53,7 @@ class CausalResampler:
         self.output_rate_hz = output_rate_hz
         self.channels = channels
         self.passthrough = abs(input_rate_hz / output_rate_hz - 1) <= RATE_TOLERANCE
-        self._sos = anti_aliasing_filter(input_rate_hz, output_rate_hz, order, cutoff)
+        self._sos = anti_aliasing_filter(input_rate_hz, output_rate_hz, order, cutoff=cutoff)
         self.delay_s = 0.0 if self.passthrough else filter_delay_s(self._sos, input_rate_hz)
         ratio = input_rate_hz / output_rate_hz
         # A ratio within rounding of an integer is that integer: plain decimation, no drift.

@@ -87,7 +87,7 @@ def read_metadata(
 
 
 def check_metadata(path: Path, raw: str | None) -> dict[str, Any]:
-    return read_metadata(path, raw, FORMAT, VERSION, "model")
+    return read_metadata(path, raw, FORMAT, version=VERSION, kind="model")
 
 
 def _load_onnx(path: Path, threads: int | None) -> ExportedModel:

@@ -81,7 +81,7 @@ def score_model(model_path: str | Path, records: DataConfig) -> ScoreResult:
     guesses = {
         "model": predict(checkpoint.model, windows),
         "linear": linear.predict(x),
-        "persistence": persistence(x, inputs, targets, windows.decoder_steps),
+        "persistence": persistence(x, inputs, targets, decoder_steps=windows.decoder_steps),
     }
     table = pd.DataFrame(
         {

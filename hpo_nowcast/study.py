@@ -205,7 +205,12 @@ def plan_study(
         raise ConfigError(f"{space}: not a grid definition (sampler: {definition.sampler})")
     definition = dataclasses.replace(definition, sampler=sampler)
     name = name or study_name(
-        cell, sampler, budget, seed, space_label or space_label_of(space), data_label
+        cell,
+        sampler,
+        budget,
+        seed=seed,
+        space=space_label or space_label_of(space),
+        data=data_label,
     )
     paths = paths or RunPaths.resolve()
     return StudyPlan(
@@ -326,7 +331,7 @@ def baseline_objectives(data: PreparedData, config: RunConfig) -> dict[str, Any]
     x, y = data.validation.tensors()
     linear = linear_baseline(data, config.baselines.linear_ridge)
     values: dict[str, Any] = {"linear": float(np.mean((linear.predict(x) - y.numpy()) ** 2))}
-    held = persistence(x, data.inputs, data.targets, data.validation.decoder_steps)
+    held = persistence(x, data.inputs, data.targets, decoder_steps=data.validation.decoder_steps)
     values["persistence"] = None if held is None else float(np.mean((held - y.numpy()) ** 2))
     values["linear_ridge"] = linear.describe()
     return values
@@ -447,7 +452,7 @@ def objective(trial: optuna.Trial, plan: StudyPlan, data: PreparedData) -> float
     rung = trial.user_attrs.get(RUNG)
     paused, final = None, True
     if rung is not None:
-        config, paused, final = _rung_start(trial, plan, config, rung)
+        config, paused, final = _rung_start(trial, plan, config, rung=rung)
     callbacks = []
     if plan.sampler != "grid" and plan.definition.pruner != "none":
         from optuna_integration import PyTorchLightningPruningCallback
@@ -486,8 +491,8 @@ def objective(trial: optuna.Trial, plan: StudyPlan, data: PreparedData) -> float
         path,
         result.model,
         config,
-        data.describe(),
-        {"study": plan.name, "trial": trial.number, "params": params},
+        data=data.describe(),
+        extra={"study": plan.name, "trial": trial.number, "params": params},
     )
     trial.set_user_attr("checkpoint", str(path))
     return result.best_val_loss
@@ -625,7 +630,7 @@ def _climb(
         if seen == (rung.number, len(rung.results)):  # the last pass moved nothing on
             return study
         seen = (rung.number, len(rung.results))
-        _enqueue_rung(study, plan, state, rung)
+        _enqueue_rung(study, plan, state, rung=rung)
         waiting = len(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.WAITING,)))
         if not waiting:
             _logger.info("ladder: rung %d's last points run elsewhere", rung.number)

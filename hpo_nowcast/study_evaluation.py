@@ -213,8 +213,8 @@ def _evaluate_trial(
         report_paths.calibrated(trial.number),
         checkpoint.model,
         checkpoint.config,
-        checkpoint.data,
-        extra,
+        data=checkpoint.data,
+        extra=extra,
     )
     record_calibrated(study, trial.number, calibrated)  # where export takes it from
     return evaluation, calibrated
@@ -231,7 +231,7 @@ def _attach(storage, store, trial: optuna.trial.FrozenTrial, path: Path) -> None
         with path.open("rb") as content:
             store.write(attached[path.name], content)
     else:
-        attach_to_trial(storage, trial, store, path)
+        attach_to_trial(storage, trial, store, path=path)
 
 
 def _summary(evaluation: TrialEvaluation, calibrated: Path) -> str:
@@ -294,7 +294,7 @@ def evaluate_study(
             progress=progress,
         )
         for path in evaluation.files:  # evaluating again replaces a file, attaches it once
-            _attach(storage, store, trial, path)
+            _attach(storage, store, trial, path=path)
         calibrated_models[trial.number] = calibrated
         announce(_summary(evaluation, calibrated))
         evaluations.append(evaluation)

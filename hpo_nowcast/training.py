@@ -352,7 +352,9 @@ def nrmse_table(
         x, y = windows.tensors()
         truth = data.to_physical(y.numpy())
         guesses = {name: predict(model, windows) for name, model in models.items()}
-        guesses["persistence"] = persistence(x, data.inputs, data.targets, windows.decoder_steps)
+        guesses["persistence"] = persistence(
+            x, data.inputs, data.targets, decoder_steps=windows.decoder_steps
+        )
         guesses["linear"] = linear.predict(x)
         for label, guess in guesses.items():
             columns.append((part, label))
@@ -457,7 +459,7 @@ def train_run(
         "created": stamp,
         "linear_baseline": table.attrs["linear"],
     }
-    save_checkpoint(checkpoint_path, result.model, config, data.describe(), extra)
+    save_checkpoint(checkpoint_path, result.model, config, data=data.describe(), extra=extra)
     table.to_csv(out / "nrmse.csv")
     (out / "nrmse.md").write_text(format_table(table) + "\n")
     return TrainRun(data, results, table, checkpoint_path)

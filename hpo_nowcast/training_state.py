@@ -86,7 +86,7 @@ def load_training_state(path: str | Path) -> TrainingState:
             tensors = {key: handle.get_tensor(key) for key in handle.keys()}
     except (SafetensorError, OSError, ValueError) as error:
         raise CheckpointError(f"{path}: not a training state ({error})") from None
-    metadata = read_metadata(path, header.get(_KEY), FORMAT, VERSION, "training state")
+    metadata = read_metadata(path, header.get(_KEY), FORMAT, version=VERSION, kind="training state")
     parts: dict[str, dict[str, torch.Tensor]] = {"weights": {}, "best": {}, "random": {}}
     moments: dict[int, dict[str, torch.Tensor]] = {}
     for key, tensor in tensors.items():

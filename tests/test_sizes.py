@@ -21,3 +21,22 @@ def test_no_function_outside_the_kernels_is_over_80_lines():
                 if lines > 80 and (path.name, node.name) not in KERNELS:
                     long.append(f"{path.name}:{node.name} ({lines} lines)")
     assert not long, long
+
+
+def test_calls_of_more_than_three_arguments_pass_them_by_keyword():
+    trees = {path.name: ast.parse(path.read_text()) for path in sorted(PACKAGE.glob("*.py"))}
+    functions = {
+        node.name
+        for tree in trees.values()
+        for node in ast.walk(tree)
+        if isinstance(node, ast.FunctionDef)
+    } - {"_add", "command"}  # the parser's option lists: one spec per argument
+    positional = [
+        f"{name}:{node.lineno}"
+        for name, tree in trees.items()
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Call)
+        and getattr(node.func, "id", getattr(node.func, "attr", None)) in functions
+        and len(node.args) > 3
+    ]
+    assert not positional, positional
