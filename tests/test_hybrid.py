@@ -80,30 +80,22 @@ def test_hybrid_checkpoint_rebuilds_the_model(runs, hybrid_config, tmp_path):
     np.testing.assert_allclose(predict(loaded.model, data.test), predict(model, data.test))
 
 
-def test_cli_trains_the_hybrid_next_to_the_plain_model(tmp_path, capsys):
+def test_training_the_hybrid_trains_the_plain_model_next_to_it(tmp_path, monkeypatch):
     from conftest import write_records_config, write_runs
 
-    from hpo_nowcast.cli import main
+    from hpo_nowcast.config import load_config
+    from hpo_nowcast.training import train_run
 
+    monkeypatch.chdir(tmp_path)
     write_runs(tmp_path / "runs")
-    config = write_records_config(tmp_path / "run.yaml")
-    code = main(
-        [
-            "train",
-            "--cell",
-            "gru",
-            "--skip",
-            "linear",
-            "--config",
-            str(config),
-            "--out",
-            str(tmp_path / "out"),
-            "--no-progress",
-        ]
-    )
-    out = capsys.readouterr().out
-    assert code == 0
-    header = next(line for line in out.splitlines() if line.startswith("| variable"))
-    for column in ("test GRU+linear", "test GRU", "test persistence", "test linear"):
-        assert column in header
-    assert load_checkpoint(tmp_path / "out" / "model.safetensors").config.model.skip == "linear"
+    config = load_config(write_records_config(tmp_path / "run.yaml"))
+    config = config.replace("model", skip="linear")
+    run = train_run(config, tmp_path / "out", progress=False, announce=lambda line: None)
+    assert list(run.results) == ["GRU+linear", "GRU"]  # the hybrid, then the plain model
+    assert [label for part, label in run.table.columns if part == "test"] == [
+        "GRU+linear",
+        "GRU",
+        "persistence",
+        "linear",
+    ]
+    assert load_checkpoint(run.checkpoint).config.model.skip == "linear"
