@@ -147,22 +147,29 @@ def plot_residual_stats(residuals: pd.DataFrame, evaluation: TrialEvaluation, pa
     return _save(plt, figure, path)
 
 
-def plot_residual_pdfs(evaluation: TrialEvaluation, path: Path, points: int = 20000) -> Path:
+def plot_kde(axis, residuals: np.ndarray, rng: np.random.Generator, points: int, label: str):
+    """The residuals' PDF by kernel density (at most ``points`` of them), between their 0.1 %
+    and 99.9 % quantiles; nothing where they are too few or all equal."""
     from scipy.stats import gaussian_kde
 
+    r = residuals.ravel()
+    r = r[np.isfinite(r)]
+    if len(r) < 2 or np.std(r) == 0:
+        return
+    sample = r if len(r) <= points else rng.choice(r, points, replace=False)
+    grid = np.linspace(np.quantile(r, 0.001), np.quantile(r, 0.999), 200)
+    axis.plot(grid, gaussian_kde(sample)(grid), label=label)
+
+
+def plot_residual_pdfs(evaluation: TrialEvaluation, path: Path, points: int = 20000) -> Path:
     plt = _pyplot()
     figure, axes = _grid(plt, len(evaluation.targets))
     rng = np.random.default_rng(0)
     for i, (axis, variable) in enumerate(zip(axes, evaluation.targets, strict=False)):
         for part in ("train", "test"):
             forecast = evaluation.forecasts[part]
-            r = normalized_residuals(forecast.truth, forecast.mean)[..., i].ravel()
-            r = r[np.isfinite(r)]
-            if len(r) < 2 or np.std(r) == 0:
-                continue
-            sample = r if len(r) <= points else rng.choice(r, points, replace=False)
-            grid = np.linspace(np.quantile(r, 0.001), np.quantile(r, 0.999), 200)
-            axis.plot(grid, gaussian_kde(sample)(grid), label=part)
+            residuals = normalized_residuals(forecast.truth, forecast.mean)[..., i]
+            plot_kde(axis, residuals, rng, points=points, label=part)
         axis.set_title(variable)
         axis.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8)

@@ -550,9 +550,7 @@ def plot_residual_stats(forecasts: dict, path: Path) -> Path:
 
 def plot_residual_pdfs(forecasts: dict, path: Path, points: int = 20000) -> Path:
     """Fig. 4: the test residuals' PDFs by kernel density, the cells together."""
-    from scipy.stats import gaussian_kde
-
-    from hpo_nowcast.report import _grid, _pyplot, _save
+    from hpo_nowcast.report import _grid, _pyplot, _save, plot_kde
 
     plt = _pyplot()
     variables = [str(v) for v in next(iter(forecasts.values()))["targets"]]
@@ -561,13 +559,9 @@ def plot_residual_pdfs(forecasts: dict, path: Path, points: int = 20000) -> Path
     for i, (axis, variable) in enumerate(zip(axes, variables, strict=False)):
         for cell, forecast in forecasts.items():
             truth, mean, _ = _test(forecast)
-            r = normalized_residuals(truth, mean)[..., i].ravel()
-            r = r[np.isfinite(r)]
-            if len(r) < 2 or np.std(r) == 0:
-                continue
-            sample = r if len(r) <= points else rng.choice(r, points, replace=False)
-            grid = np.linspace(np.quantile(r, 0.001), np.quantile(r, 0.999), 200)
-            axis.plot(grid, gaussian_kde(sample)(grid), label=cell)
+            plot_kde(
+                axis, normalized_residuals(truth, mean)[..., i], rng, points=points, label=cell
+            )
         axis.set_title(variable)
         axis.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8)
