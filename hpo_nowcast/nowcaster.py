@@ -16,11 +16,15 @@ one step of each of the last forecasts, and their misses widen or narrow the ban
 keeps holding 95 % of the truths when the sea differs from the validation data
 (``adapt=False`` keeps the static band; ``band_factor`` is the factor now).
 
-A NaN or infinite value or time stamp, or a time step that is not the stream's (above 1.5 or
-below 1 / 1.5 sample periods at ``rate_hz``, backwards or repeated), is a gap: it is reported
-(the ``gaps`` list and a warning), the window starts empty again, and no forecast is made until
-it has filled with new samples. A forecast never reaches across a gap. A block whose typical
-step says another rate than ``rate_hz`` is an error, not a gap: the stream was declared wrong.
+A NaN or infinite value or time stamp (a burst of them is one gap), or a time step that is not
+the stream's (backwards, repeated, under 0.5 or over 1.5 sample periods at ``rate_hz``), is a
+gap: it is reported (the ``gaps`` list and a warning), the window starts empty again, and no
+forecast is made until it has filled with new samples. A forecast never reaches across a gap.
+A missing sample is dropped; the sample after a bad step starts the new window. None of this
+depends on how the stream is cut into blocks: blocks of one sample, or of many, give the same
+gaps and the same forecasts as the whole stream in one block. A stream most of whose last
+``RATE_STEPS`` steps say another rate than ``rate_hz`` is an error, not a gap: it was declared
+at the wrong rate.
 
 Forecast times are true times: the raw instants forecast, the anti-aliasing filter's delay
 taken off (see :class:`Forecast`).
@@ -42,7 +46,13 @@ from hpo_nowcast.runtime import ExportedModel, load_model
 from hpo_nowcast.scaling import MinMaxScaler
 
 _logger = logging.getLogger(__name__)
-GAP_FACTOR = 1.5  # a time step above 1.5 sample periods, or below 1 / 1.5, is a gap
+SHORT_STEP = 0.5  # a time step under half a sample period is a gap
+LONG_STEP = 1.5  # and so is one over 1.5 sample periods
+#: The rate check: when more than half of the stream's last RATE_STEPS time steps are under
+#: 1 / RATE_FACTOR or over RATE_FACTOR sample periods (their median is off), the stream is not
+#: at ``rate_hz``. A history, not one block, so that the verdict does not depend on the blocks.
+RATE_STEPS = 32
+RATE_FACTOR = 1.5
 
 
 @dataclass(frozen=True)
@@ -80,7 +90,12 @@ class Forecast:
 
 @dataclass(frozen=True)
 class Gap:
-    """Where a stream broke, and why."""
+    """Where a stream broke, and why.
+
+    ``time_s`` is the stamp of the sample that broke it: the first of a burst of missing
+    values, the one after a bad step; for a missing stamp, the last stamp before it (NaN when
+    there was none).
+    """
 
     time_s: float
     reason: str
@@ -131,7 +146,11 @@ class Nowcaster:
         self._keep = 1.0 - float(mc["dropout"])
         self._rng = np.random.default_rng(seed)
         self.gaps: list[Gap] = []
-        self._clock: float | None = None  # time of the last sample pushed
+        self._clock: float | None = None  # the last finite stamp pushed
+        self._last_time: float | None = None  # the last kept sample's stamp; None after a drop
+        self._dropping = False  # within a burst of missing samples, already reported
+        self._steps: deque[float] = deque()  # the last RATE_STEPS time steps, for the rate
+        self._off_rate = {-1: 0, 0: 0, 1: 0}  # how many of them are short, fine, long
         # One resampler for the whole stream; rebuilt after a gap.
         CausalResampler(self.rate_hz, self.model_rate_hz, len(self.inputs))  # checks the rate
         self._reset(None)
@@ -154,7 +173,6 @@ class Nowcaster:
         self._window: deque[np.ndarray] = deque(maxlen=self.encoder_steps)
         self._segment_start = time_s  # time of the segment's first input sample
         self._segment_count = 0  # input samples in this segment
-        self._last_time: float | None = None
         self._emitted = 0  # model-rate samples of this segment
         # forecasts of this segment still within their horizon, newest last: (mean, std)
         self._pending: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.decoder_steps)
@@ -177,56 +195,82 @@ class Nowcaster:
         times_s = np.asarray(times_s, dtype=float)
         if times_s.shape != (len(values),):
             raise NowcastError(f"push: {len(values)} samples but {times_s.size} time stamps")
-        self._check_rate(times_s)
-        finite = times_s[np.isfinite(times_s)]
-        if len(finite):
-            self._clock = float(finite[-1])
         forecasts: list[Forecast] = []
-        start = 0
+        start = 0  # the first sample not yet fed
         for i in range(len(values)):
-            gap, missing = self._gap(values[i], times_s[i])
-            if gap is None:
-                self._last_time = times_s[i]
+            gap, kept = self._check(values[i], float(times_s[i]))
+            if gap is None and kept:
                 continue
             forecasts += self._feed(values[start:i], times_s[start:i])
-            self.gaps.append(gap)
-            _logger.warning(
-                "stream gap at %.3f s: %s; the window starts again", gap.time_s, gap.reason
-            )
-            self._reset(None)
-            # A missing value is dropped; after a jump in time the sample starts a new window.
-            start = i + 1 if missing else i
-            self._last_time = None if missing else times_s[i]
+            start = i if kept else i + 1
+            if gap is not None:
+                self.gaps.append(gap)
+                _logger.warning(
+                    "stream gap at %.3f s: %s; the window starts again", gap.time_s, gap.reason
+                )
+                self._reset(None)
         forecasts += self._feed(values[start:], times_s[start:])
         return forecasts
 
-    def _check_rate(self, times_s: np.ndarray) -> None:
-        """A block whose typical step is not the stream's: the stream's rate is wrong."""
-        steps = np.diff(times_s[np.isfinite(times_s)])
-        if len(steps) < 2:
-            return
-        typical = float(np.median(steps))
-        if not 1 / (GAP_FACTOR * self.rate_hz) <= typical <= GAP_FACTOR / self.rate_hz:
-            measured = f"{1 / typical:.4g} Hz" if typical > 0 else "no rate"
-            raise NowcastError(
-                f"push: the time stamps step {typical:.4g} s ({measured}), but the stream was "
-                f"declared at {self.rate_hz:.4g} Hz: pass its real rate as rate_hz"
-            )
+    def _check(self, row: np.ndarray, time_s: float) -> tuple[Gap | None, bool]:
+        """The gap this sample opens, if any, and whether it is kept.
 
-    def _gap(self, row: np.ndarray, time_s: float) -> tuple[Gap | None, bool]:
-        """A gap at this sample, if any, and whether the sample itself is missing."""
+        A missing value or stamp is dropped, and only the first of a burst is a gap (the
+        window is already empty for the rest); a sample after a bad step is kept and starts
+        the new window."""
         if not np.isfinite(time_s):
-            return Gap(float(self._clock or 0.0), f"time stamp {time_s}"), True
+            before = np.nan if self._clock is None else self._clock
+            return self._drop(Gap(before, f"time stamp {time_s}"))
+        if self._clock is not None:
+            self._check_rate(time_s - self._clock)
+        self._clock = time_s
         bad = [v for v, x in zip(self.inputs, row, strict=True) if not np.isfinite(x)]
         if bad:
-            return Gap(float(time_s), f"no finite value of {', '.join(bad)}"), True
-        if self._last_time is not None:
-            step = time_s - self._last_time
-            expected = 1 / self.rate_hz
-            if not expected / GAP_FACTOR <= step <= GAP_FACTOR * expected:
-                reason = f"time steps {step:+.3f} s (expected {expected:.3f} s)"
-                return Gap(float(time_s), reason), False
-        return None, False
+            return self._drop(Gap(time_s, f"no finite value of {', '.join(bad)}"))
+        last, self._last_time, self._dropping = self._last_time, time_s, False
+        reason = None if last is None else self._bad_step(time_s - last, last)
+        return (None if reason is None else Gap(time_s, reason)), True
+
+    def _drop(self, gap: Gap) -> tuple[Gap | None, bool]:
+        """A missing sample: the gap it opens, unless its burst has one already."""
+        first = not self._dropping
+        self._dropping, self._last_time = True, None
+        return (gap if first else None), False
+
+    def _bad_step(self, step: float, last: float) -> str | None:
+        """What is wrong with a time step from the stamp ``last``, if anything."""
+        period = 1 / self.rate_hz
+        if SHORT_STEP * period <= step <= LONG_STEP * period:
+            return None
+        if step < 0:
+            what = "backwards"
+        elif step == 0:
+            what = "a repeated stamp"
+        elif step < SHORT_STEP * period:
+            what = f"under {SHORT_STEP:g} of a period"
+        else:
+            what = f"over {LONG_STEP:g} periods"
+        return f"time steps {step:+.3f} s after {last:.3f} s (expected {period:.3f} s): {what}"
+
+    def _check_rate(self, step: float) -> None:
+        """Most of the stream's last steps are not its rate's: it was declared wrong."""
+        self._steps.append(step)
+        self._off_rate[self._rate_side(step)] += 1
+        if len(self._steps) > RATE_STEPS:
+            self._off_rate[self._rate_side(self._steps.popleft())] -= 1
+        if max(self._off_rate[-1], self._off_rate[1]) <= RATE_STEPS // 2:
+            return
+        typical = float(np.median(self._steps))
+        measured = f"{1 / typical:.4g} Hz" if typical > 0 else "no rate"
+        raise NowcastError(
+            f"push: the time stamps step {typical:.4g} s ({measured}), but the stream was "
+            f"declared at {self.rate_hz:.4g} Hz: pass its real rate as rate_hz"
+        )
+
+    def _rate_side(self, step: float) -> int:
+        """-1 for a step too short for the stream's rate, 1 too long, 0 for one that fits."""
+        period = 1 / self.rate_hz
+        return -1 if step < period / RATE_FACTOR else 1 if step > RATE_FACTOR * period else 0
 
     def _feed(self, values: np.ndarray, times_s: np.ndarray) -> list[Forecast]:
         if len(values) == 0:
