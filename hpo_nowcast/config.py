@@ -25,6 +25,10 @@ Cell = Literal["rnn", "gru", "lstm"]
 CELLS: tuple[str, ...] = typing.get_args(Cell)
 Accelerator = Literal["cpu", "gpu", "auto"]
 ACCELERATORS: tuple[str, ...] = typing.get_args(Accelerator)
+#: How a record's time column is written: seconds, or ISO 8601 clock strings
+#: ("2024-05-01T12:00:00.125", "12:00:00.125"), converted to seconds from the first.
+TimeFormat = Literal["seconds", "iso"]
+TIME_FORMATS: tuple[str, ...] = typing.get_args(TimeFormat)
 #: A linear map's ridge: a number fixes it; "auto" chooses it on validation, per target
 #: variable, over 0 and 1e-16 to 1e-1 (``baselines.RIDGE_PATH``).
 Ridge = float | Literal["auto"]
@@ -36,9 +40,18 @@ class RecordsConfig:
 
     files: tuple[str, ...] = ()  # one CSV or Parquet file per run; relative to the config file
     folder: str | None = None  # or every *.csv / *.parquet in this folder, sorted by name
-    time_column: str | None = "time"  # seconds; None when the file has no time column
+    time_column: str | None = "time"  # None when the file has no time column
     sample_rate_hz: float | None = None  # the declared rate of files without a time column
     columns: dict[str, str] = field(default_factory=dict)  # file column -> variable name
+    # A CSV's dialect. None detects the delimiter from the header (',', tab, '|'); a semicolon
+    # must be declared, since such files come from decimal-comma locales (docs/data.md).
+    delimiter: str | None = None
+    decimal: str | None = None  # "." or ","; None: "," where cells have it and none a point
+    skip_rows: int = 0  # rows under the header that hold no data (units, descriptions)
+    time_format: TimeFormat = "seconds"  # iso: ISO 8601 clock strings, seconds from the first
+    # variable -> [low, high]: a value outside is refused. Nothing is flagged automatically:
+    # a wet probe's spikes are data.
+    limits: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.files and self.folder is None:
@@ -47,6 +60,21 @@ class RecordsConfig:
             raise ConfigError("data.records: give either 'files' or 'folder', not both")
         if self.sample_rate_hz is not None and self.sample_rate_hz <= 0:
             raise ConfigError("data.records.sample_rate_hz: must be positive")
+        delimiter = self.delimiter
+        if delimiter is not None and (len(delimiter) != 1 or delimiter in '"\r\n.+-0123456789'):
+            raise ConfigError(
+                f"data.records.delimiter: one character such as ',' ';' '|' or a tab "
+                f'("\\t" in double quotes), got {delimiter!r}'
+            )
+        if self.decimal not in (None, ".", ","):
+            raise ConfigError(f"data.records.decimal: '.' or ',', got {self.decimal!r}")
+        if self.skip_rows < 0:
+            raise ConfigError("data.records.skip_rows: must be non-negative")
+        if self.time_format == "iso" and self.time_column is None:
+            raise ConfigError("data.records.time_format: iso needs a time_column")
+        for name, (low, high) in self.limits.items():
+            if not low < high:
+                raise ConfigError(f"data.records.limits.{name}: [low, high] with low < high")
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,10 @@ class ReplayOptions:
     adapt: bool = True  # the band adapts online where the stream carries the targets
     time_column: str | None = "time"  # None: rows are evenly spaced at sample_rate_hz
     sample_rate_hz: float | None = None
+    delimiter: str | None = None  # the CSV dialect, as in data.records (None: detected)
+    decimal: str | None = None
+    skip_rows: int = 0
+    time_format: str = "seconds"
 
 
 @dataclass
@@ -84,7 +88,13 @@ def replay_record(
     path = Path(path)
     loaded = Nowcaster.load(model, samples=options.samples, seed=options.seed, threads=1)
     records = RecordsConfig(
-        files=(str(path),), time_column=options.time_column, sample_rate_hz=options.sample_rate_hz
+        files=(str(path),),
+        time_column=options.time_column,
+        sample_rate_hz=options.sample_rate_hz,
+        delimiter=options.delimiter,
+        decimal=options.decimal,
+        skip_rows=options.skip_rows,
+        time_format=options.time_format,
     )
     if not path.is_file():
         raise NowcastError(f"{path}: no such input file")
