@@ -11,7 +11,7 @@ import argparse
 import dataclasses
 from types import SimpleNamespace
 
-from hpo_nowcast.config import ACCELERATORS, CELLS
+from hpo_nowcast.config import ACCELERATORS, CELLS, TIME_FORMATS
 from hpo_nowcast.paths import DEFAULT_RUNS, PRECEDENCE, RESULTS, RUNS_VARIABLE, STORAGE_FILE
 
 RIDGE_HELP = (
@@ -30,6 +30,14 @@ def ridge(text: str) -> float | str:
     if value < 0:
         raise argparse.ArgumentTypeError("a ridge is non-negative")
     return value
+
+
+def delimiter(text: str) -> str:
+    """A CSV delimiter as typed on a command line: one character, or 'tab' (or '\\t')."""
+    text = {"tab": "\t", "\\t": "\t"}.get(text, text)
+    if len(text) != 1:
+        raise argparse.ArgumentTypeError(f"one character or 'tab', not {text!r}")
+    return text
 
 
 def _options(*specs: tuple) -> argparse.ArgumentParser:
@@ -113,7 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _training_commands(command, p: SimpleNamespace) -> None:
     """train, study and compare."""
-    from hpo_nowcast.compare import SPACES
+    from hpo_nowcast.compare import COMPARED, SPACES
     from hpo_nowcast.search import BUDGETS, SAMPLERS
 
     _add(
@@ -146,7 +154,7 @@ def _training_commands(command, p: SimpleNamespace) -> None:
         ("--cell", "recurrent cell (gru)", {"choices": CELLS, "default": "gru"}),
         (
             "--sampler",
-            "tpe (default), gp, random or grid",
+            "tpe (default), gp, random, nsga2 or grid",
             {"choices": SAMPLERS, "default": "tpe"},
         ),
         ("--n-trials", "sampled trials (default 24; grid: all)", {"type": int}),
@@ -155,7 +163,8 @@ def _training_commands(command, p: SimpleNamespace) -> None:
         p.config,
         (
             "--space",
-            "a packaged study definition by name (paper-grid, paper-space, wide-space) "
+            "a packaged study definition by name (paper-grid, paper-space, wide-space, "
+            "wide-latency: two objectives) "
             "or a YAML file (default: paper-grid for the grid, else paper-space)",
         ),
         (
@@ -165,6 +174,7 @@ def _training_commands(command, p: SimpleNamespace) -> None:
         ),
         ("--seed", "the study's training and sampler seed (0)", {"type": int, "default": 0}),
         ("--jobs", "worker processes of one torch thread each (1)", {"type": int, "default": 1}),
+        ("--max-latency-ms", "two objectives: prune trials slower, untrained", {"type": float}),
     )
     _add(
         command("compare", "the grid against seeded TPE, GP and random studies", p.paths, p.trains),
@@ -174,7 +184,7 @@ def _training_commands(command, p: SimpleNamespace) -> None:
         (
             "--samplers",
             "Bayesian and random samplers",
-            {"nargs": "+", "choices": SAMPLERS[1:], "default": list(SAMPLERS[1:])},
+            {"nargs": "+", "choices": COMPARED, "default": list(COMPARED)},
         ),
         (
             "--spaces",
@@ -201,7 +211,11 @@ def _model_commands(command, p: SimpleNamespace) -> None:
             p.trains,
             p.a_study,
         ),
-        ("--top", "evaluate the best K trials (1)", {"type": int, "default": 1}),
+        (
+            "--top",
+            "evaluate the best K trials (1; two objectives: the front's, by loss)",
+            {"type": int, "default": 1},
+        ),
         ("--trial", "evaluate this trial instead", {"type": int}),
         (
             "--refit-seed",
@@ -233,7 +247,11 @@ def _model_commands(command, p: SimpleNamespace) -> None:
             p.trains,
             p.a_study,
         ),
-        ("--top", "the best K configurations (1)", {"type": int, "default": 1}),
+        (
+            "--top",
+            "the best K configurations (1; two objectives: the front's, by loss)",
+            {"type": int, "default": 1},
+        ),
         ("--seeds", "seeds 0 .. S-1 of each (1)", {"type": int, "default": 1}),
         (
             "--budget",
@@ -308,6 +326,12 @@ def _deployment_commands(command, p: SimpleNamespace) -> None:
         ),
         ("--out", "file to write (default: the study's exports/trial-N.<format>)"),
         ("--overwrite", "replace an existing file", {"action": "store_true"}),
+        (
+            "--max-latency-ms",
+            "two objectives: the most accurate trial on the front whose nowcast, measured "
+            "here now, takes at most this",
+            {"type": float},
+        ),
     )
     _add(
         command(
@@ -328,6 +352,10 @@ def _deployment_commands(command, p: SimpleNamespace) -> None:
         ("--time-column", "the time column (time)", {"default": "time"}),
         ("--no-time-column", "rows evenly spaced at --sample-rate-hz", {"action": "store_true"}),
         ("--sample-rate-hz", "rate of a file without time", {"type": float}),
+        ("--delimiter", "CSV delimiter or 'tab' (detected, except ';')", {"type": delimiter}),
+        ("--decimal", "decimal character (detected)", {"choices": (".", ",")}),
+        ("--skip-rows", "rows under the header to skip, such as units (0)", {"type": int}),
+        ("--time-format", "time as seconds or ISO clock strings", {"choices": TIME_FORMATS}),
         ("--overwrite", "replace existing outputs", {"action": "store_true"}),
     )
     _add(

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from hpo_nowcast.arguments import build_parser, options_from
 from hpo_nowcast.config import RunConfig, load_config
-from hpo_nowcast.errors import NowcastError
+from hpo_nowcast.errors import NowcastError, storage_lost
 from hpo_nowcast.paths import ARTIFACT_STORE, RunPaths, record, recorded, study_paths
 
 
@@ -102,6 +102,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         name=args.study_name,
         # a study of other data is another study: its config names it
         data_label=Path(args.config).stem if args.config else "",
+        max_latency_ms=args.max_latency_ms,
     )
     storage = plan.storage_url
     print(
@@ -126,9 +127,8 @@ def cmd_study(args: argparse.Namespace) -> int:
     if len(summary.table):
         blank = summary.table.astype(object).where(summary.table.notna(), None)
         print(blank.to_markdown(index=False, floatfmt=".5g", missingval=""))
-    if summary.best is not None:
-        best = summary.best
-        print(f"best trial {best.number}: validation loss {best.value:.5f}, {best.params}")
+    for line in summary.describe(plan.paths, paths.artifact_store):
+        print(line)
     if summary.baselines:
         linear, held = summary.baselines["linear"], summary.baselines["persistence"]
         print(
@@ -338,6 +338,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         out=Path(args.out) if args.out else None,
         kind=args.format,
         overwrite=args.overwrite,
+        max_latency_ms=args.max_latency_ms,
     )
     path = result.path
     print(
@@ -436,6 +437,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("hpo-nowcast: interrupted; run the same command again to resume", file=sys.stderr)
         return 130
+    except Exception as error:  # a storage server gone in mid-run: one line, not SQL
+        if (line := storage_lost(error)) is None:
+            raise
+        print(f"hpo-nowcast: error: {line}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -32,6 +32,9 @@ GRID = "paper-grid"
 NOT_REACHED = "not reached"
 
 
+COMPARED = ("tpe", "gp", "random")  # the one-objective samplers that race the grid
+
+
 @dataclass(frozen=True)
 class RunHistory:
     """One study of a comparison, reduced to what the table and the plot need."""
@@ -54,7 +57,7 @@ class RunHistory:
         ]
         trials.sort(key=lambda t: t.number)
         values = tuple(
-            t.value if t.state == optuna.trial.TrialState.COMPLETE else math.nan for t in trials
+            t.values[0] if t.state == optuna.trial.TrialState.COMPLETE else math.nan for t in trials
         )
         cpu = sum(float(t.user_attrs.get("cpu_seconds", 0.0)) for t in trials)
         linear = study.user_attrs.get("baselines", {}).get("linear")
@@ -81,7 +84,7 @@ class ComparisonPlan:
     cell: str
     budget: str = "quick"
     seeds: tuple[int, ...] = (0, 1, 2)
-    samplers: tuple[str, ...] = ("tpe", "gp", "random")
+    samplers: tuple[str, ...] = COMPARED
     spaces: tuple[str, ...] = ("paper", "wide")
     n_trials: int = 24
 

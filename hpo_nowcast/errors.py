@@ -19,3 +19,12 @@ class RecordError(NowcastError):
 
 class CheckpointError(NowcastError):
     """A checkpoint file that is missing, foreign, tampered with or of an unknown version."""
+
+
+def storage_lost(error: BaseException) -> str | None:
+    """The one line for a study storage lost in mid-run (a database server restarted or
+    gone: SQLAlchemy's OperationalError); None for any other error."""
+    if type(error).__name__ != "OperationalError" or "sqlalchemy" not in type(error).__module__:
+        return None
+    first = str(getattr(error, "orig", error)).splitlines()[0]
+    return f"lost the study storage ({first}); run the same command again to resume"

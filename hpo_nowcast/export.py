@@ -242,16 +242,24 @@ def export_study_model(
     kind: str | None = None,
     overwrite: bool = False,
     announce=print,
+    max_latency_ms: float | None = None,
 ) -> StudyExport:
     """``hpo-nowcast export``: the study's final model (the best refit configuration's best
     seed, else the best trial), or the given ``trial`` and ``seed``, as one self-describing
     file of format ``kind`` (default: ``out``'s suffix, else our checkpoint); calibrated where
-    ``evaluate`` calibrated exactly that model. Default ``out``: the study's ``exports/``."""
+    ``evaluate`` calibrated exactly that model. Default ``out``: the study's ``exports/``.
+    ``max_latency_ms``: the most accurate trial on the study's front whose nowcast, measured
+    here and now, is within it (:func:`pick_for_latency`)."""
     from hpo_nowcast.errors import NowcastError
     from hpo_nowcast.paths import calibrated_model, study_paths
     from hpo_nowcast.study_evaluation import final_trial, model_source
 
-    chosen = final_trial(study, trial)
+    if max_latency_ms is not None:
+        if trial is not None:
+            raise NowcastError("give --trial or --max-latency-ms, not both")
+        chosen = pick_for_latency(study, max_latency_ms, announce=announce)
+    else:
+        chosen = final_trial(study, trial)
     source_path, taken = model_source(study, chosen, seed)
     if out is None:
         out = study_paths(study, paths).export(chosen.number, FORMATS[kind or "ckpt"], seed)
@@ -277,10 +285,45 @@ def export_study_model(
         "study": study.study_name,
         "trial": chosen.number,
         "params": chosen.params,
-        "val_loss": chosen.value,
+        "val_loss": chosen.values[0],
         "source": str(source),
         "storage": paths.storage_url,
     }
     path = export_model(checkpoint, out, provenance)
     load_model(path)  # it loads on its own
     return StudyExport(path, chosen.number, chosen.params, taken, bool(checkpoint.calibration))
+
+
+def pick_for_latency(study, max_latency_ms: float, announce=print):
+    """The most accurate trial on ``study``'s front whose model (its refit model where there
+    is one) runs one nowcast within ``max_latency_ms``, measured on this machine now with
+    the runtime the nowcaster uses (:func:`hpo_nowcast.latency.measure_latency`)."""
+    from hpo_nowcast.errors import NowcastError
+    from hpo_nowcast.front import CLEARLY_OVER, pareto_front, within_budget
+    from hpo_nowcast.latency import measure_latency
+    from hpo_nowcast.study_evaluation import model_source
+
+    def measure(candidate) -> float:
+        model = load_checkpoint(model_source(study, candidate)[0]).model
+        timing = measure_latency(model)
+        announce(
+            f"trial {candidate.number}: measured {timing.median_ms:.2f} ms median, "
+            f"{timing.p99_ms:.2f} ms p99 ({timing.runtime}, one thread, {timing.repeats} runs)"
+        )
+        return timing.median_ms
+
+    front = pareto_front(study)
+    if not front:
+        raise NowcastError(f"study '{study.study_name}' has no complete trial yet")
+    chosen, tried = within_budget(front, measure, max_latency_ms)
+    if chosen is None:
+        shown = ", ".join(
+            f"{n}: " + (f"{ms:.2f} ms" if ms is not None else f"over {CLEARLY_OVER:g}x, unmeasured")
+            for n, ms in tried
+        )
+        raise NowcastError(
+            f"no trial on the front of '{study.study_name}' runs within {max_latency_ms:g} ms "
+            f"here ({shown})"
+        )
+    announce(f"took trial {chosen.number}: the most accurate within {max_latency_ms:g} ms")
+    return chosen

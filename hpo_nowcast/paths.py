@@ -46,6 +46,7 @@ RUNS_VARIABLE = "HPO_NOWCAST_RUNS"
 DEFAULT_RUNS = Path("studies", "runs")
 STORAGE_FILE = "studies.db"
 ARTIFACTS = "artifacts"
+COST_MODEL_FILE = "latency-cost-model.json"  # this machine's nowcast latency cost model
 
 # Study user attributes: where a command wrote what a later command reads.
 RUN_FOLDER = "run_folder"  # by study
@@ -107,6 +108,15 @@ class StudyPaths:
         return self.folder / "rungs" / f"trial-{trial}.safetensors"
 
     @property
+    def front_table(self) -> Path:
+        """A two-objective study's Pareto front, one row per trial (front.front_table)."""
+        return self.folder / "front.csv"
+
+    @property
+    def front_figure(self) -> Path:
+        return self.folder / "front.png"
+
+    @property
     def refit(self) -> Path:
         return self.folder / "refit"
 
@@ -158,7 +168,11 @@ class RunPaths:
             self.root.mkdir(parents=True, exist_ok=True)
             # WAL is a property of the file: set it once
             with contextlib.closing(sqlite3.connect(self.root / STORAGE_FILE)) as connection:
-                connection.execute("PRAGMA journal_mode=WAL")
+                try:
+                    connection.execute("PRAGMA journal_mode=WAL")
+                except sqlite3.DatabaseError as error:  # truncated, or not a database at all
+                    message = f"storage {self.storage_url}: cannot open ({error})"
+                    raise NowcastError(message) from None
         return self.storage_url
 
     def existing_storage(self) -> str:
@@ -169,6 +183,11 @@ class RunPaths:
                 f"no storage {file} (run hpo-nowcast study first, or give --runs or --storage)"
             )
         return self.storage_url
+
+    @property
+    def cost_model(self) -> Path:
+        """This machine's latency cost model (:mod:`hpo_nowcast.latency`), fitted once."""
+        return self.root / COST_MODEL_FILE
 
     @property
     def artifact_store(self) -> Path:

@@ -140,11 +140,16 @@ def refit_record(study: optuna.Study) -> RefitRecord | None:
 
 
 def best_trials(study: optuna.Study, top: int) -> list[optuna.trial.FrozenTrial]:
-    """The ``top`` complete trials with the lowest validation loss."""
+    """The ``top`` complete trials with the lowest validation loss; with two objectives, the
+    first ``top`` of the Pareto front by loss (a trial off the front is beaten on both)."""
+    from hpo_nowcast.front import is_multi_objective, loss, pareto_front
+
     complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
     if not complete:
         raise NowcastError(f"study '{study.study_name}' has no complete trial yet")
-    return sorted(complete, key=lambda t: t.value)[:top]
+    if is_multi_objective(study):
+        return pareto_front(study)[:top]
+    return sorted(complete, key=loss)[:top]
 
 
 def trial_config(trial: optuna.trial.FrozenTrial) -> RunConfig:
@@ -166,8 +171,9 @@ def refit_study(
     progress: bool = True,
     paths: StudyPaths | None = None,
     accelerator: str | None = None,
+    trials: list[optuna.trial.FrozenTrial] | None = None,
 ) -> RefitResult:
-    """Retrain the best ``top`` configurations at ``budget`` (a name of
+    """Retrain the best ``top`` configurations (or the given ``trials``) at ``budget`` (a name of
     :data:`~hpo_nowcast.search.BUDGETS`, or a budget) with seeds 0 .. ``seeds`` - 1.
 
     Resumable: seeds already in the record are not trained again. ``paths``: the study's
@@ -185,7 +191,7 @@ def refit_study(
             "start over"
         )
     study.set_user_attr(REFIT_ATTRIBUTE, str(path))
-    chosen = best_trials(study, top)
+    chosen = trials or best_trials(study, top)
     configs = {t.number: budget.apply(trial_config(t)) for t in chosen}
     pending = [(t, s) for t in configs for s in range(seeds) if not record.done(t, s)]
     prepared: dict[str, PreparedData] = {}
@@ -240,7 +246,7 @@ def _refit_one(
     if trained_as(trial, config):  # the trial's own training is this very run
         bar.set_description(f"refit trial {trial.number} seed {seed}: the trial's own model")
         model = load_checkpoint(Path(trial.user_attrs["checkpoint"])).model
-        val_loss, epochs = float(trial.value), int(trial.user_attrs.get("epochs", 0))
+        val_loss, epochs = float(trial.values[0]), int(trial.user_attrs.get("epochs", 0))
         seconds = float(trial.user_attrs.get("train_seconds", 0.0))
     else:
         result = train(config, data, progress=False, callbacks=[_EpochPostfix(bar)])
@@ -279,7 +285,7 @@ def trained_as(trial: optuna.trial.FrozenTrial, config: RunConfig) -> bool:
     data, model, budget and seed; threads and accelerator aside): a ladder's finalist trains
     to the paper's early stopping, so its refit with the study's seed is the trial itself."""
     path = Path(trial.user_attrs.get("checkpoint", ""))
-    if not path.is_file() or trial.value is None:
+    if not path.is_file() or not trial.values:
         return False
 
     def what(c: RunConfig) -> dict:

@@ -30,8 +30,11 @@ PARAMETERS = {
     "learning_rate": "training",
 }
 INTEGER_PARAMETERS = {"num_layers", "hidden_units"}
-Sampler = Literal["grid", "tpe", "gp", "random"]
-SAMPLERS: tuple[str, ...] = ("grid", "tpe", "gp", "random")
+Sampler = Literal["grid", "tpe", "gp", "random", "nsga2"]
+SAMPLERS: tuple[str, ...] = ("grid", "tpe", "gp", "random", "nsga2")
+#: What a study may minimize: the validation loss, and the on-board latency of one nowcast
+#: (:mod:`hpo_nowcast.latency`); the loss always comes first.
+OBJECTIVES: tuple[tuple[str, ...], ...] = (("val_loss",), ("val_loss", "latency"))
 
 
 @dataclass(frozen=True)
@@ -155,7 +158,12 @@ class StudyDefinition:
     sampler: Sampler = "tpe"
     n_startup_trials: int = 8  # random trials before TPE or GP model the objective
     pruner: Literal["none", "median", "hyperband"] = "median"
-    keep_best: int = 3  # checkpoints kept per study; the rest are deleted
+    keep_best: int = 3  # checkpoints kept per study (two objectives: the front's); the rest go
+    objectives: tuple[str, ...] = ("val_loss",)  # or (val_loss, latency): both minimized
+
+    @property
+    def multi_objective(self) -> bool:
+        return len(self.objectives) > 1
 
     def grid(self) -> list[dict[str, Any]]:
         """Every point of a grid space, in a fixed order."""
@@ -239,18 +247,44 @@ def study_definition_from_dict(raw: dict[str, Any]) -> StudyDefinition:
             raise ConfigError("space.dropout.low: must be above 0 (the MC band needs dropout)")
         dimensions.append(Dimension(name, low=low, high=high, log=bool(spec.get("log", False))))
     values = {k: v for k, v in raw.items() if k != "space"}
+    if "objectives" in values:
+        values["objectives"] = _objectives(values["objectives"])
     definition = StudyDefinition(space=tuple(dimensions), **values)
     if definition.sampler not in SAMPLERS:
         raise ConfigError(f"sampler: {definition.sampler!r} is not one of {', '.join(SAMPLERS)}")
     if definition.pruner not in ("none", "median", "hyperband"):
         raise ConfigError(f"pruner: {definition.pruner!r} is not one of none, median, hyperband")
+    if definition.multi_objective and definition.pruner != "none":
+        raise ConfigError(
+            "pruner: none with two objectives (Optuna prunes by one intermediate value; a "
+            "trial over the latency limit is pruned before it trains, see --max-latency-ms)"
+        )
+    if definition.multi_objective and definition.sampler in ("grid", "gp"):
+        raise ConfigError(f"sampler {definition.sampler}: one objective only (use tpe or nsga2)")
     if definition.keep_best < 1 or definition.n_startup_trials < 0:
         raise ConfigError("keep_best must be at least 1 and n_startup_trials at least 0")
     return definition
 
 
+def _objectives(raw: Any) -> tuple[str, ...]:
+    objectives = tuple(raw) if isinstance(raw, list) else None
+    if objectives not in OBJECTIVES:
+        known = " or ".join(f"[{', '.join(o)}]" for o in OBJECTIVES)
+        raise ConfigError(f"objectives: {raw!r}; give {known}")
+    return objectives
+
+
 def make_sampler(sampler: str, n_startup_trials: int, seed: int) -> optuna.samplers.BaseSampler:
-    """The sampler with every option we rely on set explicitly (grid: see study.py)."""
+    """The sampler with every option we rely on set explicitly (grid: see study.py); TPE and
+    NSGA-II serve one objective or two."""
+    if sampler == "nsga2":
+        return optuna.samplers.NSGAIISampler(
+            population_size=max(n_startup_trials, 2),  # the first generation is random
+            mutation_prob=None,  # 1 / number of parameters, Optuna's default since 2.x
+            crossover=optuna.samplers.nsgaii.UniformCrossover(swapping_prob=0.5),
+            crossover_prob=0.9,
+            seed=seed,
+        )
     if sampler == "tpe":
         return optuna.samplers.TPESampler(
             n_startup_trials=n_startup_trials,

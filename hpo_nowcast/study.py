@@ -33,6 +33,7 @@ the torch thread count, how many checkpoints are kept, the baselines' settings.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
@@ -42,6 +43,7 @@ import os
 import threading
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -56,10 +58,21 @@ from hpo_nowcast.baselines import linear_baseline, persistence
 from hpo_nowcast.checkpoint import save_checkpoint
 from hpo_nowcast.config import RunConfig
 from hpo_nowcast.errors import ConfigError
+from hpo_nowcast.front import (
+    COST_MODEL,
+    NEAR_BEST,
+    OVER_LIMIT,
+    fastest_near_best,
+    loss,
+    pareto_front,
+    proxy_check,
+    write_front,
+)
 from hpo_nowcast.ladder import LadderState, Rung, RungResult, ladder_state
+from hpo_nowcast.latency import CostModel, architecture, cost_model, measure_latency, nowcast_work
 from hpo_nowcast.metrics import nrmse
 from hpo_nowcast.model import parameter_count
-from hpo_nowcast.paths import RUN_FOLDER, RunPaths, StudyPaths, record
+from hpo_nowcast.paths import COST_MODEL_FILE, RUN_FOLDER, RunPaths, StudyPaths, record
 from hpo_nowcast.search import (
     BUDGETS,
     Budget,
@@ -82,6 +95,7 @@ DEFAULT_SPACES = {  # packaged study definitions, by name (search.packaged_defin
     "tpe": "paper-space",
     "gp": "paper-space",
     "random": "paper-space",
+    "nsga2": "wide-latency",
 }
 _FINISHED = (
     optuna.trial.TrialState.COMPLETE,
@@ -91,14 +105,19 @@ _FINISHED = (
 HEARTBEAT_SECONDS = 30
 GRACE_SECONDS = 120
 STALE_RETRIES = 3  # runs of a point again after its worker died; then the point is given up
+_OPEN_TRIES = 5  # of a new storage that another process is creating at the same moment
 _FINGERPRINT = "fingerprint"
 BASELINES = "baselines"  # study user attr: the baselines' value of the objective
 _SKIPPED = "skipped"  # user attr of a grid trial that ran nothing, and why
 _LIVE = (optuna.trial.TrialState.RUNNING, optuna.trial.TrialState.WAITING)
+_READING = ("delimiter", "decimal", "skip_rows", "time_format", "limits")  # records' dialect
 _TRIAL_SECTIONS = ("data", "model", "training")  # the config a trial's result depends on
 # User attrs of a ladder's trial: its rung (0 first), its point's place in the grid's order,
 # the trial of the rung before that it continues, and the training state it wrote.
 RUNG, POINT, CONTINUES, STATE = "rung", "point", "continues", "state"
+# Tests only: called between reading the trials and enqueueing the grid's missing points, so
+# that two processes can be made to read the same empty study (tests/test_grid_once.py).
+_before_enqueue: Callable[[], None] | None = None
 
 
 class TrialDiverged(Exception):
@@ -118,6 +137,8 @@ class StudyPlan:
     storage_url: str
     folder: Path  # the study's run folder: checkpoints, refit, report (paths.StudyPaths)
     space: Path | None = None  # the study definition's file, where it came from one
+    max_latency_ms: float | None = None  # two objectives: prune a trial over it before training
+    cost_model_file: Path | None = None  # this machine's latency cost model (paths.RunPaths)
 
     @property
     def paths(self) -> StudyPaths:
@@ -135,12 +156,15 @@ class StudyPlan:
         # or other baselines give the same trials.
         config = {k: v for k, v in self.config.to_dict().items() if k in _TRIAL_SECTIONS}
         if config["data"]["records"] is not None:
-            for key in ("files", "folder"):
-                del config["data"]["records"][key]
+            # How the files are read: the windows' digest covers what it changes.
+            for key in ("files", "folder", *_READING):
+                config["data"]["records"].pop(key, None)
         del config["training"]["threads"]
         del config["training"]["accelerator"]  # where it runs, not what it computes
         definition = self.definition.to_dict()
         del definition["keep_best"]
+        if not self.definition.multi_objective:
+            del definition["objectives"]  # one-objective studies hash as before objectives
         payload = {
             "data": digest.hexdigest(),
             "config": config,
@@ -182,6 +206,7 @@ def plan_study(
     name: str | None = None,
     space_label: str = "",
     data_label: str = "",
+    max_latency_ms: float | None = None,
 ) -> StudyPlan:
     """The plan of one study as the command line describes it, with our defaults filled in.
 
@@ -204,6 +229,11 @@ def plan_study(
     if sampler == "grid" and definition.sampler != "grid":
         raise ConfigError(f"{space}: not a grid definition (sampler: {definition.sampler})")
     definition = dataclasses.replace(definition, sampler=sampler)
+    if max_latency_ms is not None and not definition.multi_objective:
+        raise ConfigError(
+            f"{space}: --max-latency-ms needs a study with the latency objective "
+            "(objectives: [val_loss, latency], e.g. --space wide-latency)"
+        )
     name = name or study_name(
         cell,
         sampler,
@@ -223,6 +253,8 @@ def plan_study(
         paths.create_storage(),
         paths.study(name).folder,
         space,
+        max_latency_ms=max_latency_ms,
+        cost_model_file=paths.cost_model,
     )
 
 
@@ -255,22 +287,47 @@ def attach_to_trial(
 
 def open_storage(url: str) -> optuna.storages.RDBStorage:
     """Optuna's RDB storage with heartbeat and retry of stale trials."""
-    engine_kwargs = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {}
+    engine_kwargs: dict[str, Any] = {"connect_args": {"timeout": 60}}
+    if not url.startswith("sqlite"):
+        # A server restarted under a study drops the pooled connections: test each before use.
+        engine_kwargs = {"pool_pre_ping": True}
     try:
-        storage = optuna.storages.RDBStorage(
-            url,
-            engine_kwargs=engine_kwargs,
-            heartbeat_interval=HEARTBEAT_SECONDS,
-            grace_period=GRACE_SECONDS,
-            heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(
-                max_retry=STALE_RETRIES
-            ),
-        )
+        storage = _rdb_storage(url, engine_kwargs)
     except Exception as error:  # SQLAlchemy raises many types for a bad URL or server
-        raise ConfigError(f"storage {url}: cannot open ({error})") from None
+        # The driver's first line ("file is not a database"), not SQLAlchemy's SQL and link.
+        reason = str(getattr(error, "orig", None) or error).partition("\n")[0]
+        raise ConfigError(f"storage {url}: cannot open ({reason})") from None
     if url.startswith("sqlite"):
         _begin_immediate(storage.engine)
     return storage
+
+
+def _rdb_storage(url: str, engine_kwargs: dict[str, Any]) -> optuna.storages.RDBStorage:
+    """Optuna's RDB storage, tried again where another process created its tables meanwhile.
+
+    Optuna creates a new storage's tables with no lock, so of two commands that start on it at
+    the same moment one may find a table the other has just created; by the next try the
+    tables are there.
+    """
+    storage = functools.partial(
+        optuna.storages.RDBStorage,
+        url,
+        engine_kwargs=engine_kwargs,
+        heartbeat_interval=HEARTBEAT_SECONDS,
+        grace_period=GRACE_SECONDS,
+        heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(
+            max_retry=STALE_RETRIES
+        ),
+    )
+    for attempt in range(1, _OPEN_TRIES):
+        try:
+            return storage()
+        except sqlalchemy.exc.DatabaseError as error:
+            table = "already exists" in str(error)  # the other process created it
+            if not (table or isinstance(error, sqlalchemy.exc.IntegrityError)):  # or a row
+                raise
+            time.sleep(0.1 * attempt)
+    return storage()  # the last try: what fails now is the error
 
 
 def _begin_immediate(engine: sqlalchemy.Engine) -> None:
@@ -301,7 +358,7 @@ def open_study(plan: StudyPlan, data: PreparedData) -> optuna.Study:
         storage=open_storage(plan.storage_url),
         sampler=make_sampler(plan.sampler, plan.definition.n_startup_trials, plan.seed),
         pruner=make_pruner(plan.definition.pruner if plan.sampler != "grid" else "none"),
-        direction="minimize",
+        directions=["minimize"] * len(plan.definition.objectives),
         load_if_exists=True,
     )
     recorded = study.user_attrs.get(_FINGERPRINT)
@@ -315,6 +372,9 @@ def open_study(plan: StudyPlan, data: PreparedData) -> optuna.Study:
         study.set_user_attr("definition", plan.definition.to_dict())
         if plan.budget.ladder is not None:
             study.set_user_attr("ladder", dataclasses.asdict(plan.budget.ladder))
+        if plan.definition.multi_objective:
+            study.set_metric_names(["val_loss", "latency_ms"])
+            study.set_user_attr(COST_MODEL, _cost_model(plan, data).to_dict())
     elif recorded != fingerprint:
         raise ConfigError(
             f"study '{plan.name}' was run with other data, model config, study definition or "
@@ -347,6 +407,8 @@ def enqueue_missing_grid_points(study: optuna.Study, definition: StudyDefinition
     trials = study.get_trials(deepcopy=False)
     seen = {_point(t) for t in trials if _visited(t)}
     missing = [p for p in definition.grid() if _key(p) not in seen]
+    if _before_enqueue is not None:
+        _before_enqueue()
     for point in missing:
         study.enqueue_trial(point)  # skip_if_exists would also skip interrupted points
     return len(missing)
@@ -441,14 +503,19 @@ def _skip(trial: optuna.Trial, why: str) -> None:
     raise optuna.TrialPruned(why)
 
 
-def objective(trial: optuna.Trial, plan: StudyPlan, data: PreparedData) -> float:
-    """Train one network with the trial's parameters; return its best validation loss.
+def objective(
+    trial: optuna.Trial, plan: StudyPlan, data: PreparedData
+) -> float | tuple[float, float]:
+    """Train one network with the trial's parameters; return its best validation loss (and
+    the latency its nowcast costs, for two objectives).
 
     A ladder's trial continues its point from the rung before and trains to its rung's end;
-    below the finalists' rung it reports its loss and ends PRUNED.
+    below the finalists' rung it reports its loss and ends PRUNED. A trial whose latency is
+    over ``plan.max_latency_ms`` ends PRUNED before it trains.
     """
     params = {d.name: d.suggest(trial) for d in plan.definition.space}
     config = plan.budget.apply(apply_params(plan.config, params))
+    latency_ms = _latency_before_training(trial, plan, data, config=config)
     rung = trial.user_attrs.get(RUNG)
     paused, final = None, True
     if rung is not None:
@@ -495,7 +562,42 @@ def objective(trial: optuna.Trial, plan: StudyPlan, data: PreparedData) -> float
         extra={"study": plan.name, "trial": trial.number, "params": params},
     )
     trial.set_user_attr("checkpoint", str(path))
+    if latency_ms is not None:
+        # What the proxy stands for, measured with the runtime export would use.
+        trial.set_user_attr("latency", measure_latency(result.model).to_attrs())
+        return result.best_val_loss, latency_ms
     return result.best_val_loss
+
+
+def _cost_model(plan: StudyPlan, data: PreparedData) -> CostModel:
+    """This machine's latency cost model, fitted once (see :mod:`hpo_nowcast.latency`)."""
+    path = plan.cost_model_file or Path(plan.folder).parent / COST_MODEL_FILE
+    return cost_model(path, window_shape(data), progress=_logger.info)
+
+
+def window_shape(data: PreparedData) -> tuple[int, int, int, int]:
+    """(inputs, outputs, T, T') of the networks trained on ``data``."""
+    windows = data.validation
+    return (len(data.inputs), len(data.targets), windows.encoder_steps, windows.decoder_steps)
+
+
+def _latency_before_training(
+    trial: optuna.Trial, plan: StudyPlan, data: PreparedData, config: RunConfig
+) -> float | None:
+    """The trial's latency from its architecture (two objectives; else None); a trial over
+    the limit ends PRUNED here, having trained nothing."""
+    if not plan.definition.multi_objective:
+        return None
+    model = CostModel.from_dict(trial.study.user_attrs[COST_MODEL])
+    work = nowcast_work(architecture(config.model, window_shape(data)), samples=model.samples)
+    latency_ms = model.predict_ms(work)
+    trial.set_user_attr("latency_gflop", round(work.gflop, 6))
+    trial.set_user_attr("latency_ms", round(latency_ms, 4))
+    if plan.max_latency_ms is not None and latency_ms > plan.max_latency_ms:
+        why = f"latency {latency_ms:.2f} ms is over the limit {plan.max_latency_ms:g} ms"
+        trial.set_user_attr(OVER_LIMIT, why)
+        raise optuna.TrialPruned(why)
+    return latency_ms
 
 
 def _rung_start(
@@ -515,10 +617,12 @@ def _rung_start(
 
 
 def keep_best_checkpoints(study: optuna.Study, keep: int) -> None:
-    """Delete the checkpoints of all but the ``keep`` best finished trials."""
+    """Delete the checkpoints of all but the ``keep`` best finished trials; with two
+    objectives, of all but the trials on the Pareto front."""
     done = [t for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))]
-    done.sort(key=lambda t: t.value)
-    for trial in done[keep:]:
+    kept = {t.number for t in pareto_front(study)} if len(study.directions) > 1 else set()
+    done.sort(key=loss)
+    for trial in done[keep:] if not kept else [t for t in done if t.number not in kept]:
         path = trial.user_attrs.get("checkpoint")
         if path and Path(path).exists():
             Path(path).unlink()
@@ -776,14 +880,14 @@ def _optimize(
         else:
             ran += 1
             keep_best_checkpoints(study, plan.definition.keep_best)
-            best = study.best_value if _has_complete(study) else float("nan")
+            best = min((loss(t) for t in pareto_front(study)), default=float("nan"))
             rung = trial.user_attrs.get(RUNG)
             _logger.info(
-                "trial %d %s%s value=%s params=%s (best so far %.5f, %.0f s)",
+                "trial %d %s%s values=%s params=%s (best loss so far %.5f, %.0f s)",
                 trial.number,
                 trial.state.name,
                 "" if rung is None else f" (rung {rung}, {trial.user_attrs.get('epochs')} epochs)",
-                trial.value,
+                trial.values,
                 trial.params,
                 best,
                 time.perf_counter() - started,
@@ -823,17 +927,21 @@ def trials_table(study: optuna.Study) -> pd.DataFrame:
     ]
     if any(RUNG in t.user_attrs for t in trials):
         return _grid_table(trials)
+    two = len(study.directions) > 1
     for t in trials:
+        row = {"trial": t.number, "state": t.state.name, **t.params, "val_loss": loss(t)}
+        if two:  # the latency objective, and what it stands for, measured after training
+            timing = t.user_attrs.get("latency", {})
+            row["latency_ms"] = t.user_attrs.get("latency_ms")
+            row["measured_median_ms"] = timing.get("latency_median_ms")
+            row["measured_p99_ms"] = timing.get("latency_p99_ms")
         rows.append(
             {
-                "trial": t.number,
-                "state": t.state.name,
-                **t.params,
-                "val_loss": t.value,
+                **row,
                 "val_nrmse_mean": t.user_attrs.get("val_nrmse_mean"),
                 "epochs": t.user_attrs.get("epochs"),
                 "seconds": t.user_attrs.get("train_seconds"),
-                "reason": fail_reason(t),
+                "reason": fail_reason(t) or t.user_attrs.get(OVER_LIMIT),
             }
         )
     return pd.DataFrame(rows)
@@ -864,7 +972,7 @@ def _grid_table(trials: list[optuna.trial.FrozenTrial]) -> pd.DataFrame:
                 "state": t.state.name,
                 **t.params,
                 "rung": t.user_attrs[RUNG],
-                "val_loss": t.value,
+                "val_loss": loss(t),
                 "val_nrmse_mean": t.user_attrs.get("val_nrmse_mean"),
                 "epochs": t.user_attrs.get("epochs"),
                 "seconds": round(seconds.get(point, 0.0), 2),
@@ -879,10 +987,41 @@ class StudySummary:
     """What a study's run ends with: its trials table, best trial and baselines."""
 
     table: pd.DataFrame  # trials_table
-    best: optuna.trial.FrozenTrial | None  # None before any trial completes
+    best: optuna.trial.FrozenTrial | None  # lowest loss; None before any trial completes
     baselines: dict[str, Any]  # the tuned linear map's and persistence's objective
+    front: list[optuna.trial.FrozenTrial] = dataclasses.field(default_factory=list)  # by loss
+    fastest_near_best: optuna.trial.FrozenTrial | None = None  # two objectives: within 5 %
+    study: optuna.Study | None = None
+
+    def describe(self, paths: StudyPaths, store: Path | None) -> list[str]:
+        """The lines ``study`` ends with; two objectives: the front, written and attached."""
+        best = self.best
+        if best is None:
+            return []
+        lines = [f"best trial {best.number}: validation loss {loss(best):.5f}, {best.params}"]
+        if self.study is None or len(self.study.directions) == 1:
+            return lines
+        report = write_front(self.study, paths, store)
+        fast = self.fastest_near_best
+        lines += [
+            f"Pareto front of {len(self.front)} trials (loss against latency):",
+            report.table.to_markdown(index=False, floatfmt=".4g"),
+            f"fastest within {NEAR_BEST:.0%} of the best loss: trial {fast.number}, loss "
+            f"{loss(fast):.5f}, latency {fast.values[1]:.2f} ms ({fast.params})",
+            *([check.describe()] if (check := proxy_check(self.front)) else []),
+            f"front: {report.csv} and {report.figure}"
+            + (f" (attached to the study: {report.artifact})" if report.artifact else ""),
+        ]
+        return lines
 
 
 def summarize(study: optuna.Study) -> StudySummary:
-    best = study.best_trial if _has_complete(study) else None
-    return StudySummary(trials_table(study), best, dict(study.user_attrs.get("baselines", {})))
+    front = pareto_front(study)
+    return StudySummary(
+        trials_table(study),
+        front[0] if front else None,
+        dict(study.user_attrs.get("baselines", {})),
+        front=front,
+        fastest_near_best=fastest_near_best(study),
+        study=study,
+    )
