@@ -69,8 +69,12 @@ def save_checkpoint(
         "weights_sha256": _digest(tensors),
     }
     temporary = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(temporary), metadata={_KEY: json.dumps(metadata)})
-    os.replace(temporary, path)
+    try:
+        save_file(tensors, str(temporary), metadata={_KEY: json.dumps(metadata)})
+        os.replace(temporary, path)
+    except BaseException:  # a failed write (a full disk, say) leaves no partial file behind
+        temporary.unlink(missing_ok=True)
+        raise
     return path
 
 

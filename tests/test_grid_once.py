@@ -113,6 +113,48 @@ def test_two_processes_that_both_enqueued_the_grid_run_each_point_once(grid_plan
     assert len(study.trials) == 2 * len(POINTS)  # each second copy ended as skipped
 
 
+def start_at_the_same_moment(plan, data, barrier, claim):
+    """A study command that reads the trials when the other one does, then enqueues."""
+    study_module.objective = quick_objective
+    study_module._before_enqueue = lambda: barrier.wait(120)
+    if not claim:  # the code before the fix: a trial runs whatever point it was given
+        study_module._claim_grid_point = lambda trial: None
+    run_study(plan, data, n_trials=None, timeout=None, progress=False)
+
+
+def run_started_at_the_same_moment(plan, data, claim=True):
+    context = multiprocessing.get_context("spawn")
+    barrier = context.Barrier(2)  # both read an empty study, so both enqueue every point
+    processes = [
+        context.Process(target=start_at_the_same_moment, args=(plan, data, barrier, claim))
+        for _ in range(2)
+    ]
+    for process in processes:
+        process.start()
+    for process in processes:
+        process.join(180)
+    assert [p.exitcode for p in processes] == [0, 0]
+    study = optuna.load_study(study_name=plan.name, storage=plan.storage_url)
+    assert len(study.trials) == 2 * len(POINTS)  # the race happened: every point twice
+    return study
+
+
+def test_two_study_commands_started_at_the_same_moment_run_each_point_once(grid_plan, data):
+    run_started_at_the_same_moment(grid_plan, data)
+    assert_each_point_ran_once(grid_plan)
+
+
+@pytest.mark.slow
+def test_the_same_moment_without_the_claim_runs_points_twice(tmp_path, tiny_config, data):
+    # Proves the hook forces the race: without the claim at trial start, as before the fix,
+    # both copies of a point run.
+    plan = plan_for(tmp_path, tiny_config, "grid", definition=GRID, name="grid")
+    study = run_started_at_the_same_moment(plan, data, claim=False)
+    complete = [t for t in study.trials if t.state.name == "COMPLETE"]
+    runs = [(t.params["hidden_units"], t.params["dropout"]) for t in complete]
+    assert set(runs) == POINTS and len(runs) > len(POINTS)
+
+
 ENQUEUED = 60
 
 
