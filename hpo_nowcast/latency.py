@@ -30,6 +30,7 @@ import torch
 from hpo_nowcast.config import ModelConfig
 from hpo_nowcast.errors import NowcastError
 from hpo_nowcast.model import Seq2Seq
+from hpo_nowcast.paths import write_atomically
 
 _logger = logging.getLogger(__name__)
 
@@ -277,8 +278,5 @@ def cost_model(path: Path, shape: tuple[int, int, int, int], progress=None) -> C
             return model
     _logger.info("fitting this machine's latency cost model (%s), once", runtime)
     model = fit_cost_model(shape, runtime=runtime, progress=progress)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_text(json.dumps({"shape": list(shape), "model": model.to_dict()}, indent=1))
-    os.replace(temporary, path)
+    write_atomically(path, json.dumps({"shape": list(shape), "model": model.to_dict()}, indent=1))
     return model

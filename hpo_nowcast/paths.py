@@ -274,3 +274,17 @@ def recorded_artifact_store(storage, study: str | None = None) -> Path | None:
         if ARTIFACT_STORE in frozen.user_attrs and study in (None, frozen.study_name)
     }
     return Path(stores.pop()) if len(stores) == 1 else None
+
+
+def write_atomically(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file and a rename: a kill leaves the
+    old file or the new one, never half of one, and a failed write leaves no ``.tmp``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(path.name + ".tmp")
+    try:
+        temporary.write_text(text)
+        os.replace(temporary, path)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+    return path

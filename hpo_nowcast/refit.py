@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -31,7 +30,7 @@ from tqdm import tqdm
 from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
 from hpo_nowcast.config import RunConfig
 from hpo_nowcast.errors import NowcastError
-from hpo_nowcast.paths import StudyPaths, study_paths
+from hpo_nowcast.paths import StudyPaths, study_paths, write_atomically
 from hpo_nowcast.search import BUDGETS, Budget
 from hpo_nowcast.training import nrmse_table, train
 from hpo_nowcast.windows import PreparedData, prepare_data
@@ -111,10 +110,7 @@ class RefitRecord:
         return frame
 
     def save(self, path: Path) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        temporary = path.with_name(path.name + ".tmp")
-        temporary.write_text(json.dumps(asdict(self), indent=1) + "\n")
-        os.replace(temporary, path)  # a kill never leaves half a record
+        write_atomically(path, json.dumps(asdict(self), indent=1) + "\n")  # never half a record
 
     @classmethod
     def load(cls, path: Path) -> RefitRecord:

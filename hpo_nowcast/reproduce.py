@@ -27,7 +27,6 @@ import dataclasses
 import functools
 import json
 import math
-import os
 import shutil
 import threading
 import time
@@ -43,7 +42,7 @@ from tqdm import tqdm
 from hpo_nowcast.config import CELLS, RunConfig, config_from_dict
 from hpo_nowcast.errors import ConfigError, NowcastError
 from hpo_nowcast.metrics import normalized_residuals, nrmse, residual_moments
-from hpo_nowcast.paths import RESULTS, ReportPaths, RunPaths
+from hpo_nowcast.paths import RESULTS, ReportPaths, RunPaths, write_atomically
 from hpo_nowcast.search import BUDGETS, Budget
 from hpo_nowcast.study_evaluation import (
     EvaluationOptions,
@@ -214,10 +213,7 @@ class ReproductionRecord:
         return sum(sum(self.cells[c]["seconds"].values()) for c in cells)
 
     def save(self, path: Path) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        temporary = path.with_name(path.name + ".tmp")
-        temporary.write_text(json.dumps(dataclasses.asdict(self), indent=1) + "\n")
-        os.replace(temporary, path)
+        write_atomically(path, json.dumps(dataclasses.asdict(self), indent=1) + "\n")
 
     @classmethod
     def load(cls, path: Path, horizon: str) -> ReproductionRecord:

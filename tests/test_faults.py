@@ -488,3 +488,20 @@ def test_a_storage_lost_in_mid_run_is_one_line_not_sql(monkeypatch, capsys):
         "hpo-nowcast: error: lost the study storage (server closed the connection "
         "unexpectedly); run the same command again to resume"
     )
+
+
+def test_a_failing_record_write_leaves_the_last_record_and_no_tmp(tmp_path, monkeypatch):
+    from hpo_nowcast.paths import write_atomically
+
+    path = write_atomically(tmp_path / "refit.json", "old\n")
+
+    def full_disk(self, text):
+        self.open("w").write(text[:2])  # half written, then the disk is full
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(type(path), "write_text", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        write_atomically(path, "new record\n")
+    monkeypatch.undo()
+    assert path.read_text() == "old\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["refit.json"]
