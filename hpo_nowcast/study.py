@@ -361,6 +361,8 @@ def open_study(plan: StudyPlan, data: PreparedData) -> optuna.Study:
         directions=["minimize"] * len(plan.definition.objectives),
         load_if_exists=True,
     )
+    if study.trials:  # resumed: the sampler goes on from fresh draws, not its first ones again
+        study.sampler = _resumed_sampler(plan, worker=0, trials=len(study.trials))
     recorded = study.user_attrs.get(_FINGERPRINT)
     fingerprint = plan.fingerprint(data)
     if BASELINES not in study.user_attrs:
@@ -840,7 +842,20 @@ def _worker(
         sampler=make_sampler(plan.sampler, plan.definition.n_startup_trials, plan.seed + index),
         pruner=make_pruner(plan.definition.pruner if plan.sampler != "grid" else "none"),
     )
+    if study.trials:
+        study.sampler = _resumed_sampler(plan, worker=index, trials=len(study.trials))
     _optimize(study, plan, data, n_trials=n_trials, timeout=timeout, progress=False)
+
+
+def _resumed_sampler(plan: StudyPlan, worker: int, trials: int) -> optuna.samplers.BaseSampler:
+    """The sampler of a process that joins a study which already has ``trials`` trials.
+
+    A sampler seeded as the study's first process was would draw that process's random
+    start-up points again (a resumed TPE study ran its first trials twice); the seed mixes in
+    the trial count instead, so a resumed run is still reproducible from the same storage.
+    """
+    state = np.random.SeedSequence([plan.seed, worker, trials]).generate_state(1)[0]
+    return make_sampler(plan.sampler, plan.definition.n_startup_trials, int(state))
 
 
 def exit_with_parent(every_s: float = 1.0) -> None:

@@ -488,3 +488,31 @@ def test_a_worker_ends_when_the_process_that_started_it_is_killed(tmp_path):
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+@pytest.mark.parametrize("sampler", ["tpe", "random", "nsga2"])
+def test_a_resumed_study_does_not_draw_its_first_points_again(
+    tmp_path, tiny_config, data, monkeypatch, sampler
+):
+    # A sampler seeded again as in the first run drew the first run's start-up points again.
+    monkeypatch.setattr(
+        study_module,
+        "objective",
+        lambda trial, plan, data: trial.suggest_float("dropout", 0.05, 0.5),
+    )
+    definition = study_definition_from_dict(
+        {
+            "sampler": sampler,
+            "n_startup_trials": 8,
+            "pruner": "none",
+            "space": {"dropout": {"low": 0.05, "high": 0.5}},
+        }
+    )
+    plan = plan_for(tmp_path, tiny_config, sampler, definition, name=sampler)
+    run_study(plan, data, n_trials=3, timeout=None, progress=False)
+    study = run_study(plan, data, n_trials=6, timeout=None, progress=False)  # a new sampler
+    assert len({t.params["dropout"] for t in study.trials}) == 6
+    (tmp_path / "again").mkdir()
+    fresh = plan_for(tmp_path / "again", tiny_config, sampler, definition, name=sampler)
+    first = run_study(fresh, data, n_trials=3, timeout=None, progress=False)
+    assert [t.params for t in first.trials] == [t.params for t in study.trials[:3]]  # seeded
