@@ -9,12 +9,13 @@ resumable: seeds already trained are kept) and its refit model measured again. W
   the refit model's measured median and p99 latency, the runtime;
 - ``latency-proxy.csv``: every front trial's latency objective (the cost model) next to the
   median measured after training and again now, with the Spearman rank correlation and the
-  worst relative error in ``latency-proxy-summary.csv``.
+  worst relative error in ``latency-proxy-summary.csv`` (and the rank correlation over all
+  the study's trials, against their medians measured after training).
 
 Run it on a quiet machine: a measurement shares the cores with whatever else runs.
 
     python benchmarks/latency_budgets.py --study gru-tpe-quick-wide-latency
-        [--budgets 2 5 10] [--refit-budget paper] [--seeds 1] [--runs DIR]
+        [--budgets 2 5 10] [--refit-budget paper] [--seeds 1] [--repeats 200] [--runs DIR]
         [--out benchmarks/results]
 """
 
@@ -24,10 +25,12 @@ import argparse
 import logging
 from pathlib import Path
 
+import optuna
 import pandas as pd
 from scipy.stats import spearmanr
 
 from hpo_nowcast.checkpoint import load_checkpoint
+from hpo_nowcast.errors import NowcastError
 from hpo_nowcast.export import pick_for_latency
 from hpo_nowcast.front import latency_ms, loss, measured, pareto_front
 from hpo_nowcast.latency import measure_latency
@@ -36,11 +39,11 @@ from hpo_nowcast.refit import refit_study
 from hpo_nowcast.study_evaluation import load_study, model_source
 
 
-def proxy_rows(study) -> tuple[pd.DataFrame, pd.DataFrame]:
+def proxy_rows(study, repeats: int) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Each front trial's latency objective against its measured medians (then and now)."""
     rows = []
     for trial in pareto_front(study):
-        now = measure_latency(load_checkpoint(model_source(study, trial)[0]).model)
+        now = measure_latency(load_checkpoint(model_source(study, trial)[0]).model, repeats=repeats)
         rows.append(
             {
                 "trial": trial.number,
@@ -66,6 +69,7 @@ def proxy_rows(study) -> tuple[pd.DataFrame, pd.DataFrame]:
                 "spearman_after_training_vs_now": spearmanr(
                     table.measured_after_training_ms, table.measured_now_median_ms
                 ).statistic,
+                "spearman_all_trials_after_training": _all_trials_spearman(study),
                 "worst_relative_error": relative.max(),
                 "worst_trial": int(table.trial[relative.idxmax()]),
                 "median_relative_error": relative.median(),
@@ -76,10 +80,25 @@ def proxy_rows(study) -> tuple[pd.DataFrame, pd.DataFrame]:
     return table, summary
 
 
+def _all_trials_spearman(study) -> float:
+    """Over every complete trial: the latency objective against the median measured right
+    after its training (while another worker may have trained beside it)."""
+    pairs = [
+        (latency_ms(t), measured(t)["latency_median_ms"])
+        for t in study.get_trials(states=(optuna.trial.TrialState.COMPLETE,))
+        if measured(t)
+    ]
+    return spearmanr(*zip(*pairs, strict=True)).statistic
+
+
 def budget_rows(study, budgets: list[float], refit_budget: str, seeds: int) -> pd.DataFrame:
     rows = []
     for budget in budgets:
-        chosen = pick_for_latency(study, budget)
+        try:
+            chosen = pick_for_latency(study, budget)
+        except NowcastError as error:  # nothing on the front is that fast here
+            rows.append({"budget_ms": budget, "trial": None, "note": str(error)})
+            continue
         result = refit_study(study, seeds=seeds, budget=refit_budget, trials=[chosen])
         run = result.record.choose(chosen.number)
         timing = measure_latency(load_checkpoint(Path(run.checkpoint)).model)
@@ -99,24 +118,32 @@ def budget_rows(study, budgets: list[float], refit_budget: str, seeds: int) -> p
     return pd.DataFrame(rows)
 
 
+def rounded(table: pd.DataFrame) -> pd.DataFrame:
+    """Four significant digits, as the tables are read (the CSVs keep no more)."""
+    return table.apply(
+        lambda column: column.map(lambda v: float(f"{v:.4g}") if isinstance(v, float) else v)
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--study", required=True)
     parser.add_argument("--budgets", type=float, nargs="+", default=[2.0, 5.0, 10.0])
     parser.add_argument("--refit-budget", default="paper")
     parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=200, help="runs per front trial (200)")
     parser.add_argument("--runs")
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     study, _ = load_study(RunPaths.resolve(args.runs), args.study)
     out = Path(args.out)
-    proxy, summary = proxy_rows(study)
-    proxy.to_csv(out / "latency-proxy.csv", index=False)
-    summary.to_csv(out / "latency-proxy-summary.csv", index=False)
+    proxy, summary = proxy_rows(study, args.repeats)
+    rounded(proxy).to_csv(out / "latency-proxy.csv", index=False)
+    rounded(summary).to_csv(out / "latency-proxy-summary.csv", index=False)
     print(summary.to_markdown(index=False, floatfmt=".3f"))
     budgets = budget_rows(study, args.budgets, args.refit_budget, args.seeds)
-    budgets.to_csv(out / "latency-budgets.csv", index=False)
+    rounded(budgets).to_csv(out / "latency-budgets.csv", index=False)
     print(budgets.to_markdown(index=False, floatfmt=".4g"))
 
 

@@ -10,6 +10,7 @@ their best trial.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -151,6 +152,9 @@ def plot_front(study: optuna.Study, path: Path) -> Path:
             xytext=(3, 3),
             textcoords="offset points",
         )
+    linear = study.user_attrs.get("baselines", {}).get("linear")
+    if linear is not None:  # the tuned linear map, on the same objective
+        axis.axhline(linear, color="C0", linestyle="--", linewidth=1, label="tuned linear map")
     axis.set_xscale("log")
     axis.set_yscale("log")
     axis.set_xlabel("latency of one 200-realization nowcast, one thread (ms)")
@@ -204,16 +208,16 @@ class FrontReport:
 def write_front(study: optuna.Study, paths, store: Path | None) -> FrontReport:
     """Write the front's table and figure into the study's folder (``paths``: its
     :class:`~hpo_nowcast.paths.StudyPaths`) and attach the figure to the study in the
-    artifact store ``store``, once per front (a front that has not changed is not attached
-    again)."""
+    artifact store ``store``, once per figure (the same figure is not attached again)."""
     table = front_table(study)
     paths.front_table.parent.mkdir(parents=True, exist_ok=True)
     table.to_csv(paths.front_table, index=False)
     figure = plot_front(study, paths.front_figure)
     numbers = sorted(int(n) for n in table.trial) if len(table) else []
+    digest = hashlib.sha256(figure.read_bytes()).hexdigest()
     attached = study.user_attrs.get(FRONT_ARTIFACT, {})
     artifact = attached.get("id")
-    if store is not None and attached.get("trials") != numbers:
+    if store is not None and attached.get("sha256") != digest:
         store.mkdir(parents=True, exist_ok=True)
         artifact = optuna.artifacts.upload_artifact(
             artifact_store=optuna.artifacts.FileSystemArtifactStore(str(store)),
@@ -221,5 +225,5 @@ def write_front(study: optuna.Study, paths, store: Path | None) -> FrontReport:
             study_or_trial=study,
             mimetype="image/png",
         )
-        study.set_user_attr(FRONT_ARTIFACT, {"id": artifact, "trials": numbers})
+        study.set_user_attr(FRONT_ARTIFACT, {"id": artifact, "trials": numbers, "sha256": digest})
     return FrontReport(table, paths.front_table, figure, artifact)
