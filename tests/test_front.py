@@ -174,6 +174,9 @@ def test_max_latency_takes_the_most_accurate_front_trial_measured_within_it():
     assert within_budget(front, lambda t: measured[t.number], max_latency_ms=1)[0] is None
     table = front_table(study)
     assert list(table.trial) == [3, 2, 1, 0]
+    from hpo_nowcast.refit import best_trials
+
+    assert [t.number for t in best_trials(study, 2)] == [3, 2]  # --top 2 of evaluate, refit
     assert fastest_near_best(study).number == 3  # none other within 5 % of 0.2
 
 
