@@ -145,11 +145,10 @@ def test_two_study_commands_started_at_the_same_moment_run_each_point_once(grid_
 
 
 @pytest.mark.slow
-def test_the_same_moment_without_the_claim_runs_points_twice(tmp_path, tiny_config, data):
-    # Proves the hook forces the race: without the claim at trial start, as before the fix,
-    # both copies of a point run.
-    plan = plan_for(tmp_path, tiny_config, "grid", definition=GRID, name="grid")
-    study = run_started_at_the_same_moment(plan, data, claim=False)
+def test_the_same_moment_without_the_claim_runs_points_twice(grid_plan, data):
+    # Proves the hook forces the race on both storages: without the claim at trial start, as
+    # before the fix, both copies of a point run.
+    study = run_started_at_the_same_moment(grid_plan, data, claim=False)
     complete = [t for t in study.trials if t.state.name == "COMPLETE"]
     runs = [(t.params["hidden_units"], t.params["dropout"]) for t in complete]
     assert set(runs) == POINTS and len(runs) > len(POINTS)
