@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,6 +21,7 @@ from safetensors.torch import save_file
 from hpo_nowcast.config import RunConfig, config_from_dict
 from hpo_nowcast.errors import CheckpointError, ConfigError
 from hpo_nowcast.model import Seq2Seq
+from hpo_nowcast.paths import replace_atomically
 from hpo_nowcast.runtime import read_metadata
 from hpo_nowcast.windows import MinMaxScaler
 
@@ -68,14 +68,8 @@ def save_checkpoint(
         "extra": {**_linear_ridges(model), **(extra or {})},
         "weights_sha256": _digest(tensors),
     }
-    temporary = path.with_name(path.name + ".tmp")
-    try:
-        save_file(tensors, str(temporary), metadata={_KEY: json.dumps(metadata)})
-        os.replace(temporary, path)
-    except BaseException:  # a failed write (a full disk, say) leaves no partial file behind
-        temporary.unlink(missing_ok=True)
-        raise
-    return path
+    encoded = {_KEY: json.dumps(metadata)}
+    return replace_atomically(path, lambda temporary: save_file(tensors, str(temporary), encoded))
 
 
 def _linear_ridges(model: Seq2Seq) -> dict[str, Any]:

@@ -31,6 +31,7 @@ from __future__ import annotations
 import contextlib
 import os
 import sqlite3
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -276,15 +277,21 @@ def recorded_artifact_store(storage, study: str | None = None) -> Path | None:
     return Path(stores.pop()) if len(stores) == 1 else None
 
 
-def write_atomically(path: Path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file and a rename: a kill leaves the
-    old file or the new one, never half of one, and a failed write leaves no ``.tmp``."""
+def replace_atomically(path: Path, write: Callable[[Path], object]) -> Path:
+    """Have ``write`` write a temporary file beside ``path``, then rename it to ``path``: a
+    kill leaves the old file or the new one, never half of one, and a failed write (a full
+    disk, say) leaves no ``.tmp``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     temporary = path.with_name(path.name + ".tmp")
     try:
-        temporary.write_text(text)
+        write(temporary)
         os.replace(temporary, path)
     except BaseException:
         temporary.unlink(missing_ok=True)
         raise
     return path
+
+
+def write_atomically(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (:func:`replace_atomically`)."""
+    return replace_atomically(path, lambda temporary: temporary.write_text(text))

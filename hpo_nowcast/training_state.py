@@ -14,7 +14,6 @@ JSON in its header. Nothing is unpickled on load.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
 from hpo_nowcast.errors import CheckpointError
+from hpo_nowcast.paths import replace_atomically
 from hpo_nowcast.runtime import read_metadata
 
 FORMAT = "hpo-nowcast-training-state"
@@ -69,14 +69,8 @@ def save_training_state(path: str | Path, state: TrainingState) -> Path:
         "stopped": state.stopped,
         "linear_ridges": state.linear_ridges,
     }
-    temporary = path.with_name(path.name + ".tmp")
-    try:
-        save_file(tensors, str(temporary), metadata={_KEY: json.dumps(metadata)})
-        os.replace(temporary, path)
-    except BaseException:  # a failed write (a full disk, say) leaves no partial file behind
-        temporary.unlink(missing_ok=True)
-        raise
-    return path
+    encoded = {_KEY: json.dumps(metadata)}
+    return replace_atomically(path, lambda temporary: save_file(tensors, str(temporary), encoded))
 
 
 def load_training_state(path: str | Path) -> TrainingState:
