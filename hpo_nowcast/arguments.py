@@ -284,7 +284,11 @@ def _experiment_commands(command, p: SimpleNamespace) -> None:
         ),
         ("--seeds", "refit seeds of each winner (3)", {"type": int, "default": 3}),
         ("--samples", "MC realizations (200)", {"type": int, "default": 200}),
-        ("--jobs", "worker processes for the grid (1)", {"type": int, "default": 1}),
+        (
+            "--jobs",
+            "worker processes for the grid and the refit seeds (1)",
+            {"type": int, "default": 1},
+        ),
         (
             "--train-stride",
             "every Nth training window, grid and refit (1: every one, the paper's)",

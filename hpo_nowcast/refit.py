@@ -18,6 +18,9 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing
+import warnings
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -25,6 +28,7 @@ import lightning.pytorch as pl
 import numpy as np
 import optuna
 import pandas as pd
+import torch
 from tqdm import tqdm
 
 from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
@@ -168,12 +172,15 @@ def refit_study(
     paths: StudyPaths | None = None,
     accelerator: str | None = None,
     trials: list[optuna.trial.FrozenTrial] | None = None,
+    jobs: int = 1,
 ) -> RefitResult:
     """Retrain the best ``top`` configurations (or the given ``trials``) at ``budget`` (a name of
     :data:`~hpo_nowcast.search.BUDGETS`, or a budget) with seeds 0 .. ``seeds`` - 1.
 
     Resumable: seeds already in the record are not trained again. ``paths``: the study's
     folder (default: the one the study recorded, :func:`hpo_nowcast.paths.study_paths`).
+    ``jobs``: models trained at once, each in a worker process of one torch thread (a seed's
+    training does not depend on where it runs: the same seed gives the same model).
     """
     paths = paths or study_paths(study)
     budget = budget if isinstance(budget, Budget) else BUDGETS[budget]
@@ -189,27 +196,18 @@ def refit_study(
     study.set_user_attr(REFIT_ATTRIBUTE, str(path))
     chosen = trials or best_trials(study, top)
     configs = {t.number: budget.apply(trial_config(t)) for t in chosen}
-    pending = [(t, s) for t in configs for s in range(seeds) if not record.done(t, s)]
-    prepared: dict[str, PreparedData] = {}
+    tasks = []
+    for number, seed in ((t, s) for t in configs for s in range(seeds) if not record.done(t, s)):
+        config = configs[number].replace("training", seed=seed)
+        if accelerator is not None:  # where it trains, not what: the record stays valid
+            config = config.replace("training", accelerator=accelerator)
+        trial = next(t for t in chosen if t.number == number)
+        tasks.append(_RefitTask(study.study_name, trial, config, budget, paths))
     trained = 0
-    with tqdm(total=len(pending), unit="model", desc="refit", disable=not progress) as bar:
-        for number, seed in pending:
-            config = configs[number].replace("training", seed=seed)
-            if accelerator is not None:  # where it trains, not what: the record stays valid
-                config = config.replace("training", accelerator=accelerator)
-            data = _data(prepared, config)
-            trial = next(t for t in chosen if t.number == number)
-            bar.set_description(f"refit trial {number} seed {seed}")
-            run, table = _refit_one(
-                study=study,
-                trial=trial,
-                config=config,
-                data=data,
-                budget=budget,
-                paths=paths,
-                bar=bar,
-            )
+    with tqdm(total=len(tasks), unit="model", desc="refit", disable=not progress) as bar:
+        for run, table in _run_tasks(tasks, bar, jobs=jobs):
             record.runs.append(run)
+            record.runs.sort(key=lambda r: (r.trial, r.seed))
             columns = table.drop(index="mean")
             record.baselines = {
                 name: columns[("test", name)].astype(float).to_dict()
@@ -227,25 +225,69 @@ def refit_study(
     return RefitResult(record, path, tables, trained)
 
 
+@dataclass(frozen=True)
+class _RefitTask:
+    """One refit model to make: what a worker process needs to train, save and score it."""
+
+    study_name: str
+    trial: optuna.trial.FrozenTrial
+    config: RunConfig
+    budget: Budget
+    paths: StudyPaths
+
+
+def _run_tasks(tasks: list[_RefitTask], bar: tqdm, jobs: int):
+    """Each task's (run, test table), as they finish: in this process one after another, or,
+    with ``jobs`` > 1, the trainings in that many worker processes (a trial's own model, taken
+    as its refit, is taken here)."""
+    prepared: dict[str, PreparedData] = {}
+    remote = [t for t in tasks if not trained_as(t.trial, t.config)] if jobs > 1 else []
+    if len(remote) < 2:
+        remote = []
+    for task in tasks:
+        if all(task is not r for r in remote):
+            bar.set_description(f"refit trial {task.trial.number} seed {task.config.training.seed}")
+            yield _refit_one(task, _data(prepared, task.config), bar=bar)
+    if not remote:
+        return
+    context = multiprocessing.get_context("spawn")
+    workers = min(jobs, len(remote))
+    bar.set_description(f"refit: {len(remote)} models in {workers} processes")
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_setup) as pool:
+        for future in as_completed([pool.submit(_refit_in_worker, task) for task in remote]):
+            yield future.result()
+
+
+def _worker_setup() -> None:
+    from hpo_nowcast.study import exit_with_parent
+
+    exit_with_parent()
+    torch.set_num_threads(1)
+    warnings.filterwarnings("ignore")  # a fresh (spawned) process: the CLI's filters are gone
+    for noisy in ("lightning.pytorch", "lightning.fabric", "lightning"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+def _refit_in_worker(task: _RefitTask) -> tuple[RefitRun, pd.DataFrame]:
+    return _refit_one(task, prepare_data(task.config.data), bar=None)
+
+
 def _refit_one(
-    study: optuna.Study,
-    trial: optuna.trial.FrozenTrial,
-    config: RunConfig,
-    data: PreparedData,
-    budget: Budget,
-    paths: StudyPaths,
-    bar: tqdm,
+    task: _RefitTask, data: PreparedData, bar: tqdm | None
 ) -> tuple[RefitRun, pd.DataFrame]:
     """Train (or, where the trial trained exactly so, take) one refit model; save it and
     score it on the test windows next to the baselines."""
+    trial, config, budget, paths = task.trial, task.config, task.budget, task.paths
     seed = config.training.seed
     if trained_as(trial, config):  # the trial's own training is this very run
-        bar.set_description(f"refit trial {trial.number} seed {seed}: the trial's own model")
+        if bar is not None:
+            bar.set_description(f"refit trial {trial.number} seed {seed}: the trial's own model")
         model = load_checkpoint(Path(trial.user_attrs["checkpoint"])).model
         val_loss, epochs = float(trial.values[0]), int(trial.user_attrs.get("epochs", 0))
         seconds = float(trial.user_attrs.get("train_seconds", 0.0))
     else:
-        result = train(config, data, progress=False, callbacks=[_EpochPostfix(bar)])
+        callbacks = [] if bar is None else [_EpochPostfix(bar)]
+        result = train(config, data, progress=False, callbacks=callbacks)
         model, val_loss, epochs = result.model, result.best_val_loss, result.epochs
         seconds = result.seconds
     table = nrmse_table(model, data, parts=("test",), linear_ridge=config.baselines.linear_ridge)
@@ -255,7 +297,7 @@ def _refit_one(
         config,
         data=data.describe(),
         extra={
-            "study": study.study_name,
+            "study": task.study_name,
             "trial": trial.number,
             "refit_seed": seed,
             "budget": budget.name,

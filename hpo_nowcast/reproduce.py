@@ -128,7 +128,7 @@ class ReproductionPlan:
     label: str = ""  # in the studies' names
     seeds: int = 3
     evaluation: EvaluationOptions = EvaluationOptions()
-    jobs: int = 1  # worker processes for the grid's rungs
+    jobs: int = 1  # worker processes for the grid's rungs and the refit's seeds
 
     @property
     def refit_budget(self) -> Budget:
@@ -230,6 +230,7 @@ class Reproduction:
     versus_paper: pd.DataFrame
     grid: pd.DataFrame
     refit: pd.DataFrame
+    cells: pd.DataFrame  # one row per cell: winner, test mean and its ratios, hours
     report: Path
     results: Path | None  # the copy for committing
     files: list[Path]
@@ -321,23 +322,26 @@ def _grid(run: _Run, cell: str, study_plan) -> optuna.Study:
 
 
 def _refit(run: _Run, cell: str, study_plan, study: optuna.Study) -> None:
-    """The winner refit with the plan's seeds, one at a time (for the bar)."""
+    """The winner refit with the plan's seeds, ``--jobs`` of them training at once."""
     from hpo_nowcast.refit import refit_study
 
     run.show(cell, study_plan, "refit")
-    for seeds in range(1, run.plan.seeds + 1):
-        started = time.perf_counter()
+    started = time.perf_counter()
+    count = functools.partial(_done_steps, run.plan, study_plan, run.storage, run.record, cell)
+    with _Watch(run.bar, count):
         refit = refit_study(
             study,
             top=1,
-            seeds=seeds,
+            seeds=run.plan.seeds,
             budget=run.plan.refit_budget,
             progress=False,
             paths=study_plan.paths,
+            jobs=run.plan.jobs,
         )
-        if refit.trained:
-            run.timed(cell, "refit", started)
-            run.bar.update(refit.trained)
+    if refit.trained:
+        run.timed(cell, "refit", started)
+    run.bar.n = count()
+    run.bar.refresh()
 
 
 def _evaluate(run: _Run, cell: str, study_plan) -> optuna.trial.FrozenTrial:
@@ -453,7 +457,10 @@ def write_reproduction(
     grid = grid[["cell", *[c for c in grid.columns if c != "cell"]]]
     refit = pd.concat(refits, ignore_index=True)
     refit = refit[["cell", *[c for c in refit.columns if c != "cell"]]]
+    cells = cell_summary(plan, record, table2=table2, refit=refit)
     files = [folder / name for name in ("table2.csv", "table2-vs-paper.csv", "grid.csv")]
+    cells.to_csv(folder / "cells.csv", index=False, float_format="%.4g")
+    files.append(folder / "cells.csv")
     flat = table2.copy()
     flat.columns = [f"{part} {label}" for part, label in flat.columns]  # as the README shows
     flat.to_csv(files[0], float_format="%.4g", index_label="variable")
@@ -469,7 +476,9 @@ def write_reproduction(
         plot_examples(forecasts, rate_hz, folder / "fig5-examples.png"),
     ]
     report = folder / "reproduce.md"
-    report.write_text(_markdown(plan, record, table2=table2, versus=versus, grid=grid, refit=refit))
+    report.write_text(
+        _markdown(plan, record, table2=table2, versus=versus, grid=grid, refit=refit, summary=cells)
+    )
     files.append(report)
     copied = None
     if results is not None:
@@ -477,7 +486,18 @@ def write_reproduction(
         copied.mkdir(parents=True, exist_ok=True)
         for path in [*files, folder / "reproduce.json"]:
             shutil.copy2(path, copied / path.name)
-    return Reproduction(plan, record, table2, versus, grid, refit, report, copied, files)
+    return Reproduction(
+        plan=plan,
+        record=record,
+        table2=table2,
+        versus_paper=versus,
+        grid=grid,
+        refit=refit,
+        cells=cells,
+        report=report,
+        results=copied,
+        files=files,
+    )
 
 
 def combined_table2(nrmse_files: dict[str, Path]) -> pd.DataFrame:
@@ -497,6 +517,40 @@ def combined_table2(nrmse_files: dict[str, Path]) -> pd.DataFrame:
     table = pd.DataFrame(columns)
     table.columns = pd.MultiIndex.from_tuples(table.columns)
     return table
+
+
+def cell_summary(
+    plan: ReproductionPlan, record: ReproductionRecord, table2: pd.DataFrame, refit: pd.DataFrame
+) -> pd.DataFrame:
+    """One row per cell: its grid's winner next to the paper's best, its test NRMSE mean next
+    to the paper's and to the baselines', its refit seeds' spread, and its wall time."""
+    mean = table2.loc["mean"]
+    paper_best = _point(PAPER_BEST)
+    model = dataclasses.asdict(plan.config.model)  # a grid without an axis keeps its value
+    rows = []
+    for cell in plan.cells:
+        ours = float(mean[("test", cell.upper())])
+        paper = PAPER_TABLE2["mean"][3 + ("rnn", "gru", "lstm").index(cell)]
+        seeds = refit.loc[refit.cell == cell, "test_nrmse_mean"]
+        rows.append(
+            {
+                "cell": cell.upper(),
+                "best point": _point(model | record.cells[cell]["evaluated"]["params"]),
+                "paper's best": paper_best,
+                "test NRMSE mean": ours,
+                "paper's": paper,
+                "to the paper's": ours / paper,
+                "to persistence": ours / float(mean[("test", "persistence")]),
+                "to the tuned linear map": ours / float(mean[("test", "linear")]),
+                "refit seeds' test means": f"{seeds.min():.4f} to {seeds.max():.4f}",
+                "hours": record.seconds(cell) / 3600,
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def _point(params: dict) -> str:
+    return f"{params['num_layers']} x {params['hidden_units']}, dropout {params['dropout']:g}"
 
 
 def versus_paper(table2: pd.DataFrame) -> pd.DataFrame:
@@ -599,12 +653,10 @@ def plot_examples(forecasts: dict, rate_hz: float, path: Path) -> Path:
     return _save(plt, figure, path)
 
 
-def _markdown(plan, record, table2, versus, grid, refit) -> str:
+def _markdown(plan, record, table2, versus, grid, refit, summary) -> str:
     from hpo_nowcast.report import markdown
 
     horizon = HORIZONS[plan.horizon]
-    mean = table2.loc["mean"]
-    cells = [c.upper() for c in plan.cells]
     lines = [
         f"# The paper's experiment at the {plan.horizon} s horizon",
         "",
@@ -633,13 +685,9 @@ def _markdown(plan, record, table2, versus, grid, refit) -> str:
         "",
         markdown(table2),
         "",
-        "Test mean against the baselines: "
-        + "; ".join(
-            f"{c} {mean[('test', c)] / mean[('test', 'persistence')]:.3f} x persistence, "
-            f"{mean[('test', c)] / mean[('test', 'linear')]:.3f} x the tuned linear map"
-            for c in cells
-        )
-        + ".",
+        "Each cell's test mean against the paper's and the baselines' (`cells.csv`):",
+        "",
+        markdown(summary.set_index("cell"), ".4g"),
         "",
         "## Test NRMSE against the paper's",
         "",

@@ -101,3 +101,27 @@ def test_evaluate_and_export_take_the_refit_model(tmp_path, monkeypatch):
         study, paths, seed=1 - chosen.seed, out=tmp_path / "o.safetensors", announce=print
     )
     assert f"seed {1 - chosen.seed}" in other.taken and not other.calibrated  # not evaluated
+
+
+@pytest.mark.slow
+def test_refit_seeds_in_worker_processes_train_the_same_models(tmp_path, monkeypatch):
+    import torch
+
+    run_tiny_grid_study(tmp_path, monkeypatch)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as in the workers, so the sums run in the same order
+    try:
+        parallel = refit_study(
+            load(tmp_path), top=1, seeds=3, budget="quick", jobs=2, progress=False
+        )
+        parallel.path.unlink()
+        serial = refit_study(load(tmp_path), top=1, seeds=3, budget="quick", progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    assert parallel.trained == serial.trained == 3  # seed 0 the trial itself, 1 and 2 trained
+    assert [(r.trial, r.seed) for r in parallel.record.runs] == [
+        (r.trial, r.seed) for r in serial.record.runs
+    ]
+    for a, b in zip(parallel.record.runs, serial.record.runs, strict=True):
+        assert a.val_loss == pytest.approx(b.val_loss, rel=1e-6)
+        assert a.epochs == b.epochs

@@ -114,12 +114,23 @@ def test_the_reproduction_writes_table_2_figures_and_a_copy_for_committing(repro
         result.table2.loc["mean", ("test", "GRU")], rel=1e-3
     )
     copy = tmp_path / "results" / "reproduce-3.5"
-    for name in ("table2.csv", "grid.csv", "refit.csv", "reproduce.md", "fig5-examples.png"):
+    for name in ("table2.csv", "cells.csv", "grid.csv", "refit.csv", "reproduce.md"):
         assert (copy / name).is_file(), name
+    assert (copy / "fig5-examples.png").is_file()
     record = json.loads((copy / "reproduce.json").read_text())
     assert set(record["cells"]) == {"rnn", "gru"}
     text = result.report.read_text()
-    assert "x the tuned linear map" in text and "summed over resumed calls" in text
+    assert "to the tuned linear map" in text and "summed over resumed calls" in text
+    cells = pd.read_csv(copy / "cells.csv", index_col="cell")
+    assert list(cells.index) == ["RNN", "GRU"]
+    for cell in plan.cells:
+        row, mean = cells.loc[cell.upper()], result.table2.loc["mean"]
+        winner = result.grid[result.grid.winner & (result.grid.cell == cell)].iloc[0]
+        assert row["best point"].startswith(f"1 x {int(winner.hidden_units)}, dropout")
+        assert row["to persistence"] == pytest.approx(
+            mean[("test", cell.upper())] / mean[("test", "persistence")], rel=1e-3
+        )
+        assert row["test NRMSE mean"] == pytest.approx(mean[("test", cell.upper())], rel=1e-3)
 
 
 @pytest.mark.slow
