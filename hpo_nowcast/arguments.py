@@ -258,6 +258,11 @@ def _model_commands(command, p: SimpleNamespace) -> None:
             BUDGETS["paper"].describe(),
             {"choices": p.refit_budgets, "default": "paper"},
         ),
+        (
+            "--jobs",
+            "models trained at once, one torch thread each (1)",
+            {"type": int, "default": 1},
+        ),
     )
 
 

@@ -251,6 +251,7 @@ def cmd_refit(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         paths=study_paths(study, paths),
         accelerator=args.accelerator,
+        jobs=args.jobs,
     )
     print(f"refit of {args.study}: {result.trained} model(s) trained now; record {result.path}")
     for trial, table in result.tables.items():
