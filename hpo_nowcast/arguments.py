@@ -300,6 +300,11 @@ def _experiment_commands(command, p: SimpleNamespace) -> None:
             {"type": int, "default": 1},
         ),
         (
+            "--rung-epochs",
+            "the ladder's rung 0 in epochs (40, validated at 20 s; see docs/reproduce.md)",
+            {"type": int},
+        ),
+        (
             "--results",
             "where the tables and figures are copied, to reproduce-<horizon>/",
             {"default": str(RESULTS)},

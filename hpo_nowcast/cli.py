@@ -273,14 +273,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from hpo_nowcast.study_evaluation import EvaluationOptions
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    plan = plan_reproduction(
-        args.horizon,
-        tuple(args.cells),
-        seeds=args.seeds,
-        evaluation=EvaluationOptions(samples=args.samples),
-        jobs=args.jobs,
-        train_stride=args.train_stride,
-    )
+    settings = {k: getattr(args, k) for k in ("seeds", "jobs", "train_stride", "rung_epochs")}
+    evaluation = EvaluationOptions(samples=args.samples)
+    plan = plan_reproduction(args.horizon, tuple(args.cells), evaluation=evaluation, **settings)
     result = reproduce(plan, _paths(args), Path(args.results), progress=not args.no_progress)
     print(markdown(result.table2))
     print(f"report: {result.report}; copied to {result.results}")

@@ -135,7 +135,7 @@ class ReproductionPlan:
         """The finalists' own settings (the budget without its rungs): refit's seed 0 is then
         the winning finalist itself."""
         return dataclasses.replace(
-            self.budget, ladder=None, name=self.budget.name.removesuffix("-ladder")
+            self.budget, ladder=None, name=self.budget.name.split("-ladder")[0]
         )
 
     def study_plan(self, cell: str, paths: RunPaths):
@@ -164,12 +164,16 @@ def plan_reproduction(
     cells: tuple[str, ...] = CELLS,
     config: RunConfig | None = None,
     train_stride: int = 1,
+    rung_epochs: int | None = None,
     **settings,
 ) -> ReproductionPlan:
     """The paper's experiment at ``horizon`` (a key of :data:`HORIZONS`); ``config`` replaces
     the horizon's data config (what a user's own records would need). ``train_stride``: every
     Nth training window for the grid and the refit alike (``benchmarks/train_stride.py``
-    measures what it costs); its studies and refit are then named for it (``-stride4``)."""
+    measures what it costs); its studies and refit are then named for it (``-stride4``).
+    ``rung_epochs``: the ladder's rung 0 (default 40, validated on the 20 s windows; a horizon
+    with more windows per epoch may take fewer, ``benchmarks/ladder_validation.py`` says
+    whether they still pick the full grid's best); its studies are named for it (``-r4``)."""
     if horizon not in HORIZONS:
         raise ConfigError(f"horizon {horizon!r}: one of {', '.join(HORIZONS)}")
     unknown = set(cells) - set(CELLS)
@@ -178,10 +182,15 @@ def plan_reproduction(
     chosen = HORIZONS[horizon]
     if train_stride < 1:
         raise ConfigError(f"train_stride {train_stride}: at least 1")
-    if train_stride > 1 and "budget" not in settings:
-        ladder = BUDGETS["paper-ladder"]
+    paper = BUDGETS["paper-ladder"]
+    ladder = paper.ladder
+    if rung_epochs is not None and rung_epochs != ladder.rung_epochs:
+        ladder = dataclasses.replace(ladder, rung_epochs=rung_epochs)
+    if (train_stride > 1 or ladder != paper.ladder) and "budget" not in settings:
+        stride = f"-stride{train_stride}" if train_stride > 1 else ""
+        rungs = f"-r{ladder.rung_epochs}" if ladder != paper.ladder else ""
         settings["budget"] = dataclasses.replace(
-            ladder, name=f"paper-stride{train_stride}-ladder", train_stride=train_stride
+            paper, name=f"paper{stride}-ladder{rungs}", train_stride=train_stride, ladder=ladder
         )
     return ReproductionPlan(
         horizon, config or chosen.config(), tuple(cells), label=chosen.label, **settings

@@ -160,3 +160,15 @@ def test_a_strided_reproduction_trains_grid_and_refit_on_every_nth_window(tmp_pa
     assert plan.refit_budget.name == "paper-stride4"
     assert plan.study_plan("gru", RunPaths(tmp_path)).name == ("gru-grid-paper-stride4-ladder-20s")
     assert plan_reproduction("20").refit_budget.name == "paper"  # the paper's, unstrided
+
+
+def test_a_shorter_rung_0_is_its_own_study_and_the_refit_keeps_the_paper_budget(tmp_path):
+    plan = plan_reproduction("3.5", ("rnn",), train_stride=2, rung_epochs=4)
+    assert plan.budget.ladder.rung_epochs == 4 and plan.budget.ladder.finalists == 6
+    assert plan.budget.name == "paper-stride2-ladder-r4"
+    assert plan.refit_budget.name == "paper-stride2" and plan.refit_budget.ladder is None
+    assert plan.study_plan("rnn", RunPaths(tmp_path)).name == "rnn-grid-paper-stride2-ladder-r4"
+    assert plan_reproduction("3.5", rung_epochs=40).budget == plan_reproduction("3.5").budget
+    assert plan_reproduction("3.5", rung_epochs=8).budget.fingerprint() != (
+        plan_reproduction("3.5").budget.fingerprint()
+    )
