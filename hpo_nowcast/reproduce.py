@@ -532,7 +532,8 @@ def cell_summary(
     plan: ReproductionPlan, record: ReproductionRecord, table2: pd.DataFrame, refit: pd.DataFrame
 ) -> pd.DataFrame:
     """One row per cell: its grid's winner next to the paper's best, its test NRMSE mean next
-    to the paper's and to the baselines', its refit seeds' spread, and its wall time."""
+    to the paper's and to the baselines', its refit seeds' spread, and its wall time (each
+    part's seconds and the hours in all, summed over resumed calls)."""
     mean = table2.loc["mean"]
     paper_best = _point(PAPER_BEST)
     model = dataclasses.asdict(plan.config.model)  # a grid without an axis keeps its value
@@ -552,6 +553,7 @@ def cell_summary(
                 "to persistence": ours / float(mean[("test", "persistence")]),
                 "to the tuned linear map": ours / float(mean[("test", "linear")]),
                 "refit seeds' test means": f"{seeds.min():.4f} to {seeds.max():.4f}",
+                **{f"{part} s": record.cells[cell]["seconds"].get(part, 0.0) for part in PARTS},
                 "hours": record.seconds(cell) / 3600,
             }
         )
