@@ -788,11 +788,16 @@ def rungs_done(study: optuna.Study) -> int:
 
 
 def _enqueue_rung(study: optuna.Study, plan: StudyPlan, state: LadderState, rung: Rung) -> int:
-    """Enqueue each of the rung's points that no trial of this rung has visited yet."""
-    seen = {_point(t) for t in study.get_trials(deepcopy=False) if _visited(t)}
+    """Enqueue each of the rung's points that no trial of this rung has visited yet, the
+    costliest first: a rung ends with its last trial, so workers that take the long ones first
+    leave less idle at its end (the rung's result does not depend on the order)."""
+    trials = study.get_trials(deepcopy=False)
+    seen = {_point(t) for t in trials if _visited(t)}
+    seconds = {t.number: float(t.user_attrs.get("train_seconds", 0.0)) for t in trials}
     grid = plan.definition.grid()
     count = 0
-    for point in rung.waiting:
+    cost = functools.partial(_cost, plan, state, rung, seconds)
+    for point in sorted(rung.waiting, key=lambda p: -cost(p)):
         if _rung_key(grid[point], rung.number) in seen:
             continue
         attrs: dict[str, Any] = {RUNG: rung.number, POINT: point}
@@ -801,6 +806,18 @@ def _enqueue_rung(study: optuna.Study, plan: StudyPlan, state: LadderState, rung
         study.enqueue_trial(grid[point], user_attrs=attrs)
         count += 1
     return count
+
+
+def _cost(
+    plan: StudyPlan, state: LadderState, rung: Rung, seconds: dict[int, float], point: int
+) -> float:
+    """What a point's trial in ``rung`` is expected to cost, to order the rung by: above rung
+    0, the seconds its trial of the rung before trained (``seconds``: by trial number); at
+    rung 0, the recurrent work per step, layers x units squared."""
+    if rung.number > 0:
+        return seconds.get(state.rungs[rung.number - 1].results[point].trial, 0.0)
+    params = dataclasses.asdict(plan.config.model) | plan.definition.grid()[point]
+    return float(params["num_layers"]) * float(params["hidden_units"]) ** 2
 
 
 def drop_unneeded_states(study: optuna.Study, state: LadderState) -> None:

@@ -124,6 +124,20 @@ def test_the_ladder_promotes_continues_and_reports_every_point(climbed, data):
     ]
 
 
+def test_each_rung_runs_its_costliest_points_first(climbed):
+    """Workers that take a rung's long trials first leave less idle at the rung's end."""
+    _, study = climbed
+    trials = sorted(study.get_trials(deepcopy=False), key=lambda t: t.number)
+    rung0 = [t for t in trials if t.user_attrs["rung"] == 0]
+    units = [t.params["hidden_units"] for t in rung0]
+    assert units == sorted(units, reverse=True)  # layers x units squared, ties in grid order
+    points = [t.user_attrs["point"] for t in rung0]
+    assert points == sorted(points, key=lambda p: (-units[points.index(p)], p))
+    seconds = {t.number: t.user_attrs["train_seconds"] for t in rung0}
+    rung1 = [seconds[t.user_attrs["continues"]] for t in trials if t.user_attrs["rung"] == 1]
+    assert rung1 == sorted(rung1, reverse=True)  # the seconds their rung 0 took
+
+
 @pytest.mark.slow
 def test_a_continued_rung_trains_on_from_the_rung_before(climbed, data):
     """A point's loss after rung 1 is that of one uninterrupted training of 2 epochs, and not
