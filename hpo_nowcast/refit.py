@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import logging
 import multiprocessing
-import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -28,7 +27,6 @@ import lightning.pytorch as pl
 import numpy as np
 import optuna
 import pandas as pd
-import torch
 from tqdm import tqdm
 
 from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
@@ -250,22 +248,14 @@ def _run_tasks(tasks: list[_RefitTask], bar: tqdm, jobs: int):
             yield _refit_one(task, _data(prepared, task.config), bar=bar)
     if not remote:
         return
+    from hpo_nowcast.study import setup_worker
+
     context = multiprocessing.get_context("spawn")
     workers = min(jobs, len(remote))
     bar.set_description(f"refit: {len(remote)} models in {workers} processes")
-    with ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_setup) as pool:
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=setup_worker) as pool:
         for future in as_completed([pool.submit(_refit_in_worker, task) for task in remote]):
             yield future.result()
-
-
-def _worker_setup() -> None:
-    from hpo_nowcast.study import exit_with_parent
-
-    exit_with_parent()
-    torch.set_num_threads(1)
-    warnings.filterwarnings("ignore")  # a fresh (spawned) process: the CLI's filters are gone
-    for noisy in ("lightning.pytorch", "lightning.fabric", "lightning"):
-        logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
 def _refit_in_worker(task: _RefitTask) -> tuple[RefitRun, pd.DataFrame]:

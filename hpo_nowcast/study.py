@@ -846,12 +846,8 @@ def trials_to_run(study: optuna.Study, plan: StudyPlan, n_trials: int | None) ->
 def _worker(
     plan: StudyPlan, data: PreparedData, n_trials: int | None, timeout: float | None, index: int
 ) -> None:
-    exit_with_parent()
-    torch.set_num_threads(1)
+    setup_worker()
     logging.basicConfig(level=logging.INFO, format=f"worker {index} %(levelname)s: %(message)s")
-    for noisy in ("lightning.pytorch", "lightning.fabric", "lightning"):
-        logging.getLogger(noisy).setLevel(logging.WARNING)
-    warnings.filterwarnings("ignore")  # a fresh (spawned) process: the CLI's filters are gone
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.load_study(
         study_name=plan.name,
@@ -873,6 +869,15 @@ def _resumed_sampler(plan: StudyPlan, worker: int, trials: int) -> optuna.sample
     """
     state = np.random.SeedSequence([plan.seed, worker, trials]).generate_state(1)[0]
     return make_sampler(plan.sampler, plan.definition.n_startup_trials, int(state))
+
+
+def setup_worker() -> None:
+    """A spawned training worker: one torch thread, gone with its parent, Lightning quiet."""
+    exit_with_parent()
+    torch.set_num_threads(1)
+    for noisy in ("lightning.pytorch", "lightning.fabric", "lightning"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore")  # a fresh (spawned) process: the CLI's filters are gone
 
 
 def exit_with_parent(every_s: float = 1.0) -> None:
