@@ -110,7 +110,13 @@ def test_two_processes_that_both_enqueued_the_grid_run_each_point_once(grid_plan
         study.enqueue_trial(point)
     run_side_by_side(grid_plan, data, first_begins_alone=False)
     study = assert_each_point_ran_once(grid_plan)
-    assert len(study.trials) == 2 * len(POINTS)  # each second copy ended as skipped
+    skipped = [t.user_attrs["skipped"] for t in study.trials if t.state.name == "PRUNED"]
+    duplicates = [why for why in skipped if why.startswith("a duplicate of trial")]
+    assert len(duplicates) == len(POINTS)  # each second copy ended as skipped
+    # A process that saw a point waiting may ask just after the other took the last one:
+    # that trial ends at once, skipped, with no point to run (at most once per process).
+    dry = [why for why in skipped if why not in duplicates]
+    assert len(dry) <= 2 and all(why == "no grid point was waiting" for why in dry)
 
 
 def start_at_the_same_moment(plan, data, barrier, claim):
