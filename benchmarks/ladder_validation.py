@@ -14,8 +14,15 @@ ladder-validation-summary.csv (the pick, the finalists, the overlap, epochs and 
 each). The studies go to a storage in ``--runs`` (default: a temporary folder); given a
 folder, a killed run resumes there.
 
+``--ladder-study NAME --ladder-storage URL`` takes the ladder from a study that ran it
+already, with the same proxy: ``hpo-nowcast reproduce``'s grid study of the cell, whose
+config, budget and seed are the proxy's, so the ladder runs once for both. A study's
+seconds, here as there, are those in which any of its trials ran (a resumed run's pauses
+left out). ``finalists_equal_full`` checks that it is the proxy's ladder: a finalist trains
+as the full grid's point does, to the same loss.
+
     python benchmarks/ladder_validation.py [--stride 4] [--rung-epochs 20] [--reduction 3]
-        [--finalists 3] [--jobs 1] [--runs DIR]
+        [--finalists 3] [--jobs 1] [--runs DIR] [--ladder-study NAME --ladder-storage URL]
 """
 
 from __future__ import annotations
@@ -24,7 +31,6 @@ import argparse
 import dataclasses
 import logging
 import tempfile
-import time
 import warnings
 from pathlib import Path
 
@@ -61,7 +67,11 @@ def main() -> None:
         help="the full grid's losses from an earlier run's ladder-validation CSV (same proxy): "
         "only the ladder runs",
     )
+    parser.add_argument("--ladder-study", help="take the ladder from this study (see above)")
+    parser.add_argument("--ladder-storage", help="the storage URL of --ladder-study")
     args = parser.parse_args()
+    if bool(args.ladder_study) != bool(args.ladder_storage):
+        parser.error("--ladder-study and --ladder-storage go together")
     warnings.filterwarnings("ignore")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     for noisy in ("lightning.pytorch", "lightning.fabric", "lightning"):
@@ -102,15 +112,18 @@ def main() -> None:
             )
             seconds["full"] = float(pd.read_csv(summary_file)["full_seconds"].iloc[0])
             del studies["full"]
+        if args.ladder_study:  # the same ladder, run by another command
+            ran = optuna.load_study(study_name=args.ladder_study, storage=args.ladder_storage)
+            tables["ladder"], seconds["ladder"] = trials_table(ran), busy_seconds(ran)
+            del studies["ladder"]
         for label, budget in studies.items():
             rungs = ladder_label(ladder) if label == "ladder" else "all"
             name = f"{args.cell}-grid-{budget.name}-{rungs}"
             plan = StudyPlan(
                 name, config, definition, "grid", budget, 0, default_storage_url(runs), runs / name
             )
-            started = time.perf_counter()
             study = run_study(plan, data, None, None, progress=False, jobs=args.jobs)
-            seconds[label] = time.perf_counter() - started
+            seconds[label] = busy_seconds(study)  # also right for a run resumed here
             tables[label] = trials_table(study)
             print(f"{label}: {seconds[label]:.0f} s", flush=True)
     points, summary = compare(tables["full"], tables["ladder"], definition.grid())
@@ -130,6 +143,23 @@ def main() -> None:
     for key, value in summary.items():
         print(f"{key}: {value}")
     print(f"written: {out} and {out.with_name(out.stem + '-summary.csv')}")
+
+
+def busy_seconds(study: optuna.Study) -> float:
+    """Wall seconds during which at least one of the study's trials ran (the union of their
+    spans): a run's wall time, without the pauses between the calls that resumed it."""
+    spans = sorted(
+        (t.datetime_start, t.datetime_complete)
+        for t in study.trials
+        if t.datetime_start and t.datetime_complete
+    )
+    total, end = 0.0, None
+    for start, complete in spans:
+        if end is None or start > end:
+            total, end = total + (complete - start).total_seconds(), complete
+        elif complete > end:
+            total, end = total + (complete - end).total_seconds(), complete
+    return total
 
 
 def ladder_label(ladder: Ladder) -> str:

@@ -275,7 +275,7 @@ def _experiment_commands(command, p: SimpleNamespace) -> None:
             "reproduce",
             "the paper's experiment in full, per cell",
             p.paths_store,
-            _options(p.quiet),
+            p.trains,
         ),
         (
             "--horizon",

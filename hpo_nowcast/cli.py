@@ -273,7 +273,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from hpo_nowcast.study_evaluation import EvaluationOptions
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    settings = {k: getattr(args, k) for k in ("seeds", "jobs", "train_stride", "rung_epochs")}
+    keys = ("seeds", "jobs", "train_stride", "rung_epochs", "accelerator")
+    settings = {k: getattr(args, k) for k in keys}
     evaluation = EvaluationOptions(samples=args.samples)
     plan = plan_reproduction(args.horizon, tuple(args.cells), evaluation=evaluation, **settings)
     result = reproduce(plan, _paths(args), Path(args.results), progress=not args.no_progress)

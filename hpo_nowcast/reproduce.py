@@ -165,6 +165,7 @@ def plan_reproduction(
     config: RunConfig | None = None,
     train_stride: int = 1,
     rung_epochs: int | None = None,
+    accelerator: str | None = None,
     **settings,
 ) -> ReproductionPlan:
     """The paper's experiment at ``horizon`` (a key of :data:`HORIZONS`); ``config`` replaces
@@ -173,7 +174,9 @@ def plan_reproduction(
     measures what it costs); its studies and refit are then named for it (``-stride4``).
     ``rung_epochs``: the ladder's rung 0 (default 40, validated on the 20 s windows; a horizon
     with more windows per epoch may take fewer, ``benchmarks/ladder_validation.py`` says
-    whether they still pick the full grid's best); its studies are named for it (``-r4``)."""
+    whether they still pick the full grid's best); its studies are named for it (``-r4``).
+    ``accelerator``: where the grid, the refit and the MC realizations run (the config's,
+    ``cpu``, by default); it names no study, as it changes where they run, not what."""
     if horizon not in HORIZONS:
         raise ConfigError(f"horizon {horizon!r}: one of {', '.join(HORIZONS)}")
     unknown = set(cells) - set(CELLS)
@@ -192,9 +195,12 @@ def plan_reproduction(
         settings["budget"] = dataclasses.replace(
             paper, name=f"paper{stride}-ladder{rungs}", train_stride=train_stride, ladder=ladder
         )
-    return ReproductionPlan(
-        horizon, config or chosen.config(), tuple(cells), label=chosen.label, **settings
-    )
+    config = config or chosen.config()
+    if accelerator is not None:
+        config = config.replace("training", accelerator=accelerator)
+        evaluation = settings.get("evaluation", EvaluationOptions())
+        settings["evaluation"] = dataclasses.replace(evaluation, accelerator=accelerator)
+    return ReproductionPlan(horizon, config, tuple(cells), label=chosen.label, **settings)
 
 
 @dataclass
@@ -345,6 +351,7 @@ def _refit(run: _Run, cell: str, study_plan, study: optuna.Study) -> None:
             budget=run.plan.refit_budget,
             progress=False,
             paths=study_plan.paths,
+            accelerator=run.plan.config.training.accelerator,
             jobs=run.plan.jobs,
         )
     if refit.trained:

@@ -8,6 +8,7 @@ from conftest import TINY_LADDER_BUDGET, write_records_config, write_runs
 
 from hpo_nowcast import refit as refit_module
 from hpo_nowcast import study as study_module
+from hpo_nowcast.arguments import build_parser
 from hpo_nowcast.config import load_config
 from hpo_nowcast.paths import RunPaths
 from hpo_nowcast.reproduce import HORIZONS, PAPER_TABLE2, plan_reproduction, reproduce
@@ -172,3 +173,14 @@ def test_a_shorter_rung_0_is_its_own_study_and_the_refit_keeps_the_paper_budget(
     assert plan_reproduction("3.5", rung_epochs=8).budget.fingerprint() != (
         plan_reproduction("3.5").budget.fingerprint()
     )
+
+
+def test_the_accelerator_moves_grid_refit_and_evaluation_but_names_no_new_study(tmp_path):
+    plan = plan_reproduction("20", ("gru",), accelerator="auto")
+    assert plan.config.training.accelerator == plan.evaluation.accelerator == "auto"
+    on_cpu = plan_reproduction("20", ("gru",))
+    assert on_cpu.config.training.accelerator == on_cpu.evaluation.accelerator == "cpu"
+    paths = RunPaths(tmp_path)
+    assert plan.study_plan("gru", paths).name == on_cpu.study_plan("gru", paths).name
+    args = build_parser().parse_args(["reproduce", "--accelerator", "gpu"])
+    assert args.accelerator == "gpu"
