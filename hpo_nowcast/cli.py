@@ -410,6 +410,7 @@ _IGNORED_WARNINGS = (
     {"module": "onnxscript"},
     {"message": ".*does not have many workers.*"},
     {"message": ".*LeafSpec.*"},
+    {"message": ".*were assigned during export.*|.*_check_is_size.*"},  # torch's own export
     {"message": ".*experimental.*"},
 )
 
