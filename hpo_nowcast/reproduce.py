@@ -322,11 +322,18 @@ def _grid(run: _Run, cell: str, study_plan) -> optuna.Study:
     run.data = run.data or prepare_data(study_plan.config.data)
     started = time.perf_counter()
     count = functools.partial(_done_steps, run.plan, study_plan, run.storage, run.record, cell)
-    with _Watch(run.bar, count):
-        run_study(
-            study_plan, run.data, n_trials=None, timeout=None, progress=False, jobs=run.plan.jobs
-        )
-    run.timed(cell, "grid", started)
+    try:
+        with _Watch(run.bar, count):
+            run_study(
+                study_plan,
+                run.data,
+                n_trials=None,
+                timeout=None,
+                progress=False,
+                jobs=run.plan.jobs,
+            )
+    finally:  # an interrupted call's seconds count too: the run is the sum of its calls
+        run.timed(cell, "grid", started)
     study = optuna.load_study(study_name=study_plan.name, storage=run.storage)
     if not ladder_progress(study, study_plan).finished:
         raise NowcastError(
@@ -343,19 +350,23 @@ def _refit(run: _Run, cell: str, study_plan, study: optuna.Study) -> None:
     run.show(cell, study_plan, "refit")
     started = time.perf_counter()
     count = functools.partial(_done_steps, run.plan, study_plan, run.storage, run.record, cell)
-    with _Watch(run.bar, count):
-        refit = refit_study(
-            study,
-            top=1,
-            seeds=run.plan.seeds,
-            budget=run.plan.refit_budget,
-            progress=False,
-            paths=study_plan.paths,
-            accelerator=run.plan.config.training.accelerator,
-            jobs=run.plan.jobs,
-        )
-    if refit.trained:
-        run.timed(cell, "refit", started)
+    trained = True  # until the refit says it had nothing to train
+    try:
+        with _Watch(run.bar, count):
+            refit = refit_study(
+                study,
+                top=1,
+                seeds=run.plan.seeds,
+                budget=run.plan.refit_budget,
+                progress=False,
+                paths=study_plan.paths,
+                accelerator=run.plan.config.training.accelerator,
+                jobs=run.plan.jobs,
+            )
+        trained = bool(refit.trained)
+    finally:
+        if trained:
+            run.timed(cell, "refit", started)
     run.bar.n = count()
     run.bar.refresh()
 

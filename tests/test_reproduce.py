@@ -56,6 +56,7 @@ def reproduced(tmp_path_factory):
         patch.setattr(study_module, "train", killed_in_rung_1)
         with pytest.raises(KeyboardInterrupt):
             reproduce(plan, paths, tmp_path / "results", progress=False)
+    killed = json.loads((paths.reproduction(plan.horizon) / "reproduce.json").read_text())
     refits = []
     real_refit_train = refit_module.train
     with pytest.MonkeyPatch.context() as patch:
@@ -66,12 +67,12 @@ def reproduced(tmp_path_factory):
 
         patch.setattr(refit_module, "train", counted)
         result = reproduce(plan, paths, tmp_path / "results", progress=False)
-    return tmp_path, plan, paths, result, refits
+    return tmp_path, plan, paths, result, refits, killed["cells"]["rnn"]["seconds"]
 
 
 @pytest.mark.slow
 def test_a_killed_reproduction_resumes_and_runs_no_grid_point_twice(reproduced):
-    tmp_path, plan, paths, result, _ = reproduced
+    tmp_path, plan, paths, result, _, killed_call = reproduced
     import optuna
 
     storage = optuna.storages.RDBStorage(paths.storage_url)
@@ -83,14 +84,15 @@ def test_a_killed_reproduction_resumes_and_runs_no_grid_point_twice(reproduced):
             if not t.user_attrs.get("interrupted")
         ]
         assert len(ran) == len(set(ran)) == 6 + 2 + 1
-    assert result.record.cells["rnn"]["seconds"]["grid"] > 0  # both calls' parts summed
+    # The killed call's seconds count: the run's time is the sum of the calls that made it.
+    assert 0 < killed_call["grid"] < result.record.cells["rnn"]["seconds"]["grid"]
     assert set(result.grid.cell) == {"rnn", "gru"} and len(result.grid) == 12
     assert result.grid.winner.sum() == 2
 
 
 @pytest.mark.slow
 def test_the_refit_trains_only_the_new_seeds_the_finalist_is_seed_0(reproduced):
-    _, plan, _, result, refits = reproduced
+    _, plan, _, result, refits, _ = reproduced
     assert refits == [1, 1]  # seed 0 of each cell is its winning finalist, not trained again
     winners = result.grid[result.grid.winner]
     for cell in plan.cells:
@@ -102,7 +104,7 @@ def test_the_refit_trains_only_the_new_seeds_the_finalist_is_seed_0(reproduced):
 
 @pytest.mark.slow
 def test_the_reproduction_writes_table_2_figures_and_a_copy_for_committing(reproduced):
-    tmp_path, plan, paths, result, _ = reproduced
+    tmp_path, plan, paths, result, *_ = reproduced
     table2 = pd.read_csv(result.report.parent / "table2.csv", index_col=0)
     assert [c for c in table2.columns if c.startswith("test")] == [
         "test RNN",
@@ -136,7 +138,7 @@ def test_the_reproduction_writes_table_2_figures_and_a_copy_for_committing(repro
 
 @pytest.mark.slow
 def test_a_finished_reproduction_runs_nothing_again(reproduced, monkeypatch):
-    tmp_path, plan, paths, result, _ = reproduced
+    tmp_path, plan, paths, result, *_ = reproduced
 
     def no_training(*args, **kwargs):
         raise AssertionError("trained again")
