@@ -141,7 +141,8 @@ def run_started_at_the_same_moment(plan, data, claim=True):
         process.join(180)
     assert [p.exitcode for p in processes] == [0, 0]
     study = optuna.load_study(study_name=plan.name, storage=plan.storage_url)
-    assert len(study.trials) == 2 * len(POINTS)  # the race happened: every point twice
+    enqueued = [t for t in study.trials if t.system_attrs.get("fixed_params")]
+    assert len(enqueued) == 2 * len(POINTS)  # the race happened: every point twice
     return study
 
 
