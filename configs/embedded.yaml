@@ -6,7 +6,7 @@ data:
   surrogate_seed: 5415      # random wave phases of the 8 runs
   # variables / inputs / targets: default all ten
   #   wave, surge, sway, heave, roll, pitch, yaw, rudder, ip3, ip5
-  rate_hz: 8.613333333      # 129.2 Hz / 15, as in the paper
+  rate_hz: 8.613333333333333  # 129.2 Hz / 15, as in the paper (the float of 129.2 / 15)
   encoder_steps: 25         # the paper's T (2.9 s at 8.6 Hz); or encoder_seconds
   decoder_steps: 30         # the paper's T' - T (3.5 s at 8.6 Hz); or decoder_seconds
   train_stride: 1           # step between training windows

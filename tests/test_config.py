@@ -19,7 +19,7 @@ def test_embedded_example_is_the_default():
     assert config.model == RunConfig().model
     assert config.training == RunConfig().training
     assert config.data.encoder_length == 25 and config.data.decoder_length == 30
-    assert config.data.rate_hz == pytest.approx(EMBEDDED_RATE_HZ)
+    assert config.data.rate_hz == EMBEDDED_RATE_HZ  # exactly: the same samples as no --config
 
 
 def test_the_20_s_config_spans_the_papers_stated_horizon():
