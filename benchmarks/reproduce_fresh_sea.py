@@ -3,7 +3,7 @@
 its 8 runs, next to the tuned linear map fitted on the model's own training data and
 persistence (``hpo_nowcast.scoring.score_model``, what ``hpo-nowcast score`` runs; dropout off).
 
-    python benchmarks/reproduce_fresh_sea.py [--horizon 20] [--surrogate-seed 1]
+    python benchmarks/reproduce_fresh_sea.py [--horizon 20] [--surrogate-seed 1] [--folder DIR]
 
 Reads ``benchmarks/results/reproduce-<horizon>/reproduce.json`` (each cell's evaluated model;
 the checkpoints stay under the runs root that made them) and writes ``fresh-sea.csv`` next to
@@ -30,12 +30,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--horizon", default="20")
     parser.add_argument("--surrogate-seed", type=int, default=1)
+    parser.add_argument(
+        "--folder", help="the reproduction's folder (default: benchmarks/results/reproduce-H)"
+    )
     args = parser.parse_args()
-    folder = RESULTS / f"reproduce-{args.horizon}"
+    folder = Path(args.folder) if args.folder else RESULTS / f"reproduce-{args.horizon}"
     record = json.loads((folder / "reproduce.json").read_text())
     sea = dataclasses.replace(DataConfig(), surrogate_seed=args.surrogate_seed)
     columns, baselines = {}, None
-    for cell, entry in record["cells"].items():
+    evaluated = {c: e for c, e in record["cells"].items() if "evaluated" in e}
+    for cell, entry in evaluated.items():  # a reproduction under way: the cells done so far
         result = score_model(entry["evaluated"]["source"], sea)
         columns[cell.upper()] = result.table["model"]
         baselines = result.table[["linear", "persistence"]]  # one data set: the same for all
