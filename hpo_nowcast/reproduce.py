@@ -350,7 +350,6 @@ def _refit(run: _Run, cell: str, study_plan, study: optuna.Study) -> None:
     run.show(cell, study_plan, "refit")
     started = time.perf_counter()
     count = functools.partial(_done_steps, run.plan, study_plan, run.storage, run.record, cell)
-    trained = True  # until the refit says it had nothing to train
     try:
         with _Watch(run.bar, count):
             refit = refit_study(
@@ -363,10 +362,11 @@ def _refit(run: _Run, cell: str, study_plan, study: optuna.Study) -> None:
                 accelerator=run.plan.config.training.accelerator,
                 jobs=run.plan.jobs,
             )
-        trained = bool(refit.trained)
-    finally:
-        if trained:
-            run.timed(cell, "refit", started)
+    except BaseException:  # an interrupted call's seconds count too, as the grid's do
+        run.timed(cell, "refit", started)
+        raise
+    if refit.trained:
+        run.timed(cell, "refit", started)
     run.bar.n = count()
     run.bar.refresh()
 
