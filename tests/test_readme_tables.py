@@ -47,3 +47,11 @@ def test_the_surrogates_parameters_table_is_the_codes():
     row = table[table.parameter == "gm_m"].iloc[0]
     assert row.value == Hull().gm_m and row.note == "H"  # the value and its source, from code
     assert "code:surrogate-parameters" in (ROOT / "docs" / "data.md").read_text()
+
+
+def test_the_readme_shows_each_horizons_reproduction_from_its_committed_file():
+    text = (ROOT / "README.md").read_text()
+    for horizon in ("3.5", "20"):
+        marker = f"<!-- table: benchmarks/results/reproduce-{horizon}/cells.csv -->"
+        assert marker in text, f"the README does not show reproduce-{horizon}/cells.csv"
+        assert (ROOT / "benchmarks" / "results" / f"reproduce-{horizon}" / "cells.csv").is_file()
