@@ -917,16 +917,16 @@ def _optimize(
         else:
             ran += 1
             keep_best_checkpoints(study, plan.definition.keep_best)
-            best = min((loss(t) for t in pareto_front(study)), default=float("nan"))
+            best = min((loss(t) for t in pareto_front(study)), default=None)
             rung = trial.user_attrs.get(RUNG)
             _logger.info(
-                "trial %d %s%s values=%s params=%s (best loss so far %.5f, %.0f s)",
+                "trial %d %s%s values=%s params=%s (best loss so far %s, %.0f s in this process)",
                 trial.number,
                 trial.state.name,
                 "" if rung is None else f" (rung {rung}, {trial.user_attrs.get('epochs')} epochs)",
                 trial.values,
                 trial.params,
-                best,
+                "none yet" if best is None else f"{best:.5f}",
                 time.perf_counter() - started,
             )
         if grid and (ran == n_trials or not _waiting(study)):
