@@ -379,7 +379,7 @@ def _evaluate(run: _Run, cell: str, study_plan) -> optuna.trial.FrozenTrial:
     entry = run.record.cells[cell]
     done = {"source": str(source), "samples": run.plan.evaluation.samples}
     previous = entry.get("evaluated", {})
-    if {key: previous.get(key) for key in done} == done:
+    if {key: previous.get(key) for key in done} == done and _report_complete(previous):
         return trial
     run.show(cell, study_plan, "evaluate")
     started = time.perf_counter()
@@ -403,6 +403,13 @@ def _evaluate(run: _Run, cell: str, study_plan) -> optuna.trial.FrozenTrial:
     run.timed(cell, "evaluate", started)
     run.bar.update()
     return trial
+
+
+def _report_complete(evaluated: dict) -> bool:
+    """Whether the recorded report still holds what the tables and figures read (a carried
+    or pruned runs root may have dropped it; then the model is evaluated again)."""
+    report = Path(evaluated.get("report", ""))
+    return all((report / name).is_file() for name in ("nrmse.csv", "forecasts.npz"))
 
 
 def _existing(name: str, storage) -> optuna.Study | None:

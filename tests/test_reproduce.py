@@ -1,6 +1,7 @@
 """The paper's experiment, on a tiny config: grid ladder, refit, evaluation, tables, resume."""
 
 import json
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -147,6 +148,25 @@ def test_a_finished_reproduction_runs_nothing_again(reproduced, monkeypatch):
     monkeypatch.setattr(refit_module, "train", no_training)
     again = reproduce(plan, paths, None, progress=False)
     assert again.table2.equals(result.table2) and again.results is None
+
+
+@pytest.mark.slow
+def test_a_report_gone_from_the_runs_root_is_evaluated_again_without_training(
+    reproduced, monkeypatch
+):
+    tmp_path, plan, paths, result, *_ = reproduced
+    record = json.loads((paths.reproduction(plan.horizon) / "reproduce.json").read_text())
+    report = Path(record["cells"][plan.cells[0]]["evaluated"]["report"])
+    (report / "forecasts.npz").unlink()  # as a carried runs root leaves it out
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("trained again")
+
+    monkeypatch.setattr(study_module, "train", no_training)
+    monkeypatch.setattr(refit_module, "train", no_training)
+    again = reproduce(plan, paths, None, progress=False)
+    assert (report / "forecasts.npz").is_file()
+    pd.testing.assert_frame_equal(again.table2, result.table2, rtol=1e-6)
 
 
 def test_the_horizons_match_their_committed_configs():
