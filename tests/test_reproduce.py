@@ -170,7 +170,7 @@ def test_a_report_gone_from_the_runs_root_is_evaluated_again_without_training(
 
 
 def test_the_horizons_match_their_committed_configs():
-    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[1]
     for horizon, file in (("20", "embedded-20s.yaml"), ("3.5-runs", "embedded-runs.yaml")):
         assert HORIZONS[horizon].config().data == load_config(root / "configs" / file).data
     assert list(PAPER_TABLE2) == [*VARIABLES, "mean"]
