@@ -17,7 +17,7 @@ from pathlib import Path
 
 from hpo_nowcast.arguments import build_parser, options_from
 from hpo_nowcast.config import RunConfig, load_config
-from hpo_nowcast.errors import NowcastError, storage_lost
+from hpo_nowcast.errors import NowcastError, interrupt_on_stop_signals, storage_lost
 from hpo_nowcast.paths import ARTIFACT_STORE, RunPaths, record, recorded, study_paths
 
 
@@ -426,6 +426,7 @@ def main(argv: list[str] | None = None) -> int:
         logging.getLogger(noisy).setLevel(level)
     for filters in _IGNORED_WARNINGS:
         warnings.filterwarnings("ignore", **filters)
+    interrupt_on_stop_signals()
     try:
         key = " ".join(filter(None, (args.command, getattr(args, "data_command", None))))
         return _COMMANDS[key](args)

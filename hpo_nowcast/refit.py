@@ -254,8 +254,16 @@ def _run_tasks(tasks: list[_RefitTask], bar: tqdm, jobs: int):
     workers = min(jobs, len(remote))
     bar.set_description(f"refit: {len(remote)} models in {workers} processes")
     with ProcessPoolExecutor(workers, mp_context=context, initializer=setup_worker) as pool:
-        for future in as_completed([pool.submit(_refit_in_worker, task) for task in remote]):
-            yield future.result()
+        try:
+            for future in as_completed([pool.submit(_refit_in_worker, t) for t in remote]):
+                yield future.result()
+        except BaseException:  # Ctrl-C or `kill PID`: end the trainings, not wait for them
+            processes = list(pool._processes.values())  # shutdown forgets them
+            pool.shutdown(wait=False, cancel_futures=True)
+            for process in processes:  # a seed cut off is trained again by the next run
+                process.terminate()
+                process.join()
+            raise
 
 
 def _refit_in_worker(task: _RefitTask) -> tuple[RefitRun, pd.DataFrame]:

@@ -40,6 +40,7 @@ import logging
 import math
 import multiprocessing
 import os
+import signal
 import threading
 import time
 import warnings
@@ -696,8 +697,12 @@ def _run_trials(
     ]
     for worker in workers:
         worker.start()
-    for worker in workers:
-        worker.join()
+    try:
+        for worker in workers:
+            worker.join()
+    except BaseException:  # Ctrl-C or `kill PID` here: the workers stop too, not train on
+        stop_workers(workers)
+        raise
     failed = [w.exitcode for w in workers if w.exitcode != 0]
     if failed:
         raise RuntimeError(f"{len(failed)} study worker(s) failed (exit codes {failed})")
@@ -857,7 +862,10 @@ def _worker(
     )
     if study.trials:
         study.sampler = _resumed_sampler(plan, worker=index, trials=len(study.trials))
-    _optimize(study, plan, data, n_trials=n_trials, timeout=timeout, progress=False)
+    try:
+        _optimize(study, plan, data, n_trials=n_trials, timeout=timeout, progress=False)
+    except KeyboardInterrupt:  # its trial is marked interrupted; exit 130, no traceback
+        raise SystemExit(130) from None
 
 
 def _resumed_sampler(plan: StudyPlan, worker: int, trials: int) -> optuna.samplers.BaseSampler:
@@ -871,9 +879,30 @@ def _resumed_sampler(plan: StudyPlan, worker: int, trials: int) -> optuna.sample
     return make_sampler(plan.sampler, plan.definition.n_startup_trials, int(state))
 
 
+def stop_workers(workers: list, grace_s: float = 3.0, wait_s: float = 60.0) -> None:
+    """Stop the study's workers once their parent is interrupted. A Ctrl-C reached them too:
+    ``grace_s`` lets them end their trials as interrupted. Those still running (the parent
+    alone got `kill PID`) get SIGINT, which does the same; any not ended ``wait_s`` later is
+    terminated, its trial then failed as stale by the next run."""
+    deadline = time.monotonic() + grace_s
+    for worker in workers:
+        worker.join(max(0.0, deadline - time.monotonic()))
+    for worker in workers:
+        if worker.is_alive():
+            os.kill(worker.pid, signal.SIGINT)
+    deadline = time.monotonic() + wait_s
+    for worker in workers:
+        worker.join(max(0.0, deadline - time.monotonic()))
+        if worker.is_alive():
+            worker.terminate()
+            worker.join()
+
+
 def setup_worker() -> None:
-    """A spawned training worker: one torch thread, gone with its parent, Lightning quiet."""
+    """A spawned training worker: one torch thread, gone with its parent, interrupted by
+    SIGINT, Lightning quiet."""
     exit_with_parent()
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # stop_workers interrupts with it
     torch.set_num_threads(1)
     for noisy in ("lightning.pytorch", "lightning.fabric", "lightning"):
         logging.getLogger(noisy).setLevel(logging.WARNING)

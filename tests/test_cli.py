@@ -1,7 +1,9 @@
 """The command line end to end: training runs and one-line errors."""
 
+import signal
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -108,3 +110,44 @@ def test_generated_csv_records_are_the_embedded_data(tmp_path, capsys):
         np.testing.assert_allclose(mine.values, theirs.values, rtol=1e-6, atol=1e-5)
     assert main(["data", "generate", "--out", str(tmp_path / "csv")]) == 2
     assert "exists; pass --overwrite" in capsys.readouterr().err
+
+
+STOPPED_CHILD = textwrap.dedent(
+    """
+    import signal, sys, time
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # as a shell's `cmd &` leaves it
+    from hpo_nowcast import cli
+    def long_study(args):
+        print("started", flush=True)
+        try:
+            time.sleep(120)
+        finally:
+            print("cleaned up", flush=True)
+    cli._COMMANDS["study"] = long_study
+    sys.exit(cli.main(["study", "--cell", "gru"]))
+    """
+)
+
+
+@pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_kill_and_sigint_in_the_background_interrupt_with_clean_up(tmp_path, stop):
+    """`kill PID` and SIGINT, even to a process started in the background with SIGINT
+    ignored, stop a command as Ctrl-C does: its clean-up runs (a reproduction records its
+    seconds) and it exits 130 with the resume hint."""
+    child = subprocess.Popen(
+        [sys.executable, "-c", STOPPED_CHILD],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
+    try:
+        assert child.stdout.readline().strip() == "started"
+        child.send_signal(stop)
+        out, err = child.communicate(timeout=60)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    assert child.returncode == 130
+    assert "cleaned up" in out
+    assert "interrupted; run the same command again to resume" in err

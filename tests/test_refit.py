@@ -125,3 +125,61 @@ def test_refit_seeds_in_worker_processes_train_the_same_models(tmp_path, monkeyp
     for a, b in zip(parallel.record.runs, serial.record.runs, strict=True):
         assert a.val_loss == pytest.approx(b.val_loss, rel=1e-6)
         assert a.epochs == b.epochs
+
+
+STOPPED_REFIT = """
+import os, sys, time
+from pathlib import Path
+from types import SimpleNamespace
+from tqdm import tqdm
+from hpo_nowcast import refit
+from hpo_nowcast.errors import interrupt_on_stop_signals
+
+# module level, so the spawned workers (which import this file again) train so too
+def never_ending(task, data, bar):
+    Path({folder!r}, str(os.getpid())).touch()
+    time.sleep(600)
+
+refit.trained_as = lambda trial, config: False
+refit.prepare_data = lambda data: None
+refit._refit_one = never_ending
+
+if __name__ == "__main__":
+    interrupt_on_stop_signals()  # as the command line does
+    tasks = [SimpleNamespace(trial=None, config=SimpleNamespace(data=None)) for _ in range(3)]
+    try:
+        list(refit._run_tasks(tasks, bar=tqdm(disable=True), jobs=2))
+    except KeyboardInterrupt:
+        sys.exit(130)
+"""
+
+
+@pytest.mark.slow
+def test_kill_pid_stops_a_refit_and_its_worker_processes(tmp_path):
+    """`kill PID` to a refit training its seeds in worker processes ends them too, at once,
+    instead of waiting for their trainings (a seed cut off is trained again next time)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    folder = tmp_path / "started"
+    folder.mkdir()
+    script = tmp_path / "stopped.py"
+    script.write_text(STOPPED_REFIT.format(folder=str(folder)))
+    parent = subprocess.Popen([sys.executable, str(script)], cwd=tmp_path)
+    try:
+        deadline = time.time() + 120
+        while len(list(folder.iterdir())) < 2 and time.time() < deadline:
+            time.sleep(0.2)
+        workers = [int(p.name) for p in folder.iterdir()]
+        assert len(workers) == 2, "the workers never started their trainings"
+        parent.send_signal(signal.SIGTERM)
+        assert parent.wait(timeout=60) == 130
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+    for worker in workers:
+        with pytest.raises(ProcessLookupError):
+            os.kill(worker, 0)  # gone

@@ -516,3 +516,70 @@ def test_a_resumed_study_does_not_draw_its_first_points_again(
     fresh = plan_for(tmp_path / "again", tiny_config, sampler, definition, name=sampler)
     first = run_study(fresh, data, n_trials=3, timeout=None, progress=False)
     assert [t.params for t in first.trials] == [t.params for t in study.trials[:3]]  # seeded
+
+
+STOPPED_STUDY = """
+import sys, time
+sys.path.insert(0, {tests!r})
+from pathlib import Path
+from conftest import make_runs
+from hpo_nowcast import study as study_module
+from hpo_nowcast.config import DataConfig, ModelConfig, RunConfig, TrainingConfig
+from hpo_nowcast.errors import interrupt_on_stop_signals
+from hpo_nowcast.search import Budget, study_definition_from_dict
+from hpo_nowcast.study import StudyPlan, run_study
+from hpo_nowcast.windows import prepare_data
+
+# module level, so the spawned workers (which import this file again) train so too
+study_module.train = lambda *args, **kwargs: time.sleep(600)  # a trial that never ends
+
+if __name__ == "__main__":
+    interrupt_on_stop_signals()  # as the command line does
+    config = RunConfig(data=DataConfig(rate_hz=10.0, encoder_steps=8, decoder_steps=5),
+                       model=ModelConfig(hidden_units=8, dropout=0.1),
+                       training=TrainingConfig(batch_size=64, threads=1))
+    definition = study_definition_from_dict(
+        {{"sampler": "grid", "pruner": "none", "space": {{"hidden_units": {{"choices": [4, 8]}}}}}})
+    plan = StudyPlan("stopped", config, definition, "grid", Budget("tiny", 2, 2, 4), 0,
+                     {url!r}, Path({folder!r}))
+    try:
+        run_study(plan, prepare_data(config.data, make_runs()), None, None, progress=False,
+                  jobs=2)
+    except KeyboardInterrupt:
+        sys.exit(130)
+"""
+
+
+@pytest.mark.slow
+def test_kill_pid_stops_a_study_and_its_workers_their_trials_interrupted(tmp_path):
+    """`kill PID` reaches the parent only: its workers, training on, are interrupted in
+    turn, so the parent neither waits for their trials to end nor leaves them running."""
+    import signal
+    import subprocess
+    import sys
+
+    url = default_storage_url(tmp_path)
+    script = tmp_path / "stopped.py"
+    tests = str(Path(__file__).parent)
+    script.write_text(STOPPED_STUDY.format(tests=tests, url=url, folder=str(tmp_path / "s")))
+    parent = subprocess.Popen([sys.executable, str(script)], cwd=tmp_path)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            try:
+                trials = optuna.load_study(study_name="stopped", storage=url).trials
+            except KeyError:
+                trials = []
+            if sum(t.state.name == "RUNNING" for t in trials) == 2:
+                break
+            time.sleep(0.5)
+        else:
+            pytest.fail("the workers never started their trials")
+        parent.send_signal(signal.SIGTERM)
+        assert parent.wait(timeout=60) == 130
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+    trials = optuna.load_study(study_name="stopped", storage=url).trials
+    assert [t.state.name for t in trials] == ["FAIL", "FAIL"]
+    assert all(t.user_attrs.get("interrupted") for t in trials)  # run again on resume
