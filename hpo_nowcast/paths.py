@@ -108,6 +108,10 @@ class StudyPaths:
         """A ladder rung's paused training, which the point's next rung continues."""
         return self.folder / "rungs" / f"trial-{trial}.safetensors"
 
+    def finalist_progress(self, point: int) -> Path:
+        """A ladder finalist's training so far, which a rerun of its point continues."""
+        return self.folder / "rungs" / f"point-{point}-progress.safetensors"
+
     @property
     def front_table(self) -> Path:
         """A two-objective study's Pareto front, one row per trial (front.front_table)."""

@@ -116,6 +116,7 @@ _TRIAL_SECTIONS = ("data", "model", "training")  # the config a trial's result d
 # User attrs of a ladder's trial: its rung (0 first), its point's place in the grid's order,
 # the trial of the rung before that it continues, and the training state it wrote.
 RUNG, POINT, CONTINUES, STATE = "rung", "point", "continues", "state"
+FINALIST_SAVE_EVERY = 10  # epochs between a finalist's saves of its progress
 # Tests only: called between reading the trials and enqueueing the grid's missing points, so
 # that two processes can be made to read the same empty study (tests/test_grid_once.py).
 _before_enqueue: Callable[[], None] | None = None
@@ -528,9 +529,14 @@ def objective(
         from optuna_integration import PyTorchLightningPruningCallback
 
         callbacks.append(PyTorchLightningPruningCallback(trial, monitor="val_loss"))
+    saving = None
+    if rung is not None and final:  # a finalist may train for an hour: keep its progress
+        saving = (plan.paths.finalist_progress(trial.user_attrs[POINT]), FINALIST_SAVE_EVERY)
     cpu_started = time.process_time()  # all threads of this process
     try:
-        result = train(config, data, progress=False, callbacks=callbacks, paused=paused)
+        result = train(
+            config, data, progress=False, callbacks=callbacks, paused=paused, save_progress=saving
+        )
     except optuna.TrialPruned:
         trial.set_user_attr("cpu_seconds", round(time.process_time() - cpu_started, 2))
         raise
@@ -565,6 +571,8 @@ def objective(
         extra={"study": plan.name, "trial": trial.number, "params": params},
     )
     trial.set_user_attr("checkpoint", str(path))
+    if saving is not None:
+        saving[0].unlink(missing_ok=True)
     if latency_ms is not None:
         # What the proxy stands for, measured with the runtime export would use.
         trial.set_user_attr("latency", measure_latency(result.model).to_attrs())
@@ -614,6 +622,10 @@ def _rung_start(
         config = config.replace("training", max_epochs=ladder.epochs(rung, plan.budget.max_epochs))
     if rung == 0:
         return config, None, final
+    progress = plan.paths.finalist_progress(trial.user_attrs[POINT])
+    if final and progress.exists():  # an earlier try of this finalist was stopped
+        _logger.info("trial %d continues its point's progress %s", trial.number, progress)
+        return config, load_training_state(progress), final
     number = trial.user_attrs[CONTINUES]
     before = next(t for t in trial.study.get_trials(deepcopy=False) if t.number == number)
     return config, load_training_state(before.user_attrs[STATE]), final

@@ -30,7 +30,12 @@ from hpo_nowcast.config import ModelConfig, RunConfig, TrainingConfig
 from hpo_nowcast.errors import ConfigError
 from hpo_nowcast.metrics import nrmse
 from hpo_nowcast.model import Seq2Seq
-from hpo_nowcast.training_state import TrainingState, random_states, restore_random_states
+from hpo_nowcast.training_state import (
+    TrainingState,
+    random_states,
+    restore_random_states,
+    save_training_state,
+)
 from hpo_nowcast.windows import PreparedData, WindowSet
 
 _logger = logging.getLogger(__name__)
@@ -122,6 +127,46 @@ class Pause(Callback):
         self.random = random_states(self.shuffle)
 
 
+class SaveProgress(Callback):
+    """Writes, every ``every`` epochs, what continuing the training needs, so that a long
+    training that is stopped continues from its last save instead of its first epoch.
+
+    Placed after the early-stopping callback, it sees this epoch's count.
+    The state at the end of an epoch is the one :class:`Pause` would take had the training
+    ended there, so a continuation from it is the same run (tests/test_training.py).
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        every: int,
+        shuffle: torch.Generator,
+        best: BestWeights,
+        stopper: EarlyStopping,
+    ) -> None:
+        self.path, self.every, self.shuffle = Path(path), every, shuffle
+        self.best, self.stopper = best, stopper
+
+    def on_train_epoch_end(self, trainer: pl.Trainer, module: pl.LightningModule) -> None:
+        # after the epoch's validation and its early-stopping check (Lightning's order)
+        epochs = self.best.epochs_before + trainer.current_epoch + 1
+        if epochs % self.every or trainer.should_stop:
+            return
+        state = TrainingState(
+            weights=copy.deepcopy(module.model.state_dict()),
+            best_weights=self.best.best_model_weights,
+            optimizer=copy.deepcopy(trainer.optimizers[0].state_dict()),
+            epochs=epochs,
+            best_loss=self.best.best_loss,
+            best_epoch=self.best.best_epoch,
+            wait_count=self.stopper.wait_count,
+            stopped=False,
+            random=random_states(self.shuffle),
+            linear_ridges=getattr(module.model, "linear_ridges", None),
+        )
+        save_training_state(self.path, state)
+
+
 class EpochClock(Callback):
     """Wall-clock seconds of each training epoch (its validation included)."""
 
@@ -201,12 +246,15 @@ def train(
     progress: bool = True,
     callbacks: list[Callback] | None = None,
     paused: TrainingState | None = None,
+    save_progress: tuple[Path, int] | None = None,
 ) -> TrainResult:
     """Train one network on prepared windows; returns it with the best weights restored.
 
     ``paused``: continue that training (``result.state`` of an earlier call with the same
     config) up to ``config.training.max_epochs`` epochs in all, with its optimizer, early
     stopping and random streams: the same run as one call that trained all the epochs.
+    ``save_progress``: (path, N): write the training state there every N epochs, for
+    ``paused`` to continue from should this call be stopped.
     """
     training = config.training
     if training.threads is not None:
@@ -231,9 +279,10 @@ def train(
     )
     best, clock, pause = BestWeights(paused), EpochClock(), Pause(shuffle)
     stopper = _early_stopping(training.patience, paused)
+    saving = [] if save_progress is None else [SaveProgress(*save_progress, shuffle, best, stopper)]
     trainer = make_trainer(
         training,
-        [best, clock, stopper, pause, *(callbacks or [])],
+        [best, clock, stopper, *saving, pause, *(callbacks or [])],
         progress,
         max_epochs=training.max_epochs - epochs_before,
     )

@@ -232,3 +232,32 @@ def test_two_workers_climb_the_same_ladder(climbed, data, tmp_path):
     study = run_study(ladder_plan(tmp_path), data, None, None, progress=False, jobs=2)
     assert len(study.trials) == 9 + 3 + 1
     assert outcome(study) == outcome(climbed[1])
+
+
+@pytest.mark.slow
+def test_a_finalist_stopped_midway_continues_from_its_saved_progress(
+    climbed, data, tmp_path, monkeypatch
+):
+    """A finalist saves its progress (here every epoch); stopped after 3 of its epochs, its
+    rerun continues from epoch 3, not from the rung before, and the ladder ends as one run."""
+    monkeypatch.setattr(study_module, "FINALIST_SAVE_EVERY", 1)
+    plan = ladder_plan(tmp_path)
+    real_train, continued = study_module.train, []
+
+    def stopped_after_3_epochs(config, data, **kwargs):
+        if kwargs.get("save_progress") and not continued:
+            continued.append(None)
+            real_train(config.replace("training", max_epochs=3), data, **kwargs)
+            raise SystemExit(1)  # what Lightning does on Ctrl-C
+        if kwargs.get("save_progress"):
+            continued.append(kwargs["paused"].epochs)
+        return real_train(config, data, **kwargs)
+
+    monkeypatch.setattr(study_module, "train", stopped_after_3_epochs)
+    with pytest.raises(KeyboardInterrupt):
+        run_study(plan, data, None, None, progress=False)
+    assert len(list((tmp_path / "ladder" / "rungs").glob("point-*-progress.safetensors"))) == 1
+    study = run_study(plan, data, None, None, progress=False)
+    assert continued[1] == 3  # the rerun finalist continued from its saved epoch 3
+    assert outcome(study) == outcome(climbed[1])
+    assert not list((tmp_path / "ladder" / "rungs").glob("point-*-progress.safetensors"))

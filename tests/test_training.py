@@ -159,6 +159,34 @@ def test_a_paused_training_continues_as_the_one_run(runs, tiny_config, tmp_path,
         assert torch.equal(tensor, resumed.model.state_dict()[name]), name  # the best weights
 
 
+def test_a_training_cut_off_continues_from_its_last_saved_progress(runs, tiny_config, tmp_path):
+    """Progress saved every 2 epochs of a training cut off after 5: continuing from the save
+    at epoch 4 gives the very run of one call (as a finalist stopped and run again does)."""
+    config = tiny_config.replace("training", max_epochs=12, patience=1, learning_rate=0.05)
+    data = prepare_data(config.data, runs)
+    whole, first, second = ValidationCurve(), ValidationCurve(), ValidationCurve()
+    one_run = train(config, data, progress=False, callbacks=[whole])
+    path = tmp_path / "progress.safetensors"
+    train(
+        config.replace("training", max_epochs=5),
+        data,
+        progress=False,
+        callbacks=[first],
+        save_progress=(path, 2),
+    )
+    saved = load_training_state(path)
+    assert saved.epochs == 4 and not saved.stopped
+    resumed = train(config, data, progress=False, callbacks=[second], paused=saved)
+    assert first.losses[:4] + second.losses == whole.losses
+    assert (resumed.epochs, resumed.best_epoch, resumed.stopped_early) == (
+        6,
+        one_run.best_epoch,
+        True,
+    )
+    for name, tensor in one_run.model.state_dict().items():
+        assert torch.equal(tensor, resumed.model.state_dict()[name]), name
+
+
 def test_a_training_state_refuses_a_foreign_file(tmp_path):
     with pytest.raises(CheckpointError, match="no such training state"):
         load_training_state(tmp_path / "absent.safetensors")
