@@ -144,7 +144,7 @@ class SaveProgress(Callback):
         best: BestWeights,
         stopper: EarlyStopping,
     ) -> None:
-        self.path, self.every, self.shuffle = Path(path), every, shuffle
+        self.path, self.every, self.taken = Path(path), every, Pause(shuffle)
         self.best, self.stopper = best, stopper
 
     def on_train_epoch_end(self, trainer: pl.Trainer, module: pl.LightningModule) -> None:
@@ -152,19 +152,29 @@ class SaveProgress(Callback):
         epochs = self.best.epochs_before + trainer.current_epoch + 1
         if epochs % self.every or trainer.should_stop:
             return
-        state = TrainingState(
-            weights=copy.deepcopy(module.model.state_dict()),
-            best_weights=self.best.best_model_weights,
-            optimizer=copy.deepcopy(trainer.optimizers[0].state_dict()),
-            epochs=epochs,
-            best_loss=self.best.best_loss,
-            best_epoch=self.best.best_epoch,
-            wait_count=self.stopper.wait_count,
-            stopped=False,
-            random=random_states(self.shuffle),
-            linear_ridges=getattr(module.model, "linear_ridges", None),
+        self.taken.on_train_end(trainer, module)  # what Pause takes had training ended here
+        state = _training_state(
+            self.taken, self.best, self.stopper, epochs=epochs, stopped=False, model=module.model
         )
         save_training_state(self.path, state)
+
+
+def _training_state(
+    pause: Pause, best: BestWeights, stopper: EarlyStopping, epochs: int, stopped: bool, model
+) -> TrainingState:
+    """What continuing a training needs, from the callbacks that followed it."""
+    return TrainingState(
+        weights=pause.weights,
+        best_weights=best.best_model_weights,
+        optimizer=pause.optimizer,
+        epochs=epochs,
+        best_loss=best.best_loss,
+        best_epoch=best.best_epoch,
+        wait_count=stopper.wait_count,
+        stopped=stopped,
+        random=pause.random,
+        linear_ridges=getattr(model, "linear_ridges", None),
+    )
 
 
 class EpochClock(Callback):
@@ -295,18 +305,7 @@ def train(
     model.cpu().eval()  # checkpoints, tables and exports take it on the CPU
     epochs = epochs_before + trainer.current_epoch
     stopped = stopper.stopping_reason != EarlyStoppingReason.NOT_STOPPED
-    state = TrainingState(
-        weights=pause.weights,
-        best_weights=best.best_model_weights,
-        optimizer=pause.optimizer,
-        epochs=epochs,
-        best_loss=best.best_loss,
-        best_epoch=best.best_epoch,
-        wait_count=stopper.wait_count,
-        stopped=stopped,
-        random=pause.random,
-        linear_ridges=getattr(model, "linear_ridges", None),
-    )
+    state = _training_state(pause, best, stopper, epochs=epochs, stopped=stopped, model=model)
     return TrainResult(
         model=model,
         best_val_loss=best.best_loss,
