@@ -132,6 +132,10 @@ class StudyPaths:
     def refit_model(self, trial: int, seed: int) -> Path:
         return self.refit / f"trial-{trial}-seed-{seed}.safetensors"
 
+    def refit_progress(self, trial: int, seed: int) -> Path:
+        """A refit model's training so far, which a rerun of the refit continues."""
+        return self.refit / f"trial-{trial}-seed-{seed}-progress.safetensors"
+
     def refit_table(self, trial: int) -> Path:
         return self.refit / f"trial-{trial}-test-nrmse.csv"
 

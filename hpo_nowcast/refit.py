@@ -11,7 +11,8 @@ one checkpoint per configuration and seed, a test NRMSE table per configuration,
 ``refit.json``, the record of what is done. The study's user attribute ``refit`` names that
 record; later commands (``evaluate``, ``export``) read it there, never re-derive the path.
 The record is written after each seed, so a refit killed and run again trains only the seeds
-not yet done.
+not yet done; a seed in training saves its progress every ``REFIT_SAVE_EVERY`` epochs, and
+the next run continues it from there (the same model as one uninterrupted training).
 """
 
 from __future__ import annotations
@@ -35,12 +36,14 @@ from hpo_nowcast.errors import NowcastError
 from hpo_nowcast.paths import StudyPaths, study_paths, write_atomically
 from hpo_nowcast.search import BUDGETS, Budget
 from hpo_nowcast.training import nrmse_table, train
+from hpo_nowcast.training_state import load_training_state
 from hpo_nowcast.windows import PreparedData, prepare_data
 
 _logger = logging.getLogger(__name__)
 
 #: The study user attribute that holds the path of the refit record.
 REFIT_ATTRIBUTE = "refit"
+REFIT_SAVE_EVERY = 10  # epochs between a refit model's saves of its progress
 
 
 @dataclass(frozen=True)
@@ -285,9 +288,18 @@ def _refit_one(
         seconds = float(trial.user_attrs.get("train_seconds", 0.0))
     else:
         callbacks = [] if bar is None else [_EpochPostfix(bar)]
-        result = train(config, data, progress=False, callbacks=callbacks)
+        progress = paths.refit_progress(trial.number, seed)  # a paper-budget refit takes hours
+        paused = load_training_state(progress) if progress.exists() else None
+        result = train(
+            config,
+            data,
+            progress=False,
+            callbacks=callbacks,
+            paused=paused,
+            save_progress=(progress, REFIT_SAVE_EVERY),
+        )
         model, val_loss, epochs = result.model, result.best_val_loss, result.epochs
-        seconds = result.seconds
+        seconds = result.state.seconds  # over the calls that continued it
     table = nrmse_table(model, data, parts=("test",), linear_ridge=config.baselines.linear_ridge)
     checkpoint = save_checkpoint(
         paths.refit_model(trial.number, seed),
@@ -304,6 +316,7 @@ def _refit_one(
             "linear_baseline": table.attrs["linear"],
         },
     )
+    paths.refit_progress(trial.number, seed).unlink(missing_ok=True)  # saved: not needed
     run = RefitRun(
         trial=trial.number,
         seed=seed,

@@ -143,9 +143,10 @@ class SaveProgress(Callback):
         shuffle: torch.Generator,
         best: BestWeights,
         stopper: EarlyStopping,
+        clock: TrainingClock,
     ) -> None:
         self.path, self.every, self.taken = Path(path), every, Pause(shuffle)
-        self.best, self.stopper = best, stopper
+        self.best, self.stopper, self.clock = best, stopper, clock
 
     def on_train_epoch_end(self, trainer: pl.Trainer, module: pl.LightningModule) -> None:
         # after the epoch's validation and its early-stopping check (Lightning's order)
@@ -154,13 +155,25 @@ class SaveProgress(Callback):
             return
         self.taken.on_train_end(trainer, module)  # what Pause takes had training ended here
         state = _training_state(
-            self.taken, self.best, self.stopper, epochs=epochs, stopped=False, model=module.model
+            self.taken,
+            self.best,
+            self.stopper,
+            epochs=epochs,
+            stopped=False,
+            model=module.model,
+            seconds=self.clock.seconds(),
         )
         save_training_state(self.path, state)
 
 
 def _training_state(
-    pause: Pause, best: BestWeights, stopper: EarlyStopping, epochs: int, stopped: bool, model
+    pause: Pause,
+    best: BestWeights,
+    stopper: EarlyStopping,
+    epochs: int,
+    stopped: bool,
+    model,
+    seconds: float,
 ) -> TrainingState:
     """What continuing a training needs, from the callbacks that followed it."""
     return TrainingState(
@@ -174,7 +187,19 @@ def _training_state(
         stopped=stopped,
         random=pause.random,
         linear_ridges=getattr(model, "linear_ridges", None),
+        seconds=seconds,
     )
+
+
+@dataclass
+class TrainingClock:
+    """Wall-clock seconds of one training, counted on from those of the calls before it."""
+
+    before: float = 0.0
+    started: float = field(default_factory=time.perf_counter)
+
+    def seconds(self) -> float:
+        return self.before + time.perf_counter() - self.started
 
 
 class EpochClock(Callback):
@@ -270,7 +295,8 @@ def train(
     if training.threads is not None:
         torch.set_num_threads(training.threads)
     pl.seed_everything(training.seed, verbose=False)
-    started = time.perf_counter()  # the hybrid's ridge fit counts in its training time
+    # the hybrid's ridge fit counts in its training time
+    clock = TrainingClock(before=0.0 if paused is None else paused.seconds)
     model = build_model(config.model, data)
     if paused is not None:
         model.load_state_dict(paused.weights)
@@ -282,17 +308,19 @@ def train(
     epochs_before = 0 if paused is None else paused.epochs
     if paused is not None:
         if paused.stopped or epochs_before >= training.max_epochs:
-            return _nothing_left(model, paused, time.perf_counter() - started)
+            return _nothing_left(model, paused, clock.seconds() - clock.before)
         restore_random_states(paused.random, shuffle)
     module = NowcastModule(
         model, training.learning_rate, None if paused is None else paused.optimizer
     )
-    best, clock, pause = BestWeights(paused), EpochClock(), Pause(shuffle)
+    best, epoch_clock, pause = BestWeights(paused), EpochClock(), Pause(shuffle)
     stopper = _early_stopping(training.patience, paused)
-    saving = [] if save_progress is None else [SaveProgress(*save_progress, shuffle, best, stopper)]
+    saving = []
+    if save_progress is not None:
+        saving = [SaveProgress(*save_progress, shuffle, best, stopper, clock=clock)]
     trainer = make_trainer(
         training,
-        [best, clock, stopper, *saving, pause, *(callbacks or [])],
+        [best, epoch_clock, stopper, *saving, pause, *(callbacks or [])],
         progress,
         max_epochs=training.max_epochs - epochs_before,
     )
@@ -301,18 +329,26 @@ def train(
         train_dataloaders=data.train.loader(training.batch_size, shuffle=True, generator=shuffle),
         val_dataloaders=data.validation.loader(4096, shuffle=False),
     )
-    seconds = time.perf_counter() - started
+    seconds = clock.seconds() - clock.before  # this call's
     model.cpu().eval()  # checkpoints, tables and exports take it on the CPU
     epochs = epochs_before + trainer.current_epoch
     stopped = stopper.stopping_reason != EarlyStoppingReason.NOT_STOPPED
-    state = _training_state(pause, best, stopper, epochs=epochs, stopped=stopped, model=model)
+    state = _training_state(
+        pause,
+        best,
+        stopper,
+        epochs=epochs,
+        stopped=stopped,
+        model=model,
+        seconds=clock.before + seconds,
+    )
     return TrainResult(
         model=model,
         best_val_loss=best.best_loss,
         best_epoch=best.best_epoch,
         epochs=epochs,
         seconds=seconds,
-        epoch_seconds=clock.seconds,
+        epoch_seconds=epoch_clock.seconds,
         stopped_early=stopped,
         state=state,
     )

@@ -45,6 +45,7 @@ class TrainingState:
     stopped: bool  # early stopping ended the training: there is nothing to continue
     random: dict[str, torch.Tensor]  # the random streams' states (random_states)
     linear_ridges: list[float] | None = None  # a hybrid's ridges (checkpoint metadata)
+    seconds: float = 0.0  # wall-clock training seconds so far, over the calls that continued it
 
 
 def save_training_state(path: str | Path, state: TrainingState) -> Path:
@@ -68,6 +69,7 @@ def save_training_state(path: str | Path, state: TrainingState) -> Path:
         "wait_count": state.wait_count,
         "stopped": state.stopped,
         "linear_ridges": state.linear_ridges,
+        "seconds": state.seconds,
     }
     encoded = {_KEY: json.dumps(metadata)}
     return replace_atomically(path, lambda temporary: save_file(tensors, str(temporary), encoded))
@@ -105,6 +107,7 @@ def load_training_state(path: str | Path) -> TrainingState:
         stopped=metadata["stopped"],
         random=parts["random"],
         linear_ridges=metadata["linear_ridges"],
+        seconds=float(metadata.get("seconds", 0.0)),  # absent from states written before
     )
 
 

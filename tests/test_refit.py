@@ -65,6 +65,47 @@ def test_refit_trains_each_seed_once_and_resumes_after_a_kill(tmp_path, monkeypa
 
 
 @pytest.mark.slow
+def test_a_refit_seed_stopped_midway_continues_from_its_saved_progress(tmp_path, monkeypatch):
+    """A refit seed saves its progress (here every epoch); stopped after 3 epochs, the next
+    refit continues it from epoch 3 and ends with the model of one uninterrupted training."""
+    import torch
+
+    from hpo_nowcast.training_state import load_training_state
+    from hpo_nowcast.windows import prepare_data
+
+    run_tiny_grid_study(tmp_path, monkeypatch)
+    monkeypatch.setattr(refit_module, "REFIT_SAVE_EVERY", 1)
+    real_train, continued = refit_module.train, []
+
+    def stopped_after_3_epochs(config, data, **kwargs):
+        if not continued:
+            continued.append(None)
+            real_train(config.replace("training", max_epochs=3), data, **kwargs)
+            raise KeyboardInterrupt  # the process dies here
+        continued.append(kwargs["paused"].epochs)
+        return real_train(config, data, **kwargs)
+
+    monkeypatch.setattr(refit_module, "train", stopped_after_3_epochs)
+    with pytest.raises(KeyboardInterrupt):
+        refit_study(load(tmp_path), top=1, seeds=2, budget="quick", progress=False)
+    (saved,) = tmp_path.glob("studies/runs/*/refit/*-seed-1-progress.safetensors")
+    cut_off = load_training_state(saved)
+    assert cut_off.epochs == 3 and cut_off.seconds > 0
+    result = refit_study(load(tmp_path), top=1, seeds=2, budget="quick", progress=False)
+    assert continued[1] == 3 and not saved.exists()  # continued from epoch 3, then deleted
+    run = result.record.choose(seed=1)
+    trial = next(t for t in load(tmp_path).trials if t.number == run.trial)
+    config = refit_module.BUDGETS["quick"].apply(refit_module.trial_config(trial))
+    config = config.replace("training", seed=1)
+    whole = real_train(config, prepare_data(config.data), progress=False)
+    assert (run.val_loss, run.epochs) == (whole.best_val_loss, whole.epochs)
+    assert run.seconds >= round(cut_off.seconds, 1)  # both parts counted
+    model = load_checkpoint(run.checkpoint).model
+    for name, tensor in whole.model.state_dict().items():
+        assert torch.equal(tensor, model.state_dict()[name]), name
+
+
+@pytest.mark.slow
 def test_evaluate_and_export_take_the_refit_model(tmp_path, monkeypatch):
     from hpo_nowcast.export import export_study_model
     from hpo_nowcast.paths import RunPaths
