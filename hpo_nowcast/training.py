@@ -199,7 +199,10 @@ class TrainingClock:
     started: float = field(default_factory=time.perf_counter)
 
     def seconds(self) -> float:
-        return self.before + time.perf_counter() - self.started
+        return self.before + self.this_call()
+
+    def this_call(self) -> float:
+        return time.perf_counter() - self.started
 
 
 class EpochClock(Callback):
@@ -308,7 +311,7 @@ def train(
     epochs_before = 0 if paused is None else paused.epochs
     if paused is not None:
         if paused.stopped or epochs_before >= training.max_epochs:
-            return _nothing_left(model, paused, clock.seconds() - clock.before)
+            return _nothing_left(model, paused, clock.this_call())
         restore_random_states(paused.random, shuffle)
     module = NowcastModule(
         model, training.learning_rate, None if paused is None else paused.optimizer
@@ -329,7 +332,7 @@ def train(
         train_dataloaders=data.train.loader(training.batch_size, shuffle=True, generator=shuffle),
         val_dataloaders=data.validation.loader(4096, shuffle=False),
     )
-    seconds = clock.seconds() - clock.before  # this call's
+    seconds = clock.this_call()
     model.cpu().eval()  # checkpoints, tables and exports take it on the CPU
     epochs = epochs_before + trainer.current_epoch
     stopped = stopper.stopping_reason != EarlyStoppingReason.NOT_STOPPED
