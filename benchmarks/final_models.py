@@ -7,13 +7,23 @@ the tuned linear map and persistence. ``wide`` also scores the refit model, with
 retraining, on a fresh sea (the surrogate at seed 1, runs it never saw). Every step resumes:
 kill it and run it again.
 
+    python benchmarks/final_models.py --case main [--config configs/hakusan.yaml]
     python benchmarks/final_models.py --case wide [--seeds 3]
     python benchmarks/final_models.py --case paper --seeds 1
     python benchmarks/final_models.py --case hakusan
 
+``main`` is the README's walk-through, command for command, through the CLI: the main job
+(``hpo-nowcast study --cell gru``, the guarded hybrid of the ``hybrid-space`` definition, one
+process), ``refit --seeds 3 --jobs 2``, ``score`` on the fresh sea (``configs/fresh-sea.yaml``),
+``evaluate`` and the band's coverage (``benchmarks/band_coverage.py``), each step timed. With
+``--config configs/hakusan.yaml`` the same study and refit on the HAKUSAN record
+(``final-main-hakusan*``; no fresh sea there).
+
 Writes ``benchmarks/results/final-<case>.csv`` (per variable: refit mean and std over
-seeds, linear, persistence, and the refit's ratio to the linear map) and, for ``wide``,
-``final-wide-fresh-sea.csv``.
+seeds, linear, persistence, the refit's ratio to the linear map; for a hybrid, the guard's
+gain and who is best), for ``wide`` ``final-wide-fresh-sea.csv``, and for ``main``
+``final-main-fresh-sea.csv``, ``final-main-guard.csv`` (the chosen seed's guard and the
+validation figures behind it), ``final-main-times.csv`` and the band coverage files.
 """
 
 from __future__ import annotations
@@ -49,9 +59,87 @@ def with_ratio(table: pd.DataFrame) -> pd.DataFrame:
     return table
 
 
+def walk_through(out: Path, config: str | None) -> None:
+    """The README's main job and walk-through, through the CLI, each step timed."""
+    from hpo_nowcast.checkpoint import load_checkpoint
+    from hpo_nowcast.refit import RefitRecord
+    from hpo_nowcast.study import study_name
+
+    data = ["--config", config] if config else []
+    label = Path(config).stem if config else ""
+    case = "main" + (f"-{label}" if label else "")
+    name = study_name("gru", "tpe", "quick", space="hybrid", data=label)
+    times = {}
+
+    def step(what: str, argv: list[str]) -> None:
+        started = time.perf_counter()
+        print(f"$ hpo-nowcast {' '.join(argv)}", flush=True)
+        assert cli(argv) == 0, what
+        times[what] = round(time.perf_counter() - started, 1)
+        print(f"{what}: {times[what]:.0f} s", flush=True)
+
+    step("study", ["study", "--cell", "gru", "--no-progress", *data])
+    step("refit", ["refit", "--study", name, "--seeds", "3", "--jobs", "2"])
+    study = study_again_named(name)
+    record = RefitRecord.load(Path(study.user_attrs["refit"]))
+    chosen = record.choose()
+    table = record.table(chosen.trial)
+    table.to_csv(out / f"final-{case}.csv", float_format="%.4g", index_label="variable")
+    print(table.to_markdown(floatfmt=".4f"))
+    guard = pd.DataFrame(load_checkpoint(chosen.checkpoint).extra["guard"]).T
+    guard.to_csv(out / f"final-{case}-guard.csv", float_format="%.4g", index_label="variable")
+    print(f"the guard of trial {chosen.trial} seed {chosen.seed}, on validation:")
+    print(guard.to_markdown(floatfmt=".4g"))
+    if not config:
+        fresh = out / f"final-{case}-fresh-sea.csv"
+        step(
+            "score fresh sea",
+            [
+                "score",
+                "--study",
+                name,
+                "--config",
+                str(ROOT / "configs" / "fresh-sea.yaml"),
+                "--out",
+                str(fresh),
+            ],
+        )
+        frame = with_ratio(pd.read_csv(fresh, index_col=0))
+        frame.to_csv(fresh, float_format="%.4g", index_label="variable")
+        step("evaluate", ["evaluate", "--study", name, "--no-progress"])
+        report = recorded(study_again_named(name), REPORT)
+        write_evaluation(report, report / f"trial-{chosen.trial}", out, case)
+        started = time.perf_counter()
+        import subprocess
+        import sys
+
+        subprocess.run(
+            [
+                sys.executable,
+                str(ROOT / "benchmarks" / "band_coverage.py"),
+                "--study",
+                name,
+                "--out",
+                str(out),
+            ],
+            check=True,
+        )
+        times["band coverage"] = round(time.perf_counter() - started, 1)
+    pd.Series(times, name="seconds").to_csv(out / f"final-{case}-times.csv", index_label="step")
+    print(pd.Series(times, name="seconds").to_markdown())
+
+
+def study_again_named(name: str) -> optuna.Study:
+    """A study of the default runs root, as stored now."""
+    from hpo_nowcast.paths import RunPaths
+
+    return optuna.load_study(study_name=name, storage=RunPaths.resolve().create_storage())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--case", choices=tuple(CASES), required=True)
+    parser.add_argument("--case", choices=("main", *CASES), required=True)
+    parser.add_argument("--config", help="main: a run config (configs/hakusan.yaml)")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--trials", type=int, default=24)
     parser.add_argument("--jobs", type=int, default=2)
@@ -68,6 +156,11 @@ def main() -> None:
     for noisy in ("lightning.pytorch", "lightning.fabric", "lightning"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    if args.case == "main":
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        walk_through(out, args.config)
+        return
     config_file, space = CASES[args.case]
     config = load_config(ROOT / "configs" / config_file) if config_file else RunConfig()
     # the records' own name: a study of other data is another study

@@ -20,6 +20,14 @@ first forecast (``benchmarks/results/nowcast-cold-start.csv``): the wall time, t
 resident memory, and which of torch, Lightning, Optuna and pandas they loaded (none should).
 
     python benchmarks/nowcast_latency.py [--repeats 300] [--samples 200] [--cold-start 5]
+
+``--model CHECKPOINT`` measures instead a saved hybrid (a study's final model: ``refit``'s
+checkpoint) as its users get it: exported to ``.onnx`` and ``.pt2``, one 200-realization
+nowcast end to end (:meth:`Nowcaster.forecast`), with its guard and with the guard taken out
+(the residual unscaled, as before the guard), the two formats and variants in turn, round
+after round, in one run; writes ``benchmarks/results/nowcast-latency-guard.csv``.
+
+    python benchmarks/nowcast_latency.py --model PATH/refit/trial-T-seed-S.safetensors
 """
 
 from __future__ import annotations
@@ -148,6 +156,80 @@ def measure(cell: str, S: int, repeats: int, folder: Path) -> list[tuple]:
     return rows
 
 
+class _Unguarded(Seq2Seq):
+    """The same hybrid with its guard taken out: the residual unscaled."""
+
+    def _guarded(self, residual: torch.Tensor) -> torch.Tensor:
+        return residual
+
+
+def measure_guard(
+    path: Path, samples: int, repeats: int, rounds: int, folder: Path
+) -> pd.DataFrame:
+    """Nowcast latency of a saved hybrid with and without its guard, in .onnx and .pt2."""
+    from hpo_nowcast.checkpoint import load_checkpoint
+
+    checkpoint = load_checkpoint(path)
+    if checkpoint.model.skip is None:
+        raise SystemExit(f"{path}: not a hybrid (model.skip: none); it has no guard")
+    unguarded = _Unguarded(
+        checkpoint.model.input_size,
+        checkpoint.model.output_size,
+        checkpoint.model.encoder_steps,
+        checkpoint.model.decoder_steps,
+        checkpoint.model.config,
+    )
+    unguarded.load_state_dict(checkpoint.model.state_dict())
+    unguarded.eval()
+    variants = {"guarded": checkpoint, "unguarded": Checkpoint(unguarded, *_rest(checkpoint))}
+    extra = {**checkpoint.extra, "mc_samples": samples}
+    nowcasters = {}
+    for name, variant in variants.items():
+        variant = Checkpoint(variant.model, variant.config, variant.data, extra)
+        for suffix in (".onnx", ".pt2"):
+            exported = load_model(export_model(variant, folder / f"{name}{suffix}"), threads=1)
+            nowcaster = Nowcaster(exported, samples=samples)
+            window = np.random.default_rng(0).standard_normal(
+                (nowcaster.encoder_steps, len(nowcaster.inputs))
+            )
+            for row in window * 0.1:
+                nowcaster.push(row)
+            nowcasters[(name, suffix.lstrip("."))] = nowcaster
+    times: dict[tuple[str, str], list[float]] = {key: [] for key in nowcasters}
+    for _ in range(rounds):  # interleaved: the machine's noise falls on every variant alike
+        for key, nowcaster in nowcasters.items():
+            for _ in range(max(5, repeats // 20)):
+                nowcaster.forecast()
+            for _ in range(repeats):
+                started = time.perf_counter()
+                nowcaster.forecast()
+                times[key].append(1000 * (time.perf_counter() - started))
+    rows = []
+    for (name, runtime), ms in times.items():
+        reference = np.array(times[("unguarded", runtime)])
+        rows.append(
+            {
+                "model": name,
+                "runtime": runtime,
+                "median_ms": float(np.median(ms)),
+                "p99_ms": float(np.percentile(ms, 99)),
+                "p99_to_unguarded": float(np.percentile(ms, 99) / np.percentile(reference, 99)),
+                "forecasts": len(ms),
+            }
+        )
+    frame = pd.DataFrame(rows)
+    c = checkpoint.model.config
+    frame.attrs["model"] = (
+        f"{path.name}: {c.cell.upper()}+linear, {c.num_layers} x {c.hidden_units}, "
+        f"dropout {c.dropout:.3g}, {samples} realizations, 1 thread"
+    )
+    return frame
+
+
+def _rest(checkpoint: Checkpoint) -> tuple:
+    return checkpoint.config, checkpoint.data, checkpoint.extra
+
+
 COLD_START = """
 import sys, time
 started = time.perf_counter()
@@ -205,12 +287,22 @@ def main() -> None:
         help="fresh processes that load the GRU .onnx and forecast once (0: none)",
     )
     parser.add_argument("--results", default=str(Path(__file__).resolve().parent / "results"))
+    parser.add_argument("--model", help="a saved hybrid: its nowcast with and without its guard")
+    parser.add_argument("--rounds", type=int, default=5, help="--model: interleaved rounds")
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
     for noisy in ("torch.onnx", "torch.export", "torch._export", "onnxscript"):
         logging.getLogger(noisy).setLevel(logging.ERROR)
     torch.set_num_threads(1)
     folder = Path(tempfile.mkdtemp())
+    if args.model:
+        frame = measure_guard(Path(args.model), args.samples, args.repeats, args.rounds, folder)
+        results = Path(args.results)
+        results.mkdir(parents=True, exist_ok=True)
+        frame.to_csv(results / "nowcast-latency-guard.csv", index=False, float_format="%.4g")
+        print(frame.attrs["model"])
+        print(frame.to_markdown(index=False, floatfmt=".3f"))
+        return
     rows = [row for cell in args.cells for row in measure(cell, args.samples, args.repeats, folder)]
     print(
         f"one nowcast, {args.samples} MC realizations, 1 thread, hidden {H}, 1 layer, "

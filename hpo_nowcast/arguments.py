@@ -163,9 +163,9 @@ def _training_commands(command, p: SimpleNamespace) -> None:
         p.config,
         (
             "--space",
-            "a packaged study definition by name (paper-grid, paper-space, wide-space, "
-            "wide-latency: two objectives) "
-            "or a YAML file (default: paper-grid for the grid, else paper-space)",
+            "a packaged study definition by name (hybrid-space, paper-grid, paper-space, "
+            "wide-space, wide-latency: two objectives) or a YAML file (default: paper-grid "
+            "for the grid, nsga2: wide-latency, else hybrid-space)",
         ),
         (
             "--budget",
@@ -342,8 +342,8 @@ def _deployment_commands(command, p: SimpleNamespace) -> None:
         ("--overwrite", "replace an existing file", {"action": "store_true"}),
         (
             "--max-latency-ms",
-            "two objectives: the most accurate trial on the front whose nowcast, measured "
-            "here now, takes at most this",
+            "two objectives: the most accurate trial on the front whose nowcast's p99 "
+            "latency, measured here now, is at most this many ms",
             {"type": float},
         ),
     )

@@ -74,8 +74,11 @@ def save_checkpoint(
 
 def _linear_ridges(model: Seq2Seq) -> dict[str, Any]:
     """The ridge(s) a hybrid's linear part was started from (chosen on validation)."""
-    ridges = getattr(model, "linear_ridges", None)
-    return {} if ridges is None else {"skip_ridges": list(ridges)}
+    ridges, guard = getattr(model, "linear_ridges", None), getattr(model, "guard", None)
+    return {
+        **({} if ridges is None else {"skip_ridges": list(ridges)}),
+        **({} if guard is None else {"guard": guard}),  # training.fit_residual_gain's report
+    }
 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:
@@ -110,7 +113,10 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     except (KeyError, TypeError, RuntimeError, ConfigError) as error:
         raise CheckpointError(f"{path}: inconsistent checkpoint ({error})") from None
     model.eval()
-    return Checkpoint(model, config, data, metadata.get("extra", {}))
+    extra = metadata.get("extra", {})
+    if "guard" in extra:
+        model.guard = extra["guard"]  # so that saving the model again keeps its report
+    return Checkpoint(model, config, data, extra)
 
 
 def _digest(tensors: dict[str, torch.Tensor]) -> str:

@@ -248,8 +248,8 @@ def export_study_model(
     seed, else the best trial), or the given ``trial`` and ``seed``, as one self-describing
     file of format ``kind`` (default: ``out``'s suffix, else our checkpoint); calibrated where
     ``evaluate`` calibrated exactly that model. Default ``out``: the study's ``exports/``.
-    ``max_latency_ms``: the most accurate trial on the study's front whose nowcast, measured
-    here and now, is within it (:func:`pick_for_latency`)."""
+    ``max_latency_ms``: the most accurate trial on the study's front whose nowcast's p99
+    latency, measured here and now, is within it (:func:`pick_for_latency`)."""
     from hpo_nowcast.errors import NowcastError
     from hpo_nowcast.paths import calibrated_model, study_paths
     from hpo_nowcast.study_evaluation import final_trial, model_source
@@ -296,8 +296,11 @@ def export_study_model(
 
 def pick_for_latency(study, max_latency_ms: float, announce=print):
     """The most accurate trial on ``study``'s front whose model (its refit model where there
-    is one) runs one nowcast within ``max_latency_ms``, measured on this machine now with
-    the runtime the nowcaster uses (:func:`hpo_nowcast.latency.measure_latency`)."""
+    is one) runs one nowcast within ``max_latency_ms`` at the tail: its p99 latency, measured
+    on this machine now with the runtime the nowcaster uses
+    (:func:`hpo_nowcast.latency.measure_latency`), is at most the budget. An on-board budget
+    has to hold for (nearly) every nowcast, not for the typical one, so the median is shown
+    beside the p99 but does not decide."""
     from hpo_nowcast.errors import NowcastError
     from hpo_nowcast.front import CLEARLY_OVER, pareto_front, within_budget
     from hpo_nowcast.latency import measure_latency
@@ -306,11 +309,13 @@ def pick_for_latency(study, max_latency_ms: float, announce=print):
     def measure(candidate) -> float:
         model = load_checkpoint(model_source(study, candidate)[0]).model
         timing = measure_latency(model)
+        verdict = "within" if timing.p99_ms <= max_latency_ms else "over"
         announce(
-            f"trial {candidate.number}: measured {timing.median_ms:.2f} ms median, "
-            f"{timing.p99_ms:.2f} ms p99 ({timing.runtime}, one thread, {timing.repeats} runs)"
+            f"trial {candidate.number}: measured {timing.p99_ms:.2f} ms p99 "
+            f"({timing.median_ms:.2f} ms median; {timing.runtime}, one thread, "
+            f"{timing.repeats} runs): {verdict} {max_latency_ms:g} ms"
         )
-        return timing.median_ms
+        return timing.p99_ms
 
     front = pareto_front(study)
     if not front:
@@ -318,12 +323,15 @@ def pick_for_latency(study, max_latency_ms: float, announce=print):
     chosen, tried = within_budget(front, measure, max_latency_ms)
     if chosen is None:
         shown = ", ".join(
-            f"{n}: " + (f"{ms:.2f} ms" if ms is not None else f"over {CLEARLY_OVER:g}x, unmeasured")
+            f"{n}: "
+            + (f"{ms:.2f} ms p99" if ms is not None else f"over {CLEARLY_OVER:g}x, unmeasured")
             for n, ms in tried
         )
         raise NowcastError(
             f"no trial on the front of '{study.study_name}' runs within {max_latency_ms:g} ms "
-            f"here ({shown})"
+            f"p99 here ({shown})"
         )
-    announce(f"took trial {chosen.number}: the most accurate within {max_latency_ms:g} ms")
+    announce(
+        f"took trial {chosen.number}: the most accurate with a p99 within {max_latency_ms:g} ms"
+    )
     return chosen

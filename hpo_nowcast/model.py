@@ -10,6 +10,9 @@ recurrent output, whose head starts at zero, so the untrained hybrid is exactly 
 and the network learns the residual. Its first decoder layer reads, next to z_T, the linear
 forecast of its own step, so it can bend that forecast non-linearly. The linear part has no
 dropout: it is the same in every Monte Carlo realization and adds no variance to the band.
+A guard scales the residual per target variable by a gain in [0, 1] fitted on validation
+windows after training (``residual_gain``): where the network adds nothing, it gives the
+channel back to the map.
 
 Dropout here is Monte Carlo dropout (Gal and Ghahramani), explicit and separate from torch's
 ``nn.GRU(dropout=...)``, which acts only between stacked layers and only in training mode:
@@ -76,9 +79,16 @@ class Seq2Seq(nn.Module):
             self.skip = nn.Linear(
                 encoder_steps * input_size, decoder_steps * output_size, dtype=torch.float64
             )
+            # Frozen from the start: a model built to continue a paused training, or loaded
+            # from a checkpoint, must not train the map it holds.
+            self.skip.requires_grad_(config.skip_training == "joint")
             # The recurrent part starts at zero, so the hybrid starts as the linear map.
             nn.init.zeros_(self.head.weight)
             nn.init.zeros_(self.head.bias)
+            # The guard: a gain per target variable on the recurrent residual, fitted on
+            # validation windows once training ends (training.fit_residual_gain), so the
+            # hybrid is never worse there than its own linear part. 1 until fitted.
+            self.register_buffer("residual_gain", torch.ones(output_size))
         self.mc_dropout = False  # the switch that keeps dropout on at inference
         # Training too runs the first decoder layer with z_T's input projection computed once
         # (a third fewer FLOPs for one layer; benchmarks/train_throughput.py measures it
@@ -86,13 +96,20 @@ class Seq2Seq(nn.Module):
         self.constant_input_training = True
 
     def set_linear_map(self, weights: torch.Tensor, bias: torch.Tensor) -> None:
-        """Start the hybrid's linear part from a fitted map (T*D -> T'*K); freeze it if asked."""
+        """Start the hybrid's linear part from a fitted map (T*D -> T'*K); it stays frozen
+        or trains as the config says (set when the model is built)."""
         if self.skip is None:
             raise ValueError("this model has no linear skip (model.skip: none)")
         with torch.no_grad():
             self.skip.weight.copy_(weights)
             self.skip.bias.copy_(bias)
-        self.skip.requires_grad_(self.config.skip_training == "joint")
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        # A hybrid saved before the guard existed has none: its gain stays 1 (no guard).
+        key = prefix + "residual_gain"
+        if self.skip is not None and key not in state_dict:
+            state_dict[key] = torch.ones_like(self.residual_gain)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @property
     def dropout_active(self) -> bool:
@@ -212,7 +229,11 @@ class Seq2Seq(nn.Module):
                     d = torch.cat([d, linear], dim=-1)  # (batch, T', hidden + K)
             d, _ = self._run(layer, d, states[i], masks=masks, state_mask_name=f"decoder_state.{i}")
         out = self.head(_masked(d, masks, "output"))  # (batch, T', K)
-        return out if linear is None else out + linear
+        return out if linear is None else linear + self._guarded(out)
+
+    def _guarded(self, residual: torch.Tensor) -> torch.Tensor:
+        """The hybrid's recurrent residual scaled by its guard, per target variable."""
+        return self.residual_gain * residual
 
     def _run(
         self,

@@ -19,7 +19,11 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import multiprocessing
+import threading
+import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -57,6 +61,7 @@ class RefitRun:
     epochs: int
     seconds: float
     test_nrmse: dict[str, float]  # per target variable, dropout off
+    guard: dict[str, float] | None = None  # a hybrid's guard: its gain per target variable
 
     @property
     def test_nrmse_mean(self) -> float:
@@ -97,7 +102,9 @@ class RefitRecord:
 
     def table(self, trial: int) -> pd.DataFrame:
         """Test NRMSE per variable: the refit model (mean and spread over seeds), the tuned
-        linear map and persistence; the last row is the mean over variables."""
+        linear map and persistence, the model's ratio to the map, a hybrid's guard gain (mean
+        over seeds) and which of the three is best; the last row is the mean over variables.
+        """
         runs = self.of_trial(trial)
         scores = pd.DataFrame([r.test_nrmse for r in runs]).T  # variables x seeds
         scores.loc["mean"] = scores.mean(axis=0)
@@ -111,6 +118,12 @@ class RefitRecord:
         for name in self.baselines:
             frame.loc["mean", name] = np.nanmean(list(self.baselines[name].values()))
         frame = frame.reindex([*runs[0].test_nrmse, "mean"])  # the variables' own order
+        if "linear" in frame:
+            frame["ratio to linear"] = frame["refit mean"] / frame["linear"]
+        if all(r.guard for r in runs):
+            gains = pd.DataFrame([r.guard for r in runs]).mean(axis=0)
+            frame["guard gain"] = gains.reindex(frame.index)
+        frame["best"] = [_best_of(row) for _, row in frame.iterrows()]
         frame.attrs["seeds"] = [r.seed for r in runs]
         return frame
 
@@ -122,6 +135,20 @@ class RefitRecord:
         raw = json.loads(path.read_text())
         raw["runs"] = [RefitRun(**run) for run in raw["runs"]]
         return cls(**raw)
+
+
+def _best_of(row: pd.Series) -> str:
+    """Who is best on a variable: ``persistence`` where it beats the model and the map;
+    ``map (guard)`` where a hybrid's guard gave the channel to its linear part (gain under
+    0.05); else ``network`` or ``linear map``, whichever has the lower NRMSE."""
+    model, linear = row.get("refit mean"), row.get("linear", np.nan)
+    held = row.get("persistence", np.nan)
+    if pd.notna(held) and held < model and not held >= linear:
+        return "persistence"
+    gain = row.get("guard gain", np.nan)
+    if pd.notna(gain) and gain < 0.05:
+        return "map (guard)"
+    return "linear map" if pd.notna(linear) and linear < model else "network"
 
 
 @dataclass
@@ -240,26 +267,32 @@ class _RefitTask:
 def _run_tasks(tasks: list[_RefitTask], bar: tqdm, jobs: int):
     """Each task's (run, test table), as they finish: in this process one after another, or,
     with ``jobs`` > 1, the trainings in that many worker processes (a trial's own model, taken
-    as its refit, is taken here)."""
+    as its refit, is taken here). Each training reports its epochs to ``bar``'s
+    :class:`EpochBoard`."""
     prepared: dict[str, PreparedData] = {}
     remote = [t for t in tasks if not trained_as(t.trial, t.config)] if jobs > 1 else []
     if len(remote) < 2:
         remote = []
+    board = EpochBoard(bar)
     for task in tasks:
         if all(task is not r for r in remote):
             bar.set_description(f"refit trial {task.trial.number} seed {task.config.training.seed}")
-            yield _refit_one(task, _data(prepared, task.config), bar=bar)
+            yield board.finish(_refit_one(task, _data(prepared, task.config), report=board.show))
     if not remote:
+        board.close()
         return
-    from hpo_nowcast.study import setup_worker
-
     context = multiprocessing.get_context("spawn")
     workers = min(jobs, len(remote))
     bar.set_description(f"refit: {len(remote)} models in {workers} processes")
-    with ProcessPoolExecutor(workers, mp_context=context, initializer=setup_worker) as pool:
+    epochs = context.Queue()  # the workers' epoch reports, shown here as they come
+    listening = threading.Thread(target=board.listen, args=(epochs,), daemon=True)
+    listening.start()
+    with ProcessPoolExecutor(
+        workers, mp_context=context, initializer=_setup_refit_worker, initargs=(epochs,)
+    ) as pool:
         try:
             for future in as_completed([pool.submit(_refit_in_worker, t) for t in remote]):
-                yield future.result()
+                yield board.finish(future.result())
         except BaseException:  # Ctrl-C or `kill PID`: end the trainings, not wait for them
             processes = list(pool._processes.values())  # shutdown forgets them
             pool.shutdown(wait=False, cancel_futures=True)
@@ -267,29 +300,46 @@ def _run_tasks(tasks: list[_RefitTask], bar: tqdm, jobs: int):
                 process.terminate()
                 process.join()
             raise
+        finally:
+            epochs.put(None)  # the listener's end
+            listening.join(timeout=5)
+            board.close()
+
+
+_worker_epochs = None  # a refit worker's queue of epoch reports (set by its initializer)
+
+
+def _setup_refit_worker(epochs) -> None:
+    from hpo_nowcast.study import setup_worker
+
+    global _worker_epochs
+    setup_worker()
+    _worker_epochs = epochs
 
 
 def _refit_in_worker(task: _RefitTask) -> tuple[RefitRun, pd.DataFrame]:
-    return _refit_one(task, prepare_data(task.config.data), bar=None)
+    report = None if _worker_epochs is None else _worker_epochs.put
+    return _refit_one(task, prepare_data(task.config.data), report=report)
 
 
 def _refit_one(
-    task: _RefitTask, data: PreparedData, bar: tqdm | None
+    task: _RefitTask, data: PreparedData, report: Callable[[EpochReport], None] | None = None
 ) -> tuple[RefitRun, pd.DataFrame]:
     """Train (or, where the trial trained exactly so, take) one refit model; save it and
     score it on the test windows next to the baselines."""
     trial, config, budget, paths = task.trial, task.config, task.budget, task.paths
     seed = config.training.seed
     if trained_as(trial, config):  # the trial's own training is this very run
-        if bar is not None:
-            bar.set_description(f"refit trial {trial.number} seed {seed}: the trial's own model")
+        _logger.info("refit trial %d seed %d: the trial's own model", trial.number, seed)
         model = load_checkpoint(Path(trial.user_attrs["checkpoint"])).model
         val_loss, epochs = float(trial.values[0]), int(trial.user_attrs.get("epochs", 0))
         seconds = float(trial.user_attrs.get("train_seconds", 0.0))
     else:
-        callbacks = [] if bar is None else [_EpochPostfix(bar)]
         progress = paths.refit_progress(trial.number, seed)  # a paper-budget refit takes hours
         paused = load_training_state(progress) if progress.exists() else None
+        callbacks = []
+        if report is not None:
+            callbacks = [ReportEpochs(report, trial.number, seed, config.training, paused)]
         result = train(
             config,
             data,
@@ -325,8 +375,14 @@ def _refit_one(
         epochs=epochs,
         seconds=round(seconds, 1),
         test_nrmse=table.drop(index="mean").iloc[:, 0].astype(float).to_dict(),
+        guard=_gains(model),
     )
     return run, table
+
+
+def _gains(model) -> dict[str, float] | None:
+    guard = getattr(model, "guard", None)
+    return None if guard is None else {k: v["gain"] for k, v in guard.items()}
 
 
 def trained_as(trial: optuna.trial.FrozenTrial, config: RunConfig) -> bool:
@@ -353,16 +409,130 @@ def _data(prepared: dict[str, PreparedData], config: RunConfig) -> PreparedData:
     return prepared[key]
 
 
-class _EpochPostfix(pl.Callback):
-    """Shows the epoch and validation loss of the model being trained on the progress bar."""
+@dataclass(frozen=True)
+class EpochReport:
+    """Where one refit model's training stands after an epoch (sent from its worker)."""
 
-    def __init__(self, bar: tqdm) -> None:
-        self.bar = bar
+    trial: int
+    seed: int
+    epoch: int  # epochs done, a continued training's earlier ones included
+    val_loss: float
+    best_loss: float
+    best_epoch: int  # 1-based
+    patience: int
+    max_epochs: int
+    seconds_per_epoch: float  # this call's mean
+
+    @property
+    def epochs_without_improvement(self) -> int:
+        return self.epoch - self.best_epoch
+
+    @property
+    def seconds_left_at_least(self) -> float:
+        """Early stopping ends it after ``patience`` epochs without improvement: at least
+        this many seconds are left (more each time it improves)."""
+        left = min(self.patience - self.epochs_without_improvement, self.max_epochs - self.epoch)
+        return max(left, 0) * self.seconds_per_epoch
+
+    def line(self) -> str:
+        return (
+            f"trial {self.trial} seed {self.seed}: epoch {self.epoch}, best validation loss "
+            f"{self.best_loss:.5f} at epoch {self.best_epoch} ({self.epochs_without_improvement}"
+            f"/{self.patience} without improvement), {self.seconds_per_epoch:.0f} s per epoch, "
+            f"at least {_duration(self.seconds_left_at_least)} left"
+        )
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min"
+
+
+class ReportEpochs(pl.Callback):
+    """Sends an :class:`EpochReport` after each validation epoch of a refit model."""
+
+    def __init__(
+        self,
+        report: Callable[[EpochReport], None],
+        trial: int,
+        seed: int,
+        training,
+        paused=None,
+    ) -> None:
+        self.report, self.trial, self.seed = report, trial, seed
+        self.patience, self.max_epochs = training.patience, training.max_epochs
+        self.before = 0 if paused is None else paused.epochs
+        self.best_loss = math.inf if paused is None else paused.best_loss
+        self.best_epoch = 0 if paused is None else paused.best_epoch + 1
+        self.started = time.perf_counter()
 
     def on_validation_end(self, trainer: pl.Trainer, module: pl.LightningModule) -> None:
         loss = trainer.callback_metrics.get("val_loss")
-        if loss is not None and not trainer.sanity_checking:
-            self.bar.set_postfix(epoch=trainer.current_epoch + 1, val_loss=f"{float(loss):.5f}")
+        if loss is None or trainer.sanity_checking:
+            return
+        epoch = self.before + trainer.current_epoch + 1
+        if float(loss) < self.best_loss:
+            self.best_loss, self.best_epoch = float(loss), epoch
+        done = trainer.current_epoch + 1
+        self.report(
+            EpochReport(
+                self.trial,
+                self.seed,
+                epoch,
+                float(loss),
+                self.best_loss,
+                self.best_epoch,
+                self.patience,
+                self.max_epochs,
+                (time.perf_counter() - self.started) / done,
+            )
+        )
+
+
+class EpochBoard:
+    """The refit's progress per model: one line per model under the models' bar, updated
+    at each of its epochs (in a terminal; elsewhere, a log line every ``log_every`` epochs)."""
+
+    def __init__(self, bar: tqdm, log_every: int = 10) -> None:
+        self.bar, self.log_every = bar, log_every
+        self.lines: dict[tuple[int, int], tqdm] = {}
+        self.latest: dict[tuple[int, int], EpochReport] = {}
+
+    def show(self, report: EpochReport) -> None:
+        key = (report.trial, report.seed)
+        self.latest[key] = report
+        if self.bar.disable:
+            if report.epoch % self.log_every == 0:
+                _logger.info("refit %s", report.line())
+            return
+        if key not in self.lines:
+            self.lines[key] = tqdm(
+                total=0, position=len(self.lines) + 1, bar_format="  {desc}", leave=True
+            )
+        self.lines[key].set_description_str(report.line())
+
+    def finish(self, done: tuple[RefitRun, pd.DataFrame]) -> tuple[RefitRun, pd.DataFrame]:
+        """Mark a model done on its line; returns what it is given."""
+        run = done[0]
+        line = self.lines.get((run.trial, run.seed))
+        text = (
+            f"trial {run.trial} seed {run.seed}: done, {run.epochs} epochs in "
+            f"{_duration(run.seconds)}, validation loss {run.val_loss:.5f}, test NRMSE mean "
+            f"{run.test_nrmse_mean:.4f}"
+        )
+        if line is not None:
+            line.set_description_str(text)
+        elif self.bar.disable:
+            _logger.info("refit %s", text)
+        return done
+
+    def close(self) -> None:
+        for line in self.lines.values():
+            line.close()
+
+    def listen(self, reports) -> None:
+        """Show the reports a queue brings until it brings None."""
+        while (report := reports.get()) is not None:
+            self.show(report)
 
 
 def describe(record: RefitRecord, run: RefitRun) -> str:

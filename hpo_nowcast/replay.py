@@ -142,10 +142,15 @@ def forecast_frame(forecasts: list[Forecast], targets: tuple[str, ...]) -> pd.Da
 
 def plot_replay(replay: Replay, path: Path, step: int) -> Path:
     """Forecasts made ``step`` steps ahead against the record's truth, per target."""
-    from hpo_nowcast.report import _pyplot
+    from hpo_nowcast.report import _pyplot, axis_label
 
     plt = _pyplot()
     record, nowcaster, forecasts = replay.record, replay.nowcaster, replay.forecasts
+    trained_on = nowcaster.model.metadata.get("config", {}).get("data", {}).get("source")
+    if trained_on == "embedded":  # the surrogate's variables, in its units (m, deg)
+        from hpo_nowcast.seakeeping import UNITS as units
+    else:
+        units = {}  # users' records: the package is not told their units
     step = min(max(step, 1), nowcaster.decoder_steps) - 1
     times = np.array([f.times_s[step] for f in forecasts])
     truth_t = record.start_s + np.arange(len(record.values)) / record.rate_hz
@@ -163,7 +168,7 @@ def plot_replay(replay: Replay, path: Path, step: int) -> Path:
         axis.fill_between(times, low, high, color="tab:blue", alpha=0.25, label="+-2 sigma")
         mean = np.array([f.mean[step, k] for f in forecasts])
         axis.plot(times, mean, color="tab:blue", linewidth=0.9, label="forecast")
-        axis.set_ylabel(variable)
+        axis.set_ylabel(axis_label(variable, units))
         axis.grid(True, alpha=0.3)
     axes.flat[0].legend(fontsize=7, loc="upper right")
     lead = (step + 1) / nowcaster.model_rate_hz

@@ -5,10 +5,16 @@ persistence and the linear map (the paper's Table 2), residual statistics (its F
 residual PDFs by kernel density estimate (Fig. 4), nowcast examples with the band (Fig. 5),
 and what the paper does not show: band coverage and CRPS before and after calibration, and
 NRMSE by predicted step. ``report.md`` ties the trials together.
+
+Every axis carries its unit: a physical variable's (:func:`axis_label`, from
+:func:`variable_units`; a variable of users' own records, whose units the package does not
+know, shows its bare name), seconds for time, and ``2 sigma`` for the paper's normalized
+quantities (:data:`STATISTIC_LABELS`, :data:`RESIDUAL_LABEL`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +22,37 @@ import pandas as pd
 
 from hpo_nowcast.evaluation import MonteCarloForecast, TrialEvaluation
 from hpo_nowcast.metrics import normalized_residuals, nrmse, residual_moments
+
+#: Axis labels of the paper's normalized quantities. r = (y - f) / (2 sigma_i), sigma_i the
+#: spread of variable i's truths over the evaluated windows, is in units of 2 sigma_i, and so
+#: are its mean and the NRMSE (the mean over windows of r's RMS); its variance is in
+#: (2 sigma_i)^2; its skewness and kurtosis have no unit.
+STATISTIC_LABELS = {
+    "NRMSE": "NRMSE (2 sigma units)",
+    "mean": "mean of r (2 sigma units)",
+    "variance": "variance of r ((2 sigma)^2 units)",
+    "skewness": "skewness of r (dimensionless)",
+    "kurtosis": "kurtosis of r (dimensionless)",
+}
+RESIDUAL_LABEL = "r (2 sigma units)"
+DENSITY_LABEL = "PDF of r (per 2 sigma unit)"
+
+
+def variable_units(data_config) -> dict[str, str]:
+    """The unit of each variable of the data ``data_config`` (a
+    :class:`~hpo_nowcast.config.DataConfig`) describes: the embedded surrogate's
+    (:data:`hpo_nowcast.seakeeping.UNITS`: m, deg); none for users' own records, whose units
+    the package is not told (their axes show the bare variable name)."""
+    from hpo_nowcast.seakeeping import UNITS
+
+    return dict(UNITS) if getattr(data_config, "source", None) == "embedded" else {}
+
+
+def axis_label(variable: str, units: Mapping[str, str] | None = None) -> str:
+    """The axis label of a physical ``variable``: ``"roll (deg)"`` where ``units`` (variable
+    -> unit, as :func:`variable_units` gives them) knows its unit, else the bare name."""
+    unit = (units or {}).get(variable)
+    return f"{variable} ({unit})" if unit else variable
 
 
 def _pyplot():
@@ -66,8 +103,12 @@ def residual_table(evaluation: TrialEvaluation) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def write_trial_report(evaluation: TrialEvaluation, folder: Path) -> list[Path]:
-    """Tables (CSV and Markdown) and figures (PNG) of one trial under ``folder``."""
+def write_trial_report(
+    evaluation: TrialEvaluation, folder: Path, units: Mapping[str, str] | None = None
+) -> list[Path]:
+    """Tables (CSV and Markdown) and figures (PNG) of one trial under ``folder``; ``units``
+    (variable -> unit, :func:`variable_units`) label the physical axes: a variable without
+    one shows its bare name."""
     folder.mkdir(parents=True, exist_ok=True)
     files = []
     table = nrmse_columns(evaluation)
@@ -101,7 +142,7 @@ def write_trial_report(evaluation: TrialEvaluation, folder: Path) -> list[Path]:
     files += [folder / "nrmse_by_step.csv", folder / "residual_stats.csv"]
     files.append(plot_residual_stats(residuals, evaluation, folder / "residual_stats.png"))
     files.append(plot_residual_pdfs(evaluation, folder / "residual_pdf.png"))
-    files.append(plot_examples(evaluation, folder / "examples.png"))
+    files.append(plot_examples(evaluation, folder / "examples.png", units=units))
     files.append(plot_steps(evaluation, folder / "nrmse_by_step.png"))
     files.append(plot_coverage(evaluation, folder / "coverage.png"))
     evaluation.files = files
@@ -115,8 +156,12 @@ def _save(plt, figure, path: Path) -> Path:
     return path
 
 
+def _columns(count: int) -> int:
+    return min(5, count)
+
+
 def _grid(plt, count: int, width: float = 3.2, height: float = 2.5):
-    columns = min(5, count)
+    columns = _columns(count)
     rows = -(-count // columns)
     figure, axes = plt.subplots(
         rows, columns, figsize=(width * columns, height * rows), squeeze=False
@@ -141,6 +186,7 @@ def plot_residual_stats(residuals: pd.DataFrame, evaluation: TrialEvaluation, pa
             axis.axhline(3, color="black", linewidth=0.8, linestyle=":")
         axis.set_xticks(position, variables, rotation=60)
         axis.set_title(moment + (" (Gaussian: 3)" if moment == "kurtosis" else ""))
+        axis.set_ylabel(STATISTIC_LABELS[moment])
         axis.grid(True, axis="y", alpha=0.3)
     axes[0].legend()
     figure.suptitle(f"{evaluation.label}: residual statistics, r = (y - f) / (2 sigma)")
@@ -161,6 +207,16 @@ def plot_kde(axis, residuals: np.ndarray, rng: np.random.Generator, points: int,
     axis.plot(grid, gaussian_kde(sample)(grid), label=label)
 
 
+def label_residual_pdf(axis, variable: str, panel: int, columns: int) -> None:
+    """Title, axis labels and grid of one residual-PDF panel of a :func:`_grid`: r on every
+    panel's x axis, the density on the first column's y axis."""
+    axis.set_title(variable)
+    axis.set_xlabel(RESIDUAL_LABEL, fontsize=8)
+    if panel % columns == 0:
+        axis.set_ylabel(DENSITY_LABEL, fontsize=8)
+    axis.grid(True, alpha=0.3)
+
+
 def plot_residual_pdfs(evaluation: TrialEvaluation, path: Path, points: int = 20000) -> Path:
     plt = _pyplot()
     figure, axes = _grid(plt, len(evaluation.targets))
@@ -170,8 +226,7 @@ def plot_residual_pdfs(evaluation: TrialEvaluation, path: Path, points: int = 20
             forecast = evaluation.forecasts[part]
             residuals = normalized_residuals(forecast.truth, forecast.mean)[..., i]
             plot_kde(axis, residuals, rng, points=points, label=part)
-        axis.set_title(variable)
-        axis.grid(True, alpha=0.3)
+        label_residual_pdf(axis, variable, i, columns=_columns(len(evaluation.targets)))
     axes[0].legend(fontsize=8)
     figure.suptitle(f"{evaluation.label}: residual PDFs (kernel density), r = (y - f) / (2 sigma)")
     return _save(plt, figure, path)
@@ -183,7 +238,15 @@ def example_window(forecast: MonteCarloForecast) -> int:
     return int(np.argmax(spread))
 
 
-def plot_examples(evaluation: TrialEvaluation, path: Path, window: int | None = None) -> Path:
+def plot_examples(
+    evaluation: TrialEvaluation,
+    path: Path,
+    window: int | None = None,
+    units: Mapping[str, str] | None = None,
+) -> Path:
+    """The paper's Fig. 5 of one trial: a test window's observed past, truth, MC mean and
+    bands per target, against time from the forecast's issue (s); each panel's y axis is its
+    variable with its unit (``units``, :func:`axis_label`)."""
     plt = _pyplot()
     forecast = evaluation.forecasts["test"]
     w = example_window(forecast) if window is None else window
@@ -219,7 +282,8 @@ def plot_examples(evaluation: TrialEvaluation, path: Path, window: int | None = 
         axis.plot(future, mean, color="tab:blue", label="MC mean")
         axis.axvline(0, color="gray", linewidth=0.6, linestyle=":")
         axis.set_title(variable)
-        axis.set_xlabel("s from now")
+        axis.set_xlabel("time from now (s)")
+        axis.set_ylabel(axis_label(variable, units))
         axis.grid(True, alpha=0.3)
     axes[0].legend(fontsize=7)
     figure.suptitle(f"{evaluation.label}: nowcast of test window {w}, mean and band")
@@ -233,7 +297,7 @@ def plot_steps(evaluation: TrialEvaluation, path: Path) -> Path:
     for variable in evaluation.targets:
         axis.plot(steps["lead_s"], steps[variable], label=variable)
     axis.set_xlabel("lead time (s)")
-    axis.set_ylabel("NRMSE at that step (test)")
+    axis.set_ylabel("test NRMSE at that step (2 sigma units)")
     axis.set_title(f"{evaluation.label}: error against prediction step")
     axis.grid(True, alpha=0.3)
     axis.legend(fontsize=7, ncol=2)

@@ -472,6 +472,7 @@ def write_reproduction(
 ) -> Reproduction:
     """Tables, figures and ``reproduce.md`` from the cells' studies and evaluations."""
     from hpo_nowcast.refit import refit_record, refit_rows
+    from hpo_nowcast.report import variable_units
     from hpo_nowcast.study import trials_table
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -503,11 +504,11 @@ def write_reproduction(
     files.append(folder / "refit.csv")
     refit.to_csv(files[-1], index=False, float_format="%.5g")
     forecasts = {cell: np.load(reports[cell] / "forecasts.npz") for cell in plan.cells}
-    rate_hz = plan.config.data.rate_hz
+    rate_hz, units = plan.config.data.rate_hz, variable_units(plan.config.data)
     files += [
         plot_residual_stats(forecasts, folder / "fig3-residual-stats.png"),
         plot_residual_pdfs(forecasts, folder / "fig4-residual-pdfs.png"),
-        plot_examples(forecasts, rate_hz, folder / "fig5-examples.png"),
+        plot_examples(forecasts, rate_hz, folder / "fig5-examples.png", units=units),
     ]
     report = folder / "reproduce.md"
     report.write_text(
@@ -612,7 +613,7 @@ def _test(forecast) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def plot_residual_stats(forecasts: dict, path: Path) -> Path:
     """Fig. 3: test NRMSE and the residuals' mean, variance, skewness and kurtosis."""
-    from hpo_nowcast.report import _pyplot, _save
+    from hpo_nowcast.report import STATISTIC_LABELS, _pyplot, _save
 
     plt = _pyplot()
     figure, axes = plt.subplots(1, 5, figsize=(20, 3.8))
@@ -626,6 +627,7 @@ def plot_residual_stats(forecasts: dict, path: Path) -> Path:
         for axis, (name, values) in zip(axes, stats.items(), strict=True):
             axis.bar(position + (k - (len(forecasts) - 1) / 2) * width, values, width, label=cell)
             axis.set_title(name + (" (Gaussian: 3)" if name == "kurtosis" else ""))
+            axis.set_ylabel(STATISTIC_LABELS[name])
     for axis in axes:
         axis.set_xticks(position, variables, rotation=60)
         axis.grid(True, axis="y", alpha=0.3)
@@ -636,7 +638,7 @@ def plot_residual_stats(forecasts: dict, path: Path) -> Path:
 
 def plot_residual_pdfs(forecasts: dict, path: Path, points: int = 20000) -> Path:
     """Fig. 4: the test residuals' PDFs by kernel density, the cells together."""
-    from hpo_nowcast.report import _grid, _pyplot, _save, plot_kde
+    from hpo_nowcast.report import _columns, _grid, _pyplot, _save, label_residual_pdf, plot_kde
 
     plt = _pyplot()
     variables = [str(v) for v in next(iter(forecasts.values()))["targets"]]
@@ -648,17 +650,19 @@ def plot_residual_pdfs(forecasts: dict, path: Path, points: int = 20000) -> Path
             plot_kde(
                 axis, normalized_residuals(truth, mean)[..., i], rng, points=points, label=cell
             )
-        axis.set_title(variable)
-        axis.grid(True, alpha=0.3)
+        label_residual_pdf(axis, variable, i, columns=_columns(len(variables)))
     axes[0].legend(fontsize=8)
     figure.suptitle("Test residual PDFs (kernel density), r = (y - f) / (2 sigma) (Fig. 4)")
     return _save(plt, figure, path)
 
 
-def plot_examples(forecasts: dict, rate_hz: float, path: Path) -> Path:
+def plot_examples(
+    forecasts: dict, rate_hz: float, path: Path, units: dict[str, str] | None = None
+) -> Path:
     """Fig. 5: one test window (the same for every cell), each cell's mean and calibrated
-    band mean +- 2 sigma, and the truth."""
-    from hpo_nowcast.report import _grid, _pyplot, _save
+    band mean +- 2 sigma, and the truth, against the time ahead (s); each panel's y axis is
+    its variable with its unit (``units``: variable -> unit; none: the bare name)."""
+    from hpo_nowcast.report import _grid, _pyplot, _save, axis_label
 
     plt = _pyplot()
     first = next(iter(forecasts.values()))
@@ -682,7 +686,8 @@ def plot_examples(forecasts: dict, rate_hz: float, path: Path) -> Path:
             axis.plot(future, mean[window, :, i], color=color, label=cell)
         axis.plot(future, first["test_truth"][window, :, i], color="black", label="truth")
         axis.set_title(variable)
-        axis.set_xlabel("s ahead")
+        axis.set_xlabel("time ahead (s)")
+        axis.set_ylabel(axis_label(variable, units))
         axis.grid(True, alpha=0.3)
     axes[0].legend(fontsize=7)
     figure.suptitle(f"Test window {window}: MC mean and calibrated band +-2 sigma (Fig. 5)")

@@ -93,9 +93,9 @@ _logger = logging.getLogger(__name__)
 DEFAULT_TRIALS = 24
 DEFAULT_SPACES = {  # packaged study definitions, by name (search.packaged_definitions)
     "grid": "paper-grid",
-    "tpe": "paper-space",
-    "gp": "paper-space",
-    "random": "paper-space",
+    "tpe": "hybrid-space",  # the main job: the hybrid, never worse than the tuned map
+    "gp": "hybrid-space",
+    "random": "hybrid-space",
     "nsga2": "wide-latency",
 }
 _FINISHED = (

@@ -159,7 +159,7 @@ def _evaluate_trial(
     from tqdm import tqdm
 
     from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
-    from hpo_nowcast.report import write_trial_report
+    from hpo_nowcast.report import variable_units, write_trial_report
     from hpo_nowcast.training import model_label
     from hpo_nowcast.windows import prepare_data
 
@@ -200,7 +200,8 @@ def _evaluate_trial(
             linear_ridge=checkpoint.config.baselines.linear_ridge,
             accelerator=options.accelerator,
         )
-    write_trial_report(evaluation, report_paths.trial(trial.number))
+    units = variable_units(checkpoint.config.data)  # the figures' axes
+    write_trial_report(evaluation, report_paths.trial(trial.number), units=units)
     extra = {
         **checkpoint.extra,
         "calibration": evaluation.calibration.to_dict(),

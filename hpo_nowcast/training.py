@@ -278,6 +278,62 @@ def fit_linear_map(model: Seq2Seq, data: PreparedData) -> LinearBaseline:
     return baseline
 
 
+#: How much worse than its linear part on validation (MSE, share of the map's) the guard lets
+#: a channel get that the network cannot help: its gain stays above 0, so that the channel's
+#: Monte Carlo spread (scaled by the gain) keeps a width for the band's calibration to scale.
+GUARD_TOLERANCE = 1e-3
+
+
+@torch.no_grad()
+def fit_residual_gain(model: Seq2Seq, data: PreparedData) -> dict[str, dict[str, float]]:
+    """The hybrid's guard, fitted on every validation window (never the test part).
+
+    Per target variable k, the gain g_k in [0, 1] on the recurrent residual r that minimizes
+    the validation MSE of ``linear + g r``: in closed form g = <r, e> / <r, r>, e the linear
+    part's error, clipped to [0, 1]. At g = 0 the channel is the linear map's, so the guarded
+    hybrid is never worse than its own linear part on validation; where g would be 0, it is the
+    largest gain within :data:`GUARD_TOLERANCE` of the map instead (the band needs a spread).
+    Sets ``model.residual_gain`` and ``model.guard``; returns, per variable, the gain and the
+    validation MSE (scaled) of the linear part, the unguarded and the guarded hybrid.
+    """
+    if model.skip is None:
+        raise ValueError("the guard is the hybrid's (model.skip: linear)")
+    windows = data.validation.with_stride(1)
+    model.residual_gain.fill_(1.0)
+    x, y = windows.tensors()
+    full = predict(model, windows).astype(np.float64)  # (N, T', K)
+    linear = model._linear(x).double().numpy()
+    residual, error = full - linear, y.double().numpy() - linear
+    rr = (residual**2).sum(axis=(0, 1))
+    re = (residual * error).sum(axis=(0, 1))
+    ee = (error**2).sum(axis=(0, 1))
+    best = np.clip(np.divide(re, rr, out=np.ones_like(rr), where=rr > 0), 0.0, 1.0)
+    # Where re <= 0: the largest g with g^2 rr - 2 g re <= tolerance * ee (convex in g, 0 at
+    # g = 0), (re + sqrt(re^2 + tolerance ee rr)) / rr, written without the cancellation.
+    allowed = GUARD_TOLERANCE * ee
+    within = np.divide(
+        allowed, np.sqrt(re**2 + allowed * rr) - re, out=np.ones_like(rr), where=allowed > 0
+    )
+    gain = np.where(best > 0, best, np.minimum(within, 1.0))
+    model.residual_gain.copy_(torch.as_tensor(gain, dtype=model.residual_gain.dtype))
+    count = residual.shape[0] * residual.shape[1]
+
+    def mse(g: np.ndarray) -> np.ndarray:
+        return (ee - 2 * g * re + g**2 * rr) / max(count, 1)
+
+    report = {
+        variable: {
+            "gain": float(gain[k]),
+            "val_mse_linear": float(ee[k] / max(count, 1)),
+            "val_mse_hybrid": float(mse(np.ones_like(gain))[k]),
+            "val_mse_guarded": float(mse(gain)[k]),
+        }
+        for k, variable in enumerate(data.targets)
+    }
+    model.guard = report  # recorded in the checkpoint
+    return report
+
+
 def train(
     config: RunConfig,
     data: PreparedData,
@@ -311,7 +367,7 @@ def train(
     epochs_before = 0 if paused is None else paused.epochs
     if paused is not None:
         if paused.stopped or epochs_before >= training.max_epochs:
-            return _nothing_left(model, paused, clock.this_call())
+            return _nothing_left(model, paused, data=data, clock=clock)
         restore_random_states(paused.random, shuffle)
     module = NowcastModule(
         model, training.learning_rate, None if paused is None else paused.optimizer
@@ -332,8 +388,10 @@ def train(
         train_dataloaders=data.train.loader(training.batch_size, shuffle=True, generator=shuffle),
         val_dataloaders=data.validation.loader(4096, shuffle=False),
     )
-    seconds = clock.this_call()
     model.cpu().eval()  # checkpoints, tables and exports take it on the CPU
+    if model.skip is not None:
+        fit_residual_gain(model, data)  # after the best weights; the paused state keeps gain 1
+    seconds = clock.this_call()
     epochs = epochs_before + trainer.current_epoch
     stopped = stopper.stopping_reason != EarlyStoppingReason.NOT_STOPPED
     state = _training_state(
@@ -372,16 +430,21 @@ def _early_stopping(patience: int, paused: TrainingState | None) -> EarlyStoppin
     return stopper
 
 
-def _nothing_left(model: Seq2Seq, paused: TrainingState, seconds: float) -> TrainResult:
+def _nothing_left(
+    model: Seq2Seq, paused: TrainingState, data: PreparedData, clock: TrainingClock
+) -> TrainResult:
     """A paused training that early stopping ended, or that has all its epochs: as it was."""
     if paused.best_weights:
         model.load_state_dict(paused.best_weights)
+    model.cpu().eval()
+    if model.skip is not None:
+        fit_residual_gain(model, data)
     return TrainResult(
-        model=model.cpu().eval(),
+        model=model,
         best_val_loss=paused.best_loss,
         best_epoch=paused.best_epoch,
         epochs=paused.epochs,
-        seconds=seconds,
+        seconds=clock.this_call(),
         stopped_early=paused.stopped,
         state=paused,
     )
@@ -533,6 +596,13 @@ def train_run(
             f"{result.best_val_loss:.5f} at epoch {result.best_epoch + 1}"
             + ("; stopped early" if result.stopped_early else "")
         )
+        guard = getattr(result.model, "guard", None)
+        if guard:
+            announce(
+                f"{label} guard, the gain on the network's residual per variable (fitted on "
+                "validation; 0 gives the channel to the linear map): "
+                + ", ".join(f"{v} {g['gain']:.2f}" for v, g in guard.items())
+            )
     result = results[model_label(m)]
     models = {label: r.model for label, r in results.items()}
     table = nrmse_table(models, data, linear_ridge=config.baselines.linear_ridge)

@@ -174,6 +174,94 @@ def test_trial_report_writes_tables_and_valid_pngs(tmp_path, data):
     assert "coverage_calibrated" in scores and "crps" in scores
 
 
+def _labels_of_each_figure(monkeypatch) -> dict:
+    """Figure file name -> (x label, y label, title) of each visible axis, as saved."""
+    from hpo_nowcast import report
+
+    figures, save = {}, report._save
+
+    def kept(plt, figure, path):
+        shown = [a for a in figure.axes if a.get_visible()]
+        figures[path.name] = [(a.get_xlabel(), a.get_ylabel(), a.get_title()) for a in shown]
+        return save(plt, figure, path)
+
+    monkeypatch.setattr(report, "_save", kept)
+    return figures
+
+
+def test_units_label_the_axes_of_the_variables_and_a_variable_without_shows_its_name():
+    from hpo_nowcast.config import DataConfig, RecordsConfig
+    from hpo_nowcast.report import axis_label, variable_units
+    from hpo_nowcast.seakeeping import VARIABLES
+
+    units = variable_units(DataConfig())  # the embedded surrogate's
+    assert set(units) == set(VARIABLES)
+    assert [axis_label(v, units) for v in ("wave", "roll", "ip3")] == [
+        "wave (m)",
+        "roll (deg)",
+        "ip3 (m)",
+    ]
+    records = DataConfig(source="records", records=RecordsConfig(files=("run.csv",)))
+    assert variable_units(records) == {}  # users' records: their units are not known
+    assert axis_label("roll", variable_units(records)) == "roll"
+    assert axis_label("roll") == "roll"
+
+
+def test_the_trial_report_figures_carry_units_on_their_axes(tmp_path, data, monkeypatch):
+    figures = _labels_of_each_figure(monkeypatch)
+    evaluation = evaluate_model(tiny_model(data, 0.3), data, "GRU trial 0", 0, {}, samples=20)
+    write_trial_report(evaluation, tmp_path, units={"a": "m", "b": "deg"})
+    examples = figures["examples.png"]  # Fig. 5: one panel per variable
+    assert [(title, y) for _, y, title in examples] == [
+        ("a", "a (m)"),
+        ("b", "b (deg)"),
+        ("c", "c"),  # no unit known: the bare name
+    ]
+    assert {x for x, _, _ in examples} == {"time from now (s)"}
+    stats = figures["residual_stats.png"]  # Fig. 3: r is in units of 2 sigma
+    assert [y for _, y, _ in stats[:2]] == [
+        "mean of r (2 sigma units)",
+        "variance of r ((2 sigma)^2 units)",
+    ]
+    assert all("dimensionless" in y for _, y, _ in stats[2:])
+    pdfs = figures["residual_pdf.png"]  # Fig. 4
+    assert all("2 sigma" in x for x, _, _ in pdfs) and "2 sigma" in pdfs[0][1]
+    (steps,) = figures["nrmse_by_step.png"]
+    assert steps[0] == "lead time (s)" and "2 sigma" in steps[1]
+    # without units (the default), each variable panel shows the bare name
+    write_trial_report(evaluation, tmp_path)
+    assert [y for _, y, _ in figures["examples.png"]] == ["a", "b", "c"]
+
+
+def test_the_reproduction_figures_carry_units_on_their_axes(tmp_path, monkeypatch):
+    from hpo_nowcast.config import DataConfig
+    from hpo_nowcast.report import variable_units
+    from hpo_nowcast.reproduce import plot_examples, plot_residual_pdfs, plot_residual_stats
+
+    figures = _labels_of_each_figure(monkeypatch)
+    rng = np.random.default_rng(0)
+    truth = rng.standard_normal((6, 5, 3))
+    forecast = {
+        "targets": np.array(["roll", "heave", "x"]),
+        "test_truth": truth,
+        "test_mean": truth + 0.1 * rng.standard_normal(truth.shape),
+        "test_std": np.full(truth.shape, 0.2),
+        "variance_scale": np.ones((5, 3)),
+    }
+    forecasts = {"gru": forecast, "lstm": forecast}
+    units = variable_units(DataConfig())
+    plot_examples(forecasts, 10.0, tmp_path / "fig5.png", units=units)
+    assert [y for _, y, _ in figures["fig5.png"]] == ["roll (deg)", "heave (m)", "x"]
+    assert {x for x, _, _ in figures["fig5.png"]} == {"time ahead (s)"}
+    plot_residual_stats(forecasts, tmp_path / "fig3.png")
+    assert [y for _, y, _ in figures["fig3.png"]][:2] == [
+        "NRMSE (2 sigma units)",
+        "mean of r (2 sigma units)",
+    ]
+    plot_residual_pdfs(forecasts, tmp_path / "fig4.png", points=100)
+    assert all("2 sigma" in x for x, _, _ in figures["fig4.png"])
+
+
 @pytest.mark.slow
 def test_evaluate_command_reports_calibrates_and_attaches_artifacts(tmp_path, monkeypatch, capsys):
     from conftest import run_tiny_grid_study

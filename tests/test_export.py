@@ -29,6 +29,9 @@ def tiny_checkpoint(cell: str, skip: str = "none", dropout: float = 0.3) -> Chec
     )
     model = Seq2Seq(3, 2, 8, 5, config.model).eval()
     torch.nn.init.normal_(model.head.weight)
+    if skip == "linear":  # a guard that scales the residual, as a fitted one does
+        torch.nn.init.normal_(model.skip.weight)
+        model.residual_gain.copy_(torch.tensor([0.3, 0.8]))
     names = ["a", "b", "c"]
     data = {
         "variables": names,
@@ -45,6 +48,8 @@ def tiny_checkpoint(cell: str, skip: str = "none", dropout: float = 0.3) -> Chec
 CASES = [
     ("gru", "none", ".pt2"),
     ("gru", "linear", ".onnx"),
+    ("gru", "linear", ".pt2"),
+    ("lstm", "linear", ".safetensors"),
     ("lstm", "none", ".pt2"),
     ("lstm", "none", ".onnx"),
     ("rnn", "none", ".pt2"),
@@ -68,6 +73,11 @@ def test_exported_models_match_pytorch_off_and_mask_for_mask(tmp_path, cell, ski
     got = exported.run(x.numpy(), {k: v.numpy() for k, v in masks.items()})
     np.testing.assert_allclose(got, expected, atol=1e-5)
     assert exported.metadata["data"]["targets"] == ["a", "b"]
+    if skip == "linear":  # the guard's gains went with the model
+        model.residual_gain.fill_(1.0)
+        with torch.no_grad():
+            unguarded = model.sample(x, 64, masks=masks)[:, 0].numpy()
+        assert np.abs(got - unguarded).max() > 1e-3
 
 
 @pytest.mark.slow

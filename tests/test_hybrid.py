@@ -62,7 +62,11 @@ def test_mc_band_comes_from_the_recurrent_residual(runs, hybrid_config):
     model.mc_dropout = True
     samples = model.sample(x[:16], samples=50)  # (50, 16, T', K)
     band = samples.std(dim=0)
-    assert torch.isfinite(band).all() and (band > 0).all()  # every step and variable
+    assert torch.isfinite(band).all()
+    # Every step and variable the guard keeps the network for (variable a of the tiny data
+    # is exactly linear: the guard gives it to the map).
+    kept = model.residual_gain > 1e-3
+    assert kept.sum() >= 2 and (band[..., kept] > 0).all()
     linear = model.skip(x[:16].flatten(1).double()).float().view_as(samples[0])
     # The linear part is identical in every realization: it adds no variance.
     torch.testing.assert_close((samples - linear).std(dim=0), band)
@@ -99,3 +103,90 @@ def test_training_the_hybrid_trains_the_plain_model_next_to_it(tmp_path, monkeyp
         "linear",
     ]
     assert load_checkpoint(run.checkpoint).config.model.skip == "linear"
+
+
+@pytest.mark.parametrize("skip", ["none", "linear"])
+def test_a_resumed_training_is_the_one_run_for_the_hybrid_too(runs, tiny_config, tmp_path, skip):
+    """2 + 2 epochs, through a saved training state, give the weights of 4 in one call; a
+    resumed frozen hybrid keeps its linear part frozen (it once trained it)."""
+    from hpo_nowcast.training_state import load_training_state, save_training_state
+
+    config = tiny_config.replace("model", skip=skip).replace(
+        "training", max_epochs=4, patience=10, learning_rate=0.02
+    )
+    data = prepare_data(config.data, runs)
+    one_run = train(config, data, progress=False)
+    first = train(config.replace("training", max_epochs=2), data, progress=False)
+    state = load_training_state(save_training_state(tmp_path / "s.safetensors", first.state))
+    resumed = train(config, data, progress=False, paused=state)
+    if skip == "linear":
+        assert not any(p.requires_grad for p in resumed.model.skip.parameters())
+        start = linear_baseline(data).weights
+        np.testing.assert_allclose(
+            resumed.model.skip.weight.detach().numpy(), start[:-1].T, rtol=0, atol=1e-12
+        )
+    for name, tensor in one_run.model.state_dict().items():
+        assert torch.equal(tensor, resumed.model.state_dict()[name]), name
+
+
+def test_a_hybrid_built_to_be_loaded_has_its_frozen_part_frozen(runs, hybrid_config):
+    data = prepare_data(hybrid_config.data, runs)
+    assert not any(
+        p.requires_grad for p in build_model(hybrid_config.model, data).skip.parameters()
+    )
+    joint = hybrid_config.replace("model", skip_training="joint")
+    assert all(p.requires_grad for p in build_model(joint.model, data).skip.parameters())
+
+
+def test_the_guard_is_the_best_gain_in_0_1_and_never_worse_than_the_map(runs, hybrid_config):
+    from hpo_nowcast.training import GUARD_TOLERANCE, fit_residual_gain
+
+    data = prepare_data(hybrid_config.data, runs)
+    model = train(hybrid_config.replace("training", max_epochs=4), data, progress=False).model
+    gain = model.residual_gain.clone()
+    assert ((gain > 0) & (gain <= 1)).all()
+    report = fit_residual_gain(model, data)
+    assert torch.equal(model.residual_gain, gain)  # the same fit train() made
+    windows = data.validation.with_stride(1)
+    x, y = windows.tensors()
+    guarded = ((predict(model, windows) - y.numpy()) ** 2).mean(axis=(0, 1))
+    for k, variable in enumerate(data.targets):
+        row = report[variable]
+        assert row["val_mse_guarded"] == pytest.approx(guarded[k], rel=1e-4)
+        assert row["val_mse_guarded"] <= row["val_mse_linear"] * (1 + GUARD_TOLERANCE) + 1e-12
+        assert row["val_mse_guarded"] <= row["val_mse_hybrid"] + 1e-12
+        # no other gain in [0, 1] does better on validation
+        for other in np.linspace(0, 1, 11):
+            model.residual_gain[k] = float(other)
+            tried = ((predict(model, windows) - y.numpy()) ** 2).mean(axis=(0, 1))[k]
+            assert row["val_mse_guarded"] <= tried * (1 + GUARD_TOLERANCE) + 1e-9
+        model.residual_gain.copy_(gain)
+
+
+def test_the_guard_is_fitted_without_the_test_windows(runs, hybrid_config):
+    """Another test part (here: the validation windows in its place) changes nothing."""
+    import dataclasses
+
+    from hpo_nowcast.training import fit_residual_gain
+
+    data = prepare_data(hybrid_config.data, runs)
+    model = train(hybrid_config.replace("training", max_epochs=3), data, progress=False).model
+    gain = model.residual_gain.clone()
+    other = dataclasses.replace(data, test=data.validation)
+    assert fit_residual_gain(model, other) == fit_residual_gain(model, data)
+    assert torch.equal(model.residual_gain, gain)
+    assert not torch.equal(gain, torch.ones_like(gain))  # a fitted guard, not the default
+
+
+def test_a_guarded_hybrid_keeps_its_guard_in_its_checkpoint(runs, hybrid_config, tmp_path):
+    data = prepare_data(hybrid_config.data, runs)
+    model = train(hybrid_config.replace("training", max_epochs=3), data, progress=False).model
+    path = save_checkpoint(tmp_path / "h.safetensors", model, hybrid_config, data.describe())
+    loaded = load_checkpoint(path)
+    assert torch.equal(loaded.model.residual_gain, model.residual_gain)
+    assert loaded.extra["guard"] == model.guard
+    # a hybrid saved before the guard existed loads with gain 1 (no guard)
+    weights = {k: v for k, v in model.state_dict().items() if k != "residual_gain"}
+    fresh = build_model(hybrid_config.model, data)
+    fresh.load_state_dict(weights)
+    assert torch.equal(fresh.residual_gain, torch.ones_like(fresh.residual_gain))

@@ -59,7 +59,13 @@ def test_every_command_with_paths_says_the_precedence_in_its_help(capsys):
 
 def test_study_definitions_ship_in_the_package_and_load_by_name_or_path(tmp_path):
     packaged = packaged_definitions()
-    assert set(packaged) == {"paper-grid", "paper-space", "wide-space", "wide-latency"}
+    assert set(packaged) == {
+        "hybrid-space",
+        "paper-grid",
+        "paper-space",
+        "wide-space",
+        "wide-latency",
+    }
     assert all(p.parent == ROOT / "hpo_nowcast" / "studies" for p in packaged.values())
     data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     assert "studies/*.yaml" in data["package-data"]["hpo_nowcast"]

@@ -148,7 +148,12 @@ def test_evaluate_and_export_take_the_refit_model(tmp_path, monkeypatch):
 def test_refit_seeds_in_worker_processes_train_the_same_models(tmp_path, monkeypatch):
     import torch
 
+    from hpo_nowcast import refit
+
     run_tiny_grid_study(tmp_path, monkeypatch)
+    seen = []  # the epoch reports the workers send, as this process shows them
+    show = refit.EpochBoard.show
+    monkeypatch.setattr(refit.EpochBoard, "show", lambda self, r: (seen.append(r), show(self, r)))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as in the workers, so the sums run in the same order
     try:
@@ -156,6 +161,10 @@ def test_refit_seeds_in_worker_processes_train_the_same_models(tmp_path, monkeyp
             load(tmp_path), top=1, seeds=3, budget="quick", jobs=2, progress=False
         )
         parallel.path.unlink()
+        reported = {(r.seed, r.epoch) for r in seen}
+        for run in parallel.record.runs[1:]:  # seeds 1 and 2, trained in the workers
+            assert {(run.seed, e) for e in range(1, run.epochs + 1)} <= reported
+        assert all(r.best_loss <= r.val_loss and r.seconds_left_at_least >= 0 for r in seen)
         serial = refit_study(load(tmp_path), top=1, seeds=3, budget="quick", progress=False)
     finally:
         torch.set_num_threads(threads)
@@ -177,7 +186,7 @@ from hpo_nowcast import refit
 from hpo_nowcast.errors import interrupt_on_stop_signals
 
 # module level, so the spawned workers (which import this file again) train so too
-def never_ending(task, data, bar):
+def never_ending(task, data, report=None):
     Path({folder!r}, str(os.getpid())).touch()
     time.sleep(600)
 
@@ -224,3 +233,25 @@ def test_kill_pid_stops_a_refit_and_its_worker_processes(tmp_path):
     for worker in workers:
         with pytest.raises(ProcessLookupError):
             os.kill(worker, 0)  # gone
+
+
+def test_an_epoch_report_says_where_a_refit_model_stands():
+    from hpo_nowcast.refit import EpochReport
+
+    report = EpochReport(
+        trial=10,
+        seed=2,
+        epoch=23,
+        val_loss=0.0031,
+        best_loss=0.003,
+        best_epoch=18,
+        patience=20,
+        max_epochs=1000,
+        seconds_per_epoch=30.0,
+    )
+    assert report.epochs_without_improvement == 5
+    assert report.seconds_left_at_least == 15 * 30.0  # early stopping after 15 more at least
+    assert report.line() == (
+        "trial 10 seed 2: epoch 23, best validation loss 0.00300 at epoch 18 (5/20 without "
+        "improvement), 30 s per epoch, at least 8 min left"
+    )
