@@ -172,7 +172,7 @@ def main() -> None:
     study = run_study(plan, prepare_data(plan.config.data), args.trials, None, jobs=args.jobs)
     print(f"study {plan.name}: {time.perf_counter() - started:.0f} s this run", flush=True)
     started = time.perf_counter()
-    result = refit_study(study, top=1, seeds=args.seeds)
+    result = refit_study(study, top=1, seeds=args.seeds, budget="paper")  # as measured then
     print(f"refit: {time.perf_counter() - started:.0f} s this run", flush=True)
     (trial, table), *_ = result.tables.items()
     table = with_ratio(table)

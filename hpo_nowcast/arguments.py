@@ -201,7 +201,7 @@ def _training_commands(command, p: SimpleNamespace) -> None:
 def _model_commands(command, p: SimpleNamespace) -> None:
     """evaluate and refit."""
     from hpo_nowcast.band import CALIBRATIONS
-    from hpo_nowcast.search import BUDGETS
+    from hpo_nowcast.search import BUDGETS, REFIT_BUDGET
 
     _add(
         command(
@@ -225,7 +225,7 @@ def _model_commands(command, p: SimpleNamespace) -> None:
         ("--samples", "MC realizations (200)", {"type": int, "default": 200}),
         ("--seed", "seed of the dropout masks (0)", {"type": int, "default": 0}),
         ("--reseed", "first refit each trial with this many seeds", {"type": int, "default": 0}),
-        ("--refit-budget", "of --reseed", {"choices": p.refit_budgets, "default": "paper"}),
+        ("--refit-budget", "of --reseed", {"choices": p.refit_budgets, "default": REFIT_BUDGET}),
         ("--train-stride", "every Nth training window (16)", {"type": int, "default": 16}),
         (
             "--validation-stride",
@@ -255,8 +255,9 @@ def _model_commands(command, p: SimpleNamespace) -> None:
         ("--seeds", "seeds 0 .. S-1 of each (1)", {"type": int, "default": 1}),
         (
             "--budget",
-            BUDGETS["paper"].describe(),
-            {"choices": p.refit_budgets, "default": "paper"},
+            f"default {REFIT_BUDGET} ({BUDGETS[REFIT_BUDGET].describe()}), or the budget of "
+            "the refit this one resumes; paper: every window",
+            {"choices": p.refit_budgets},
         ),
         (
             "--jobs",

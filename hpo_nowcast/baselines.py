@@ -35,10 +35,10 @@ class LinearBaseline:
     """Ridge-regularised least squares from the flattened window (T x D) to (T' x K).
 
     Fitted in closed form on scaled training windows, always every one of them, with an
-    unpenalised intercept (the same as ridge on centred data). The centred float64 Gram
-    matrix X'X/N = V diag(lambda) V' is decomposed once; each ridge alpha then costs only
-    W = V diag(1 / (lambda + alpha)) V' X'Y/N, with no refit. Ridge 0 is least squares with
-    eigenvalues below the float64 round-off of the largest cut (a pseudo-inverse).
+    unpenalised intercept (the same as ridge on centred data). The centred float64 windows
+    are decomposed once (an SVD, so the Gram matrix X'X/N = V diag(lambda) V' is known to full
+    precision); each ridge alpha then costs only W = V diag(1 / (lambda + alpha)) V' X'Y/N,
+    with no refit. Directions below the float64 round-off are cut (ridge 0: a pseudo-inverse).
 
     ``ridge="auto"`` chooses, per target variable, the ridge of :data:`RIDGE_PATH` with the
     lowest validation MSE (per variable, since near-linear motions want almost none and the
@@ -93,22 +93,31 @@ class LinearBaseline:
 
 
 class _RidgePath:
-    """Ridge solutions for any alpha from one eigendecomposition of the centred Gram matrix."""
+    """Ridge solutions for any alpha from one SVD of the centred windows.
+
+    X = U S V' (X the centred features): the Gram matrix X'X/N has eigenvalues S^2/N and
+    eigenvectors V. The SVD resolves eigenvalues down to the round-off of the largest singular
+    value squared (about 1e-32 of the largest eigenvalue), where an eigendecomposition of X'X
+    stops at 1e-13: the surrogate's near-collinear windows have real structure down there, and
+    an eigendecomposition's round-off there moved the near-exact maps of its motions by up to
+    40 % with the number of BLAS threads.
+    """
 
     def __init__(self, features: np.ndarray, targets: np.ndarray) -> None:
         n = len(features)
         self.x_mean, self.y_mean = features.mean(axis=0), targets.mean(axis=0)
         centred = features - self.x_mean
-        gram = centred.T @ centred / n
-        self.eigenvalues, self.eigenvectors = np.linalg.eigh(gram)
-        # V' X'Y / N, in the eigenbasis
-        self.projected = self.eigenvectors.T @ (centred.T @ (targets - self.y_mean) / n)
-        largest = max(float(self.eigenvalues[-1]), 0.0)
-        self.cut = largest * len(gram) * np.finfo(float).eps
+        u, singular, vt = np.linalg.svd(centred, full_matrices=False)
+        self.eigenvalues, self.eigenvectors = singular**2 / n, vt.T
+        # V' X'Y / N, in the eigenbasis: S U' Y / N
+        self.projected = singular[:, None] * (u.T @ (targets - self.y_mean)) / n
+        resolved = float(singular.max(initial=0.0)) * max(centred.shape) * np.finfo(float).eps
+        self.cut = resolved**2 / n  # eigenvalues below are round-off
 
     def _inverse(self, ridge: float) -> np.ndarray:
+        # Directions below the round-off are numerically zero, whatever the ridge.
+        keep = self.eigenvalues > self.cut
         shifted = self.eigenvalues + ridge
-        keep = shifted > self.cut if ridge == 0 else shifted > 0
         return np.where(keep, 1 / np.where(keep, shifted, 1), 0.0)
 
     def weights(self, ridge: float) -> np.ndarray:

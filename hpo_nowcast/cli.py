@@ -257,7 +257,7 @@ def cmd_refit(args: argparse.Namespace) -> int:
     for trial, table in result.tables.items():
         seeds = table.attrs["seeds"]
         print(f"trial {trial} ({len(seeds)} seed(s) {seeds}), test NRMSE, dropout off:")
-        print(table.to_markdown(floatfmt=".4f"))
+        print(table.to_markdown(floatfmt=".4g"))
     print(f"linear: the linear map, {result.record.linear}")
     print(f"final model: {describe(result.record, result.record.choose())}")
     print(f"next: hpo-nowcast evaluate --study {args.study} (it takes the refit model)")

@@ -2,9 +2,10 @@
 
 A study's trials train at a search budget (the quick one: 12 epochs on every 8th window), a
 proxy for ranking configurations, not a model to hand over. :func:`refit_study` retrains the
-best ``top`` configurations at the paper's budget (every training window, early-stopping
-patience 20, at most 1000 epochs) with ``seeds`` seeds each, and scores each refit model on
-the test windows next to the tuned linear map and persistence.
+best ``top`` configurations at the paper's budget (early-stopping patience 20, at most 1000
+epochs; by default on every 2nd training and validation window, ``paper-stride2``, half the
+epoch's cost) with ``seeds`` seeds each, and scores each refit model on every test window
+next to the tuned linear map and persistence.
 
 Everything it writes lives under ``<run folder>/refit/`` (:class:`hpo_nowcast.paths.StudyPaths`):
 one checkpoint per configuration and seed, a test NRMSE table per configuration, and
@@ -38,7 +39,7 @@ from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
 from hpo_nowcast.config import RunConfig
 from hpo_nowcast.errors import NowcastError
 from hpo_nowcast.paths import StudyPaths, study_paths, write_atomically
-from hpo_nowcast.search import BUDGETS, Budget
+from hpo_nowcast.search import BUDGETS, REFIT_BUDGET, Budget
 from hpo_nowcast.training import nrmse_table, train
 from hpo_nowcast.training_state import load_training_state
 from hpo_nowcast.windows import PreparedData, prepare_data
@@ -195,7 +196,7 @@ def refit_study(
     study: optuna.Study,
     top: int = 1,
     seeds: int = 1,
-    budget: str | Budget = "paper",
+    budget: str | Budget | None = None,
     progress: bool = True,
     paths: StudyPaths | None = None,
     accelerator: str | None = None,
@@ -211,11 +212,12 @@ def refit_study(
     training does not depend on where it runs: the same seed gives the same model).
     """
     paths = paths or study_paths(study)
-    budget = budget if isinstance(budget, Budget) else BUDGETS[budget]
     path = paths.refit_record
-    record = (
-        RefitRecord.load(path) if path.is_file() else RefitRecord(study.study_name, budget.name)
-    )
+    earlier = RefitRecord.load(path) if path.is_file() else None
+    if budget is None:  # resume a refit at its own budget; a new one at the default
+        budget = earlier.budget if earlier is not None else REFIT_BUDGET
+    budget = budget if isinstance(budget, Budget) else BUDGETS[budget]
+    record = earlier or RefitRecord(study.study_name, budget.name)
     if record.budget != budget.name:
         raise NowcastError(
             f"{path}: refit at budget '{record.budget}', not '{budget.name}'; delete it to "

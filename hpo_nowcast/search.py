@@ -140,9 +140,18 @@ def _every(n: int, what: str) -> str:
     )
 
 
+#: The budget ``refit`` trains a study's final model at, unless told or resuming another.
+REFIT_BUDGET = "paper-stride2"
 BUDGETS = {
     "quick": Budget("quick", max_epochs=12, patience=5, train_stride=8, validation_stride=4),
     "paper": Budget("paper", max_epochs=1000, patience=20, train_stride=1),
+    # refit's default: the paper's budget on every 2nd training and validation window
+    # (neighbours overlap 54 of 55 steps): half the epoch, for 1.002 times the validation
+    # loss (benchmarks/results/train-stride-summary.csv); the guard and the scores still take
+    # every window
+    "paper-stride2": Budget(
+        "paper-stride2", max_epochs=1000, patience=20, train_stride=2, validation_stride=2
+    ),
     # the grid only: the paper's budget for the finalists of a ladder of rungs
     "paper-ladder": Budget(
         "paper-ladder", max_epochs=1000, patience=20, train_stride=1, ladder=Ladder()

@@ -70,3 +70,35 @@ def test_ridge_zero_is_least_squares_on_an_exactly_linear_map():
     weights = rng.standard_normal((8, 6))
     y = torch.tensor((x.reshape(300, 8).numpy() @ weights + 0.5).reshape(300, 3, 2))
     np.testing.assert_allclose(LinearBaseline(0.0).fit(_Windows(x, y)).predict(x), y, atol=1e-9)
+
+
+LINEAR_MAP_SCORES = """
+import numpy as np
+from hpo_nowcast.baselines import linear_baseline
+from hpo_nowcast.config import RunConfig
+from hpo_nowcast.metrics import nrmse
+from hpo_nowcast.windows import prepare_data
+data = prepare_data(RunConfig().data)
+x, y = data.test.tensors()
+scores = nrmse(data.to_physical(y.numpy()), data.to_physical(linear_baseline(data).predict(x)))
+print(" ".join(repr(float(s)) for s in scores))
+"""
+
+
+@pytest.mark.slow
+def test_the_tuned_linear_map_does_not_move_with_the_blas_threads():
+    """The surrogate's near-exact motion maps once moved by up to 40 % between 1 and 2 BLAS
+    threads (an eigendecomposition of X'X inverting its round-off); the SVD resolves them."""
+    import os
+    import subprocess
+    import sys
+
+    scores = []
+    for threads in ("1", "2"):
+        env = {**os.environ, "OMP_NUM_THREADS": threads, "OPENBLAS_NUM_THREADS": threads}
+        done = subprocess.run(
+            [sys.executable, "-c", LINEAR_MAP_SCORES], env=env, capture_output=True, text=True
+        )
+        assert done.returncode == 0, done.stderr
+        scores.append(np.array(done.stdout.split(), dtype=float))
+    np.testing.assert_allclose(scores[0], scores[1], rtol=1e-5)

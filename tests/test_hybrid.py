@@ -139,6 +139,7 @@ def test_a_hybrid_built_to_be_loaded_has_its_frozen_part_frozen(runs, hybrid_con
 
 
 def test_the_guard_is_the_best_gain_in_0_1_and_never_worse_than_the_map(runs, hybrid_config):
+    from hpo_nowcast.metrics import nrmse
     from hpo_nowcast.training import GUARD_TOLERANCE, fit_residual_gain
 
     data = prepare_data(hybrid_config.data, runs)
@@ -148,18 +149,22 @@ def test_the_guard_is_the_best_gain_in_0_1_and_never_worse_than_the_map(runs, hy
     report = fit_residual_gain(model, data)
     assert torch.equal(model.residual_gain, gain)  # the same fit train() made
     windows = data.validation.with_stride(1)
-    x, y = windows.tensors()
-    guarded = ((predict(model, windows) - y.numpy()) ** 2).mean(axis=(0, 1))
+    truth = data.to_physical(windows.tensors()[1].numpy())
+
+    def validation_nrmse() -> np.ndarray:
+        return nrmse(truth, data.to_physical(predict(model, windows)))
+
+    guarded = validation_nrmse()
     for k, variable in enumerate(data.targets):
         row = report[variable]
-        assert row["val_mse_guarded"] == pytest.approx(guarded[k], rel=1e-4)
-        assert row["val_mse_guarded"] <= row["val_mse_linear"] * (1 + GUARD_TOLERANCE) + 1e-12
-        assert row["val_mse_guarded"] <= row["val_mse_hybrid"] + 1e-12
+        assert row["val_nrmse_guarded"] == pytest.approx(guarded[k], rel=1e-4, abs=1e-6)
+        assert row["val_nrmse_guarded"] <= row["val_nrmse_linear"] * (1 + GUARD_TOLERANCE) + 1e-9
+        assert row["val_nrmse_guarded"] <= row["val_nrmse_hybrid"] * (1 + GUARD_TOLERANCE) + 1e-9
         # no other gain in [0, 1] does better on validation
         for other in np.linspace(0, 1, 11):
             model.residual_gain[k] = float(other)
-            tried = ((predict(model, windows) - y.numpy()) ** 2).mean(axis=(0, 1))[k]
-            assert row["val_mse_guarded"] <= tried * (1 + GUARD_TOLERANCE) + 1e-9
+            tried = validation_nrmse()[k]
+            assert row["val_nrmse_guarded"] <= tried * (1 + GUARD_TOLERANCE) + 1e-6
         model.residual_gain.copy_(gain)
 
 
