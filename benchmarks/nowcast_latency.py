@@ -21,13 +21,16 @@ resident memory, and which of torch, Lightning, Optuna and pandas they loaded (n
 
     python benchmarks/nowcast_latency.py [--repeats 300] [--samples 200] [--cold-start 5]
 
-``--model CHECKPOINT`` measures instead a saved hybrid (a study's final model: ``refit``'s
-checkpoint) as its users get it: exported to ``.onnx`` and ``.pt2``, one 200-realization
-nowcast end to end (:meth:`Nowcaster.forecast`), with its guard and with the guard taken out
-(the residual unscaled, as before the guard), the two formats and variants in turn, round
-after round, in one run; writes ``benchmarks/results/nowcast-latency-guard.csv``.
+``--model CHECKPOINT [...]`` measures instead saved hybrids (a study's final model: ``refit``'s
+checkpoint), and ``--architecture 1x34`` untrained GRU hybrids of that shape (the 5 ms pick of
+``benchmarks/results/latency-budgets.csv``), as their users get them: exported to ``.onnx``
+and ``.pt2``, one 200-realization nowcast end to end (:meth:`Nowcaster.forecast`), with
+the guard and with the guard taken out (the residual unscaled, as before the guard), the two
+formats and variants in turn, round after round, in one run; writes
+``benchmarks/results/nowcast-latency-guard.csv``.
 
-    python benchmarks/nowcast_latency.py --model PATH/refit/trial-T-seed-S.safetensors
+    python benchmarks/nowcast_latency.py --model PATH/refit/trial-T-seed-S.safetensors \
+        --architecture 1x20 1x34
 """
 
 from __future__ import annotations
@@ -163,15 +166,36 @@ class _Unguarded(Seq2Seq):
         return residual
 
 
-def measure_guard(
-    path: Path, samples: int, repeats: int, rounds: int, folder: Path
-) -> pd.DataFrame:
-    """Nowcast latency of a saved hybrid with and without its guard, in .onnx and .pt2."""
-    from hpo_nowcast.checkpoint import load_checkpoint
+def hybrid_of(architecture: str) -> Checkpoint:
+    """An untrained GRU hybrid of ``LAYERSxUNITS`` with a guard (gains in [0, 1]) on the
+    embedded data's shape: the latency of a model depends on its shape, not its weights."""
+    layers, units = (int(n) for n in architecture.lower().split("x"))
+    torch.manual_seed(0)
+    config = RunConfig().replace(
+        "model", cell="gru", num_layers=layers, hidden_units=units, dropout=0.1, skip="linear"
+    )
+    model = Seq2Seq(D, D, T, T2, config.model).eval()
+    nn.init.normal_(model.head.weight, std=0.01)
+    model.residual_gain.copy_(torch.rand(D))
+    names = [f"v{i}" for i in range(D)]
+    data = {
+        "variables": names,
+        "inputs": names,
+        "targets": names,
+        "rate_hz": 8.6,
+        "encoder_steps": T,
+        "decoder_steps": T2,
+        "scaler": {"variables": names, "minimum": [-1.0] * D, "maximum": [1.0] * D},
+    }
+    return Checkpoint(model, config, data, {})
 
-    checkpoint = load_checkpoint(path)
+
+def measure_guard(
+    checkpoint: Checkpoint, label: str, samples: int, repeats: int, rounds: int, folder: Path
+) -> pd.DataFrame:
+    """Nowcast latency of a hybrid with and without its guard, in .onnx and .pt2."""
     if checkpoint.model.skip is None:
-        raise SystemExit(f"{path}: not a hybrid (model.skip: none); it has no guard")
+        raise SystemExit(f"{label}: not a hybrid (model.skip: none); it has no guard")
     unguarded = _Unguarded(
         checkpoint.model.input_size,
         checkpoint.model.output_size,
@@ -209,7 +233,8 @@ def measure_guard(
         reference = np.array(times[("unguarded", runtime)])
         rows.append(
             {
-                "model": name,
+                "model": label,
+                "guard": name,
                 "runtime": runtime,
                 "median_ms": float(np.median(ms)),
                 "p99_ms": float(np.percentile(ms, 99)),
@@ -220,7 +245,7 @@ def measure_guard(
     frame = pd.DataFrame(rows)
     c = checkpoint.model.config
     frame.attrs["model"] = (
-        f"{path.name}: {c.cell.upper()}+linear, {c.num_layers} x {c.hidden_units}, "
+        f"{label}: {c.cell.upper()}+linear, {c.num_layers} x {c.hidden_units}, "
         f"dropout {c.dropout:.3g}, {samples} realizations, 1 thread"
     )
     return frame
@@ -287,7 +312,15 @@ def main() -> None:
         help="fresh processes that load the GRU .onnx and forecast once (0: none)",
     )
     parser.add_argument("--results", default=str(Path(__file__).resolve().parent / "results"))
-    parser.add_argument("--model", help="a saved hybrid: its nowcast with and without its guard")
+    parser.add_argument(
+        "--model", nargs="+", help="saved hybrids: their nowcast with and without the guard"
+    )
+    parser.add_argument(
+        "--architecture",
+        nargs="+",
+        default=[],
+        help="with --model: also untrained GRU hybrids of these shapes, LAYERSxUNITS (1x34)",
+    )
     parser.add_argument("--rounds", type=int, default=5, help="--model: interleaved rounds")
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
@@ -296,11 +329,20 @@ def main() -> None:
     torch.set_num_threads(1)
     folder = Path(tempfile.mkdtemp())
     if args.model:
-        frame = measure_guard(Path(args.model), args.samples, args.repeats, args.rounds, folder)
+        from hpo_nowcast.checkpoint import load_checkpoint
+
+        models = {Path(m).name: load_checkpoint(m) for m in args.model}
+        models.update({f"untrained {a}": hybrid_of(a) for a in args.architecture})
+        frames = []
+        for label, checkpoint in models.items():
+            frames.append(
+                measure_guard(checkpoint, label, args.samples, args.repeats, args.rounds, folder)
+            )
+            print(frames[-1].attrs["model"])
+        frame = pd.concat(frames, ignore_index=True)
         results = Path(args.results)
         results.mkdir(parents=True, exist_ok=True)
         frame.to_csv(results / "nowcast-latency-guard.csv", index=False, float_format="%.4g")
-        print(frame.attrs["model"])
         print(frame.to_markdown(index=False, floatfmt=".3f"))
         return
     rows = [row for cell in args.cells for row in measure(cell, args.samples, args.repeats, folder)]
