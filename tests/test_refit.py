@@ -54,7 +54,14 @@ def test_refit_trains_each_seed_once_and_resumes_after_a_kill(tmp_path, monkeypa
         (t.number, s) for t in refit_module.best_trials(study, 2) for s in (0, 1, 2)
     )
     table = result.tables[result.record.runs[0].trial]
-    assert list(table.columns) == ["refit mean", "refit std", "linear", "persistence"]
+    assert list(table.columns) == [
+        "refit mean",
+        "refit std",
+        "linear",
+        "persistence",
+        "ratio to linear",
+        "best",  # the plain model of the grid has no guard: no gain column
+    ]
     assert table.loc["mean"].notna().all()
     path = load(tmp_path).user_attrs[REFIT_ATTRIBUTE]
     assert json.loads(open(path).read())["budget"] == "quick"
@@ -255,3 +262,39 @@ def test_an_epoch_report_says_where_a_refit_model_stands():
         "trial 10 seed 2: epoch 23, best validation loss 0.00300 at epoch 18 (5/20 without "
         "improvement), 30 s per epoch, at least 8 min left"
     )
+
+
+def test_a_hybrids_refit_table_shows_its_guard_and_who_wins_each_variable():
+    from hpo_nowcast.refit import RefitRecord, RefitRun
+
+    runs = [
+        RefitRun(
+            trial=4,
+            seed=seed,
+            checkpoint="",
+            val_loss=0.01,
+            epochs=9,
+            seconds=1.0,
+            test_nrmse={"heave": 1.0 + seed * 1e-4, "roll": 0.9, "ip3": 0.5, "ip5": 0.3},
+            guard={"heave": 0.01, "roll": 0.6, "ip3": 1.0, "ip5": 0.9},
+        )
+        for seed in (0, 1)
+    ]
+    record = RefitRecord(
+        "s",
+        "paper-stride2",
+        runs,
+        baselines={
+            "linear": {"heave": 1.0, "roll": 1.0, "ip3": 0.8, "ip5": 0.6},
+            "persistence": {"heave": 3.0, "roll": 2.0, "ip3": 0.6, "ip5": 0.2},
+        },
+    )
+    table = record.table(4)
+    assert table["guard gain"].drop(index="mean").tolist() == [0.01, 0.6, 1.0, 0.9]
+    assert table.loc["roll", "ratio to linear"] == pytest.approx(0.9)
+    assert table["best"].drop(index="mean").tolist() == [
+        "map (guard)",  # gain 0.01: the guard gave the channel to the map
+        "network",
+        "network",
+        "persistence",  # 0.2 against the model's 0.3 and the map's 0.6
+    ]

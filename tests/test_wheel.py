@@ -119,27 +119,29 @@ def test_the_wheel_runs_study_evaluate_and_export_from_an_empty_folder(tmp_path)
     before = {"venv": files(venv), "inputs": files(inputs)}
     started = time.time()
     study = ["study", "--cell", "gru", "--n-trials", "1", "--config", str(config)]
-    assert "study gru-tpe-quick-tiny: tpe over" in run("hpo-nowcast", *study, "--no-progress")
+    assert "study gru-tpe-quick-hybrid-tiny: tpe over" in run(
+        "hpo-nowcast", *study, "--no-progress"
+    )
     run(
         "hpo-nowcast",
         "evaluate",
         "--study",
-        "gru-tpe-quick-tiny",
+        "gru-tpe-quick-hybrid-tiny",
         "--samples",
         "5",
         "--no-progress",
     )
     exported = run(
-        "hpo-nowcast", "export", "--study", "gru-tpe-quick-tiny", "--out", "gru.safetensors"
+        "hpo-nowcast", "export", "--study", "gru-tpe-quick-hybrid-tiny", "--out", "gru.safetensors"
     )
     assert "band calibrated" in exported and "note:" not in exported
 
     runs = work / "studies" / "runs"
     assert sorted(p.name for p in work.iterdir()) == ["gru.safetensors", "studies"]
     assert (runs / "studies.db").is_file() and list((runs / "artifacts").iterdir())
-    report = runs / "gru-tpe-quick-tiny" / "report"
+    report = runs / "gru-tpe-quick-hybrid-tiny" / "report"
     assert (report / "report.md").is_file()
-    (trial,) = (runs / "gru-tpe-quick-tiny" / "checkpoints").glob("trial-*.safetensors")
+    (trial,) = (runs / "gru-tpe-quick-hybrid-tiny" / "checkpoints").glob("trial-*.safetensors")
     calibrated = load_checkpoint(work / "gru.safetensors")
     assert calibrated.calibration and calibrated.extra["source"] == str(trial)
     evaluated = report / trial.stem / "model.safetensors"  # trial-N
@@ -151,7 +153,7 @@ def test_the_wheel_runs_study_evaluate_and_export_from_an_empty_folder(tmp_path)
     allowed = (*LIBRARY_CACHES, DATA_CACHE)
     homeless = [p for p in files(home) if not any(Path(p).is_relative_to(a) for a in allowed)]
     assert homeless == [] and files(temporary) == {}
-    checkout = ROOT / "studies" / "runs" / "gru-tpe-quick-tiny"
+    checkout = ROOT / "studies" / "runs" / "gru-tpe-quick-hybrid-tiny"
     assert not checkout.exists() or all(
         p.stat().st_mtime < started for p in checkout.rglob("*") if p.is_file()
     )
