@@ -108,13 +108,10 @@ def our_flops(cell: str, samples: int) -> float:
     return encoder + projection + decoder + head
 
 
-def measure(cell: str, S: int, repeats: int, folder: Path) -> list[tuple]:
-    """Rows (cell, what, median ms, p99 ms, share of the FLOP bound, file bytes) of one cell."""
-    torch.manual_seed(0)
-    config = RunConfig().replace("model", cell=cell, hidden_units=H, dropout=0.2)
-    model = Seq2Seq(D, D, T, T2, config.model).eval()
+def window_data() -> dict:
+    """What a checkpoint records of the data: D variables in and out, T -> T' steps."""
     names = [f"v{i}" for i in range(D)]
-    data = {
+    return {
         "variables": names,
         "inputs": names,
         "targets": names,
@@ -123,7 +120,14 @@ def measure(cell: str, S: int, repeats: int, folder: Path) -> list[tuple]:
         "decoder_steps": T2,
         "scaler": {"variables": names, "minimum": [-1.0] * D, "maximum": [1.0] * D},
     }
-    checkpoint = Checkpoint(model, config, data, {"mc_samples": S})
+
+
+def measure(cell: str, S: int, repeats: int, folder: Path) -> list[tuple]:
+    """Rows (cell, what, median ms, p99 ms, share of the FLOP bound, file bytes) of one cell."""
+    torch.manual_seed(0)
+    config = RunConfig().replace("model", cell=cell, hidden_units=H, dropout=0.2)
+    model = Seq2Seq(D, D, T, T2, config.model).eval()
+    checkpoint = Checkpoint(model, config, window_data(), {"mc_samples": S})
     x = torch.randn(1, T, D)
     masks = model.draw_masks(S, torch.Generator().manual_seed(1))
     plain = PlainSeq2Seq(cell).eval()
@@ -177,17 +181,7 @@ def hybrid_of(architecture: str) -> Checkpoint:
     model = Seq2Seq(D, D, T, T2, config.model).eval()
     nn.init.normal_(model.head.weight, std=0.01)
     model.residual_gain.copy_(torch.rand(D))
-    names = [f"v{i}" for i in range(D)]
-    data = {
-        "variables": names,
-        "inputs": names,
-        "targets": names,
-        "rate_hz": 8.6,
-        "encoder_steps": T,
-        "decoder_steps": T2,
-        "scaler": {"variables": names, "minimum": [-1.0] * D, "maximum": [1.0] * D},
-    }
-    return Checkpoint(model, config, data, {})
+    return Checkpoint(model, config, window_data(), {})
 
 
 def measure_guard(
