@@ -30,6 +30,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import shutil
+import subprocess
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -109,16 +112,11 @@ def walk_through(out: Path, config: str | None) -> None:
         step("evaluate", ["evaluate", "--study", name, "--no-progress"])
         report = recorded(study_again_named(name), REPORT)
         write_evaluation(report, report / f"trial-{chosen.trial}", out, case)
-        import shutil
-
         # the paper's Fig. 5 for the final model: a test window, its band and the truth
         shutil.copy(
             report / f"trial-{chosen.trial}" / "examples.png", out / f"final-{case}-fig5.png"
         )
         started = time.perf_counter()
-        import subprocess
-        import sys
-
         subprocess.run(
             [
                 sys.executable,

@@ -199,11 +199,11 @@ def measure_guard(
     )
     unguarded.load_state_dict(checkpoint.model.state_dict())
     unguarded.eval()
-    variants = {"guarded": checkpoint, "unguarded": Checkpoint(unguarded, *_rest(checkpoint))}
+    variants = {"guarded": checkpoint.model, "unguarded": unguarded}
     extra = {**checkpoint.extra, "mc_samples": samples}
     nowcasters = {}
-    for name, variant in variants.items():
-        variant = Checkpoint(variant.model, variant.config, variant.data, extra)
+    for name, model in variants.items():
+        variant = Checkpoint(model, checkpoint.config, checkpoint.data, extra)
         for suffix in (".onnx", ".pt2"):
             exported = load_model(export_model(variant, folder / f"{name}{suffix}"), threads=1)
             nowcaster = Nowcaster(exported, samples=samples)
@@ -243,10 +243,6 @@ def measure_guard(
         f"dropout {c.dropout:.3g}, {samples} realizations, 1 thread"
     )
     return frame
-
-
-def _rest(checkpoint: Checkpoint) -> tuple:
-    return checkpoint.config, checkpoint.data, checkpoint.extra
 
 
 COLD_START = """
