@@ -32,8 +32,9 @@ import numpy as np
 import optuna
 import pandas as pd
 
-from hpo_nowcast.checkpoint import load_checkpoint
-from hpo_nowcast.evaluation import (
+from hpo_nowcast.data.records import load_records
+from hpo_nowcast.data.windows import Segment, WindowSet, prepare_data
+from hpo_nowcast.evaluation.forecasts import (
     ADAPTIVE_GAIN,
     Calibration,
     MonteCarloForecast,
@@ -41,10 +42,9 @@ from hpo_nowcast.evaluation import (
     monte_carlo_forecast,
 )
 from hpo_nowcast.metrics import coverage, crps_gaussian
+from hpo_nowcast.models.checkpoint import load_checkpoint
 from hpo_nowcast.paths import REPORT, ReportPaths, RunPaths, recorded, study_paths
-from hpo_nowcast.records import load_records
-from hpo_nowcast.study import open_storage
-from hpo_nowcast.windows import Segment, WindowSet, prepare_data
+from hpo_nowcast.study.storage import open_storage
 
 
 def stored_forecast(saved, part: str) -> MonteCarloForecast:

@@ -42,11 +42,12 @@ import pandas as pd
 
 from hpo_nowcast.cli import main as cli
 from hpo_nowcast.config import RunConfig, load_config
+from hpo_nowcast.data.windows import prepare_data
+from hpo_nowcast.evaluation.scoring import score_model
 from hpo_nowcast.paths import REPORT, recorded
-from hpo_nowcast.refit import refit_study
-from hpo_nowcast.scoring import score_model
-from hpo_nowcast.study import plan_study, run_study
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.study.plan import plan_study
+from hpo_nowcast.study.refit import refit_study
+from hpo_nowcast.study.run import run_study
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = {  # (config in configs/, packaged study definition)
@@ -64,9 +65,9 @@ def with_ratio(table: pd.DataFrame) -> pd.DataFrame:
 
 def walk_through(out: Path, config: str | None) -> None:
     """The README's main job and walk-through, through the CLI, each step timed."""
-    from hpo_nowcast.checkpoint import load_checkpoint
-    from hpo_nowcast.refit import RefitRecord
-    from hpo_nowcast.study import study_name
+    from hpo_nowcast.models.checkpoint import load_checkpoint
+    from hpo_nowcast.study.plan import study_name
+    from hpo_nowcast.study.refit import RefitRecord
 
     data = ["--config", config] if config else []
     label = Path(config).stem if config else ""

@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from hpo_nowcast.baselines import LinearBaseline, linear_baseline
 from hpo_nowcast.config import RunConfig, load_config
+from hpo_nowcast.data.windows import prepare_data
 from hpo_nowcast.metrics import nrmse
-from hpo_nowcast.training import predict, train
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.models.baselines import LinearBaseline, linear_baseline
+from hpo_nowcast.models.training import predict, train
 
 
 def test_nrmse(model_or_baseline, data) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 Runs the paper's 24-point grid twice on the same data, one study after the other: every point
 trained to the paper's early stopping (patience 20, at most 1000 epochs), and the ladder
-(``paper-ladder``: :class:`hpo_nowcast.search.Ladder`) with the same stopping for its
+(``paper-ladder``: :class:`hpo_nowcast.study.definitions.Ladder`) with the same stopping for its
 finalists. The proxy: configs/embedded-20s.yaml, the RNN, every ``--stride``-th training
 window, one torch thread per process. The ladder passes when its pick is the full grid's best
 point and that point is among its finalists; the top-3 overlap says how many of the full
@@ -39,9 +39,12 @@ import pandas as pd
 import torch
 
 from hpo_nowcast.config import load_config
-from hpo_nowcast.search import BUDGETS, Ladder, load_study_definition
-from hpo_nowcast.study import StudyPlan, default_storage_url, run_study, trials_table
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.data.windows import prepare_data
+from hpo_nowcast.study.definitions import BUDGETS, Ladder, load_study_definition
+from hpo_nowcast.study.plan import StudyPlan
+from hpo_nowcast.study.run import run_study
+from hpo_nowcast.study.storage import default_storage_url
+from hpo_nowcast.study.tables import trials_table
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"

@@ -29,14 +29,14 @@ import optuna
 import pandas as pd
 from scipy.stats import spearmanr
 
-from hpo_nowcast.checkpoint import load_checkpoint
 from hpo_nowcast.errors import NowcastError
-from hpo_nowcast.export import pick_for_latency
-from hpo_nowcast.front import latency_ms, loss, measured, pareto_front
-from hpo_nowcast.latency import measure_latency
+from hpo_nowcast.models.checkpoint import load_checkpoint
+from hpo_nowcast.onboard.latency import measure_latency
 from hpo_nowcast.paths import RunPaths
-from hpo_nowcast.refit import refit_study
-from hpo_nowcast.study_evaluation import load_study, model_source
+from hpo_nowcast.study.evaluate import load_study, model_source
+from hpo_nowcast.study.export import pick_for_latency
+from hpo_nowcast.study.front import latency_ms, loss, measured, pareto_front
+from hpo_nowcast.study.refit import refit_study
 
 
 def proxy_rows(study, repeats: int) -> tuple[pd.DataFrame, pd.DataFrame]:

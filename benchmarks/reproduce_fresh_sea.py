@@ -1,7 +1,8 @@
 """The reproduction's models on a fresh sea: each cell's evaluated model (the refit seed that
 ``reproduce`` evaluated) scored on the surrogate with other random wave phases, every window of
 its 8 runs, next to the tuned linear map fitted on the model's own training data and
-persistence (``hpo_nowcast.scoring.score_model``, what ``hpo-nowcast score`` runs; dropout off).
+persistence (``hpo_nowcast.evaluation.scoring.score_model``, what ``hpo-nowcast score``
+runs; dropout off).
 
     python benchmarks/reproduce_fresh_sea.py [--horizon 20] [--surrogate-seed 1] [--folder DIR]
 
@@ -21,7 +22,7 @@ from pathlib import Path
 import pandas as pd
 
 from hpo_nowcast.config import DataConfig
-from hpo_nowcast.scoring import score_model
+from hpo_nowcast.evaluation.scoring import score_model
 
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
 

@@ -28,14 +28,14 @@ import numpy as np
 import pandas as pd
 from scipy import signal
 
-from hpo_nowcast import seakeeping
-from hpo_nowcast.baselines import linear_baseline
 from hpo_nowcast.cli import main as cli
 from hpo_nowcast.config import DataConfig, RecordsConfig
+from hpo_nowcast.data import seakeeping
+from hpo_nowcast.data.records import Record, load_records
+from hpo_nowcast.data.resampling import FILTER_CUTOFF, FILTER_ORDER, MOTION_BAND_HZ, CausalResampler
+from hpo_nowcast.data.windows import prepare_data
 from hpo_nowcast.metrics import nrmse
-from hpo_nowcast.records import Record, load_records
-from hpo_nowcast.resampling import FILTER_CUTOFF, FILTER_ORDER, MOTION_BAND_HZ, CausalResampler
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.models.baselines import linear_baseline
 
 MODEL_RATE_HZ = 129.2 / 15
 CANDIDATES = [(8, 0.8), (8, 1.0), (6, 0.8), (6, 1.0), (4, 0.6), (4, 0.8), (4, 1.0), (2, 0.8)]

@@ -20,9 +20,11 @@ import optuna
 import torch
 
 from hpo_nowcast.config import RunConfig
-from hpo_nowcast.search import BUDGETS, study_definition_from_dict
-from hpo_nowcast.study import StudyPlan, default_storage_url, run_study
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.data.windows import prepare_data
+from hpo_nowcast.study.definitions import BUDGETS, study_definition_from_dict
+from hpo_nowcast.study.plan import StudyPlan
+from hpo_nowcast.study.run import run_study
+from hpo_nowcast.study.storage import default_storage_url
 
 
 def run(jobs: int, config: RunConfig, definition, data) -> tuple[float, int]:

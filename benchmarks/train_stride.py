@@ -30,10 +30,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from hpo_nowcast import training as training_module
 from hpo_nowcast.config import RunConfig, load_config
-from hpo_nowcast.training import nrmse_table, train
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.data.windows import prepare_data
+from hpo_nowcast.models import training as training_module
+from hpo_nowcast.models.train_run import nrmse_table
+from hpo_nowcast.models.training import train
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -39,9 +39,9 @@ import torch
 from torch import nn
 
 from hpo_nowcast.config import ModelConfig, TrainingConfig
-from hpo_nowcast.model import CELL_TYPES, Seq2Seq
-from hpo_nowcast.training import NowcastModule, make_trainer
-from hpo_nowcast.windows import MinMaxScaler, Segment, WindowSet
+from hpo_nowcast.data.windows import MinMaxScaler, Segment, WindowSet
+from hpo_nowcast.models.model import CELL_TYPES, Seq2Seq
+from hpo_nowcast.models.training import NowcastModule, make_trainer
 
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
 GATES = {"rnn": 1, "gru": 3, "lstm": 4}

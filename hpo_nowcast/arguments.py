@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 from types import SimpleNamespace
 
 from hpo_nowcast.config import ACCELERATORS, CELLS, TIME_FORMATS
@@ -48,6 +49,18 @@ def _options(*specs: tuple) -> argparse.ArgumentParser:
     return parent
 
 
+class Deprecated(argparse.Action):
+    """An option's old spelling: it sets the new option's value and says that it is old."""
+
+    def __init__(self, *args, new: str, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.new = new
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        print(f"warning: {option_string} is deprecated; use {self.new}", file=sys.stderr)
+        setattr(namespace, self.dest, values)
+
+
 def _add(command: argparse.ArgumentParser, *specs: tuple) -> argparse.ArgumentParser:
     for flag, text, *extra in specs:
         command.add_argument(flag, help=text, **(extra[0] if extra else {}))
@@ -56,7 +69,7 @@ def _add(command: argparse.ArgumentParser, *specs: tuple) -> argparse.ArgumentPa
 
 def build_parser() -> argparse.ArgumentParser:
     """Every command and its options; ``p`` holds what several commands share."""
-    from hpo_nowcast.search import BUDGETS
+    from hpo_nowcast.study.definitions import BUDGETS
 
     runs = (
         "--runs",
@@ -121,8 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _training_commands(command, p: SimpleNamespace) -> None:
     """train, study and compare."""
-    from hpo_nowcast.compare import COMPARED, SPACES
-    from hpo_nowcast.search import BUDGETS, SAMPLERS
+    from hpo_nowcast.study.compare import COMPARED, SPACES
+    from hpo_nowcast.study.definitions import BUDGETS, SAMPLERS
 
     _add(
         command("train", "train one network and report its NRMSE", p.runs_only, p.trains),
@@ -200,8 +213,8 @@ def _training_commands(command, p: SimpleNamespace) -> None:
 
 def _model_commands(command, p: SimpleNamespace) -> None:
     """evaluate and refit."""
-    from hpo_nowcast.band import CALIBRATIONS
-    from hpo_nowcast.search import BUDGETS, REFIT_BUDGET
+    from hpo_nowcast.evaluation.band import CALIBRATIONS
+    from hpo_nowcast.study.definitions import BUDGETS, REFIT_BUDGET
 
     _add(
         command(
@@ -269,7 +282,7 @@ def _model_commands(command, p: SimpleNamespace) -> None:
 
 def _experiment_commands(command, p: SimpleNamespace) -> None:
     """reproduce and score."""
-    from hpo_nowcast.reproduce import HORIZONS
+    from hpo_nowcast.study.reproduce_plan import HORIZONS
 
     _add(
         command(
@@ -296,9 +309,14 @@ def _experiment_commands(command, p: SimpleNamespace) -> None:
             {"type": int, "default": 1},
         ),
         (
-            "--train-stride",
+            "--window-stride",
             "every Nth training window, grid and refit (1: every one, the paper's)",
             {"type": int, "default": 1},
+        ),
+        (
+            "--train-stride",  # evaluate's --train-stride is another thing: its MC subsample
+            "deprecated spelling of --window-stride",
+            {"type": int, "dest": "window_stride", "action": Deprecated, "new": "--window-stride"},
         ),
         (
             "--rung-epochs",
@@ -322,7 +340,7 @@ def _experiment_commands(command, p: SimpleNamespace) -> None:
 
 def _deployment_commands(command, p: SimpleNamespace) -> None:
     """export, nowcast and dashboard."""
-    from hpo_nowcast.runtime import FORMATS
+    from hpo_nowcast.onboard.formats import FORMATS
 
     _add(
         command(

@@ -19,6 +19,7 @@ from hpo_nowcast.arguments import build_parser, options_from
 from hpo_nowcast.config import RunConfig, load_config
 from hpo_nowcast.errors import NowcastError, interrupt_on_stop_signals, storage_lost
 from hpo_nowcast.paths import ARTIFACT_STORE, RunPaths, record, recorded, study_paths
+from hpo_nowcast.tables import markdown_table
 
 
 def _paths(args: argparse.Namespace) -> RunPaths:
@@ -50,7 +51,7 @@ def _run_config(args: argparse.Namespace) -> RunConfig:
 
 def cmd_data_generate(args: argparse.Namespace) -> int:
     """Write the embedded surrogate's runs as CSV records, in the format users bring."""
-    from hpo_nowcast.records import surrogate_records, write_records
+    from hpo_nowcast.data.records import surrogate_records, write_records
 
     runs = surrogate_records(args.seed, args.rate_hz)
     written = write_records(runs, Path(args.out), args.overwrite)
@@ -61,18 +62,17 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
 
 def cmd_data_stats(args: argparse.Namespace) -> int:
     """Print the statistics of the embedded surrogate's runs."""
-    from hpo_nowcast.seakeeping import describe
+    from hpo_nowcast.data.seakeeping import describe
 
     line, table = describe(args.seed)
     print(line)
-    blank = table.astype(object).where(table.notna(), None)  # NaN: not applicable
-    print(blank.to_markdown(floatfmt=".3f", missingval=""))
+    print(markdown_table(table, ".3f", missing=""))  # NaN: not applicable
     return 0
 
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Train one network and report its NRMSE next to persistence and the linear map."""
-    from hpo_nowcast.training import format_table, train_run
+    from hpo_nowcast.models.train_run import format_table, train_run
 
     config = _run_config(args)
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -86,8 +86,10 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_study(args: argparse.Namespace) -> int:
     """Run or resume an Optuna study of one cell: the paper's grid or Bayesian optimization."""
-    from hpo_nowcast.study import plan_study, run_study, summarize
-    from hpo_nowcast.windows import prepare_data
+    from hpo_nowcast.data.windows import prepare_data
+    from hpo_nowcast.study.plan import plan_study
+    from hpo_nowcast.study.run import run_study
+    from hpo_nowcast.study.tables import summarize
 
     config = _with_accelerator(_config(args.config), args)
     paths = _paths(args)
@@ -125,8 +127,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         record(study, ARTIFACT_STORE, paths.artifacts)
     summary = summarize(study)
     if len(summary.table):
-        blank = summary.table.astype(object).where(summary.table.notna(), None)
-        print(blank.to_markdown(index=False, floatfmt=".5g", missingval=""))
+        print(markdown_table(summary.table, ".5g", index=False, missing=""))
     for line in summary.describe(plan.paths, paths.artifact_store):
         print(line)
     if summary.baselines:
@@ -153,7 +154,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     """Grid against TPE, GP and random search at one budget: table, CSV and figure."""
     import optuna
 
-    from hpo_nowcast.compare import ComparisonPlan, run_comparison, write_comparison
+    from hpo_nowcast.study.compare import ComparisonPlan, run_comparison, write_comparison
 
     plan = ComparisonPlan(
         cell=args.cell,
@@ -167,10 +168,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     paths = _paths(args)
     config = _with_accelerator(_config(args.config), args)
-    histories = run_comparison(
-        plan, config, paths, progress=not args.no_progress, report_only=args.report_only
-    )
     out = Path(args.out) if args.out else paths.comparison(args.cell, args.budget)
+    histories = run_comparison(
+        plan,
+        config,
+        paths,
+        progress=not args.no_progress,
+        report_only=args.report_only,
+        parts=out / "studies",
+    )
     files = write_comparison(histories, out, within=args.n_trials)
     print(f"{len(histories)} studies in {time.perf_counter() - started:.0f} s (this run)")
     print(files[1].read_text().strip())
@@ -179,16 +185,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _load_study(paths: RunPaths, name: str):
-    from hpo_nowcast.study_evaluation import load_study
+    from hpo_nowcast.study.evaluate import load_study
 
     return load_study(paths, name)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """MC-dropout evaluation of a study's best trials: tables, figures, calibration, artifacts."""
-    from hpo_nowcast.refit import best_trials, refit_rows, refit_study
-    from hpo_nowcast.report import markdown
-    from hpo_nowcast.study_evaluation import EvaluationOptions, complete_trial, evaluate_study
+    from hpo_nowcast.study.evaluate import EvaluationOptions, complete_trial, evaluate_study
+    from hpo_nowcast.study.refit import best_trials, refit_rows, refit_study
 
     paths = _paths(args)
     study, storage = _load_study(paths, args.study)
@@ -223,9 +228,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
     )
     print(f"NRMSE (MC mean; every {args.train_stride}th training window, every test window):")
-    print(markdown(result.table2))
+    print(markdown_table(result.table2))
     if reseed is not None:
-        print(reseed.to_markdown(index=False, floatfmt=".5f"))
+        print(markdown_table(reseed, ".5f", index=False))
     print(
         f"report: {result.report} ({result.seconds:.0f} s, peak memory "
         f"{result.peak_mib:.0f} MiB); artifacts in {result.store}"
@@ -238,7 +243,7 @@ def cmd_refit(args: argparse.Namespace) -> int:
     """Retrain a study's best configurations at the full budget: the study's final model."""
     import optuna
 
-    from hpo_nowcast.refit import describe, refit_study
+    from hpo_nowcast.study.refit import describe, refit_study
 
     paths = _paths(args)
     study, _ = _load_study(paths, args.study)
@@ -257,7 +262,7 @@ def cmd_refit(args: argparse.Namespace) -> int:
     for trial, table in result.tables.items():
         seeds = table.attrs["seeds"]
         print(f"trial {trial} ({len(seeds)} seed(s) {seeds}), test NRMSE, dropout off:")
-        print(table.to_markdown(floatfmt=".4g"))
+        print(markdown_table(table, ".4g"))
     print(f"linear: the linear map, {result.record.linear}")
     print(f"final model: {describe(result.record, result.record.choose())}")
     print(f"next: hpo-nowcast evaluate --study {args.study} (it takes the refit model)")
@@ -268,17 +273,17 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     """The paper's experiment: grid per cell at the multi-fidelity paper budget, refit, MC."""
     import optuna
 
-    from hpo_nowcast.report import markdown
-    from hpo_nowcast.reproduce import plan_reproduction, reproduce
-    from hpo_nowcast.study_evaluation import EvaluationOptions
+    from hpo_nowcast.study.evaluate import EvaluationOptions
+    from hpo_nowcast.study.reproduce import reproduce
+    from hpo_nowcast.study.reproduce_plan import plan_reproduction
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    keys = ("seeds", "jobs", "train_stride", "rung_epochs", "accelerator")
-    settings = {k: getattr(args, k) for k in keys}
+    keys = ("seeds", "jobs", "rung_epochs", "accelerator")
+    settings = {k: getattr(args, k) for k in keys} | {"train_stride": args.window_stride}
     evaluation = EvaluationOptions(samples=args.samples)
     plan = plan_reproduction(args.horizon, tuple(args.cells), evaluation=evaluation, **settings)
     result = reproduce(plan, _paths(args), Path(args.results), progress=not args.no_progress)
-    print(markdown(result.table2))
+    print(markdown_table(result.table2))
     print(f"report: {result.report}; copied to {result.results}")
     print(f"{result.record.seconds() / 3600:.2f} h in all, summed over resumed calls")
     return 0
@@ -286,13 +291,13 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 def cmd_score(args: argparse.Namespace) -> int:
     """Score a saved model on other records, next to the baselines fitted as it was."""
-    from hpo_nowcast.scoring import score_model
+    from hpo_nowcast.evaluation.scoring import score_model
 
     if (args.model is None) == (args.study is None):
         raise NowcastError("score: give --model PATH or --study NAME (its final model)")
     model = args.model
     if args.study is not None:
-        from hpo_nowcast.study_evaluation import final_trial, model_source
+        from hpo_nowcast.study.evaluate import final_trial, model_source
 
         study, _ = _load_study(_paths(args), args.study)
         trial = final_trial(study)
@@ -304,7 +309,7 @@ def cmd_score(args: argparse.Namespace) -> int:
         f"{len(result.runs)} runs ({', '.join(result.runs)}), "
         f"{result.windows} windows, every one scored; NRMSE, dropout off:"
     )
-    print(result.table.to_markdown(floatfmt=".4f"))
+    print(markdown_table(result.table, ".4f"))
     print(f"linear: the linear map fitted on the model's own training data, {result.linear}")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -323,7 +328,8 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """Export a study's best (or given) trial: self-describing, loadable without the study."""
-    from hpo_nowcast.export import export_study_model, format_of
+    from hpo_nowcast.onboard.formats import format_of
+    from hpo_nowcast.study.export import export_study_model
 
     paths = _paths(args)
     study, _ = _load_study(paths, args.study)
@@ -350,7 +356,7 @@ def cmd_nowcast(args: argparse.Namespace) -> int:
     """Replay a record through an exported model, as a live stream; write the forecasts."""
     from tqdm import tqdm
 
-    from hpo_nowcast.replay import ReplayOptions, forecast_frame, plot_replay, replay_record
+    from hpo_nowcast.onboard.replay import ReplayOptions, forecast_frame, plot_replay, replay_record
 
     for existing in filter(None, (args.out, args.plot)):
         if Path(existing).exists() and not args.overwrite:

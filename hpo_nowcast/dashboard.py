@@ -25,7 +25,7 @@ def serve(
         ) from None
     from optuna.artifacts import FileSystemArtifactStore
 
-    from hpo_nowcast.study import open_storage
+    from hpo_nowcast.study.storage import open_storage
 
     storage_url = paths.create_storage()
     storage = open_storage(storage_url)

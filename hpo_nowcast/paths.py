@@ -195,7 +195,7 @@ class RunPaths:
 
     @property
     def cost_model(self) -> Path:
-        """This machine's latency cost model (:mod:`hpo_nowcast.latency`), fitted once."""
+        """This machine's latency cost model (:mod:`hpo_nowcast.onboard.latency`), fitted once."""
         return self.root / COST_MODEL_FILE
 
     @property

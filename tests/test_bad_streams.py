@@ -18,8 +18,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hpo_nowcast.errors import NowcastError
-from hpo_nowcast.nowcaster import Forecast, Gap, Nowcaster
-from hpo_nowcast.runtime import ExportedModel
+from hpo_nowcast.onboard.formats import ExportedModel
+from hpo_nowcast.onboard.nowcaster import Forecast, Gap, Nowcaster
 
 INPUTS = ["a", "b", "c"]
 ENCODER_STEPS, DECODER_STEPS, REALIZATIONS = 8, 5, 4
@@ -234,7 +234,7 @@ def faulty_stream(
 @contextmanager
 def quiet_gaps() -> Iterator[None]:
     """No gap warnings for a while: a fuzzed stream has hundreds."""
-    logger = logging.getLogger("hpo_nowcast.nowcaster")
+    logger = logging.getLogger("hpo_nowcast.onboard.nowcaster")
     level = logger.level
     logger.setLevel(logging.ERROR)
     try:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from hpo_nowcast.baselines import RIDGE_PATH, LinearBaseline
+from hpo_nowcast.models.baselines import RIDGE_PATH, LinearBaseline
 
 
 class _Windows:
@@ -74,10 +74,10 @@ def test_ridge_zero_is_least_squares_on_an_exactly_linear_map():
 
 LINEAR_MAP_SCORES = """
 import numpy as np
-from hpo_nowcast.baselines import linear_baseline
+from hpo_nowcast.models.baselines import linear_baseline
 from hpo_nowcast.config import RunConfig
 from hpo_nowcast.metrics import nrmse
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.data.windows import prepare_data
 data = prepare_data(RunConfig().data)
 x, y = data.test.tensors()
 scores = nrmse(data.to_physical(y.numpy()), data.to_physical(linear_baseline(data).predict(x)))

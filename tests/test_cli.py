@@ -1,5 +1,6 @@
 """The command line end to end: training runs and one-line errors."""
 
+import re
 import signal
 import subprocess
 import sys
@@ -8,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import HAKUSAN, write_records_config, write_runs
+from helpers import HAKUSAN, write_records_config, write_runs
 
-from hpo_nowcast.checkpoint import load_checkpoint
 from hpo_nowcast.cli import main
+from hpo_nowcast.models.checkpoint import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,7 +37,7 @@ def test_train_from_a_config_of_user_records(tmp_path, capsys):
     out = capsys.readouterr().out
     assert code == 0
     assert "windows 10 -> 5 steps" in out  # 10 Hz records down-sampled to 5 Hz
-    assert "| mean |" in out and "test linear" in out and "s per epoch" in out
+    assert re.search(r"^\| mean +\|", out, re.M) and "test linear" in out and "s per epoch" in out
     checkpoint = load_checkpoint(tmp_path / "out" / "model.safetensors")
     assert checkpoint.config.model.cell == "lstm" and checkpoint.data["rate_hz"] == 5.0
     assert (tmp_path / "out" / "nrmse.csv").is_file()
@@ -65,7 +66,7 @@ def test_hakusan_end_to_end(tmp_path, capsys):
     assert code == 0, out
     assert "train/validation/test windows 671/211/31" in out
     for variable in ("yaw_rate", "roll", "pitch", "rudder"):
-        assert f"| {variable} |" in out
+        assert re.search(rf"^\| {variable} +\|", out, re.M), variable
     table = np.genfromtxt(tmp_path / "h" / "nrmse.csv", delimiter=",", skip_header=2)
     assert np.isfinite(table[:, 1:]).all()
 
@@ -96,7 +97,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, content, message):
 def test_generated_csv_records_are_the_embedded_data(tmp_path, capsys):
     """`data generate` writes what users bring; importing it gives the embedded data set."""
     from hpo_nowcast.config import DataConfig, RecordsConfig
-    from hpo_nowcast.records import load_records
+    from hpo_nowcast.data.records import load_records
 
     assert main(["data", "generate", "--out", str(tmp_path / "csv")]) == 0
     assert "run8.csv (53666 samples at 129.2 Hz)" in capsys.readouterr().out

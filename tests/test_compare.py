@@ -1,14 +1,15 @@
 """Grid against Bayesian optimization: the numbers of the table, and the command end to end."""
 
 import math
+import shutil
 
 import pandas as pd
 import pytest
-from conftest import write_records_config, write_runs
+from helpers import write_records_config, write_runs
 
-from hpo_nowcast import compare
 from hpo_nowcast.cli import main
-from hpo_nowcast.compare import NOT_REACHED, RunHistory, comparison_table
+from hpo_nowcast.study import compare
+from hpo_nowcast.study.compare import NOT_REACHED, RunHistory, comparison_table
 
 NAN = math.nan
 
@@ -92,6 +93,20 @@ def test_compare_command_writes_table_runs_and_figure(tmp_path, monkeypatch, cap
     assert main([*args, "gp", "--n-trials", "2", "--report-only"]) == 0
     assert "gru-gp-quick: gp, paper space, seed 0: not run yet, left out" in capsys.readouterr().out
     assert "gp" not in set(pd.read_csv(folder / "comparison.csv")["sampler"])
+    # Each finished study is a small file beside the table; a fresh clone with the folder and
+    # no storage takes the studies from there and trains nothing.
+    assert len(list((folder / "studies").glob("*.json"))) == 9
+    committed = tmp_path / "committed"
+    shutil.copytree(folder, committed)
+    shutil.rmtree(tmp_path / "studies")
+    monkeypatch.setattr("hpo_nowcast.study.compare.run_study", trained_again)
+    assert main([*args, "--n-trials", "2", "--no-progress", "--out", str(committed)]) == 0
+    assert "finished, taken from" in capsys.readouterr().out
+    assert pd.read_csv(committed / "comparison.csv").equals(table)
+
+
+def trained_again(*args, **kwargs):
+    raise AssertionError("a committed study was run again")
 
 
 def test_a_history_leaves_out_skipped_and_interrupted_trials():

@@ -30,8 +30,8 @@ def test_the_20_s_config_spans_the_papers_stated_horizon():
 
 
 def test_the_20_s_config_trains_and_leaves_test_windows():
-    from hpo_nowcast.training import train
-    from hpo_nowcast.windows import prepare_data
+    from hpo_nowcast.data.windows import prepare_data
+    from hpo_nowcast.models.training import train
 
     config = load_config(CONFIGS / "embedded-20s.yaml")
     config = config.replace("model", hidden_units=8).replace("training", max_epochs=1)

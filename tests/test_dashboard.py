@@ -17,7 +17,7 @@ from pathlib import Path
 import optuna
 import pytest
 
-from hpo_nowcast.study import attach_to_trial
+from hpo_nowcast.study.storage import attach_to_trial
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMEDRIVER = Path("/usr/bin/chromedriver")

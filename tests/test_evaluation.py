@@ -7,7 +7,7 @@ import optuna
 import pytest
 
 from hpo_nowcast.config import ModelConfig
-from hpo_nowcast.evaluation import (
+from hpo_nowcast.evaluation.forecasts import (
     MonteCarloForecast,
     adaptive_std,
     evaluate_model,
@@ -15,17 +15,11 @@ from hpo_nowcast.evaluation import (
     monte_carlo_forecast,
     windows_per_pass,
 )
+from hpo_nowcast.evaluation.report import table2, write_trial_report
 from hpo_nowcast.metrics import coverage, crps_gaussian, nrmse, nrmse_by_step, residual_moments
-from hpo_nowcast.report import table2, write_trial_report
-from hpo_nowcast.training import build_model
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.models.training import build_model
 
 PNG = b"\x89PNG\r\n\x1a\n"
-
-
-@pytest.fixture
-def data(runs, tiny_config):
-    return prepare_data(tiny_config.data, runs)
 
 
 def tiny_model(data, dropout):
@@ -42,7 +36,7 @@ def test_band_has_width_with_dropout_and_none_without(data):
 
 
 def test_chunked_passes_give_the_same_mean_as_one_pass(data, monkeypatch):
-    from hpo_nowcast import evaluation
+    from hpo_nowcast.evaluation import forecasts as evaluation
 
     model = tiny_model(data, 0.3)
     one = monte_carlo_forecast(model, data.test, data, samples=50, seed=3)
@@ -176,23 +170,25 @@ def test_trial_report_writes_tables_and_valid_pngs(tmp_path, data):
 
 def _labels_of_each_figure(monkeypatch) -> dict:
     """Figure file name -> (x label, y label, title) of each visible axis, as saved."""
-    from hpo_nowcast import report
+    from hpo_nowcast.evaluation import figures as figures_module
+    from hpo_nowcast.evaluation import report
 
-    figures, save = {}, report._save
+    figures, save = {}, report.save_figure
 
     def kept(plt, figure, path):
         shown = [a for a in figure.axes if a.get_visible()]
         figures[path.name] = [(a.get_xlabel(), a.get_ylabel(), a.get_title()) for a in shown]
         return save(plt, figure, path)
 
-    monkeypatch.setattr(report, "_save", kept)
+    monkeypatch.setattr(report, "save_figure", kept)
+    monkeypatch.setattr(figures_module, "save_figure", kept)  # what reproduce's figures call
     return figures
 
 
 def test_units_label_the_axes_of_the_variables_and_a_variable_without_shows_its_name():
     from hpo_nowcast.config import DataConfig, RecordsConfig
-    from hpo_nowcast.report import axis_label, variable_units
-    from hpo_nowcast.seakeeping import VARIABLES
+    from hpo_nowcast.data.seakeeping import VARIABLES
+    from hpo_nowcast.evaluation.figures import axis_label, variable_units
 
     units = variable_units(DataConfig())  # the embedded surrogate's
     assert set(units) == set(VARIABLES)
@@ -235,8 +231,12 @@ def test_the_trial_report_figures_carry_units_on_their_axes(tmp_path, data, monk
 
 def test_the_reproduction_figures_carry_units_on_their_axes(tmp_path, monkeypatch):
     from hpo_nowcast.config import DataConfig
-    from hpo_nowcast.report import variable_units
-    from hpo_nowcast.reproduce import plot_examples, plot_residual_pdfs, plot_residual_stats
+    from hpo_nowcast.evaluation.figures import variable_units
+    from hpo_nowcast.study.reproduce_report import (
+        plot_examples,
+        plot_residual_pdfs,
+        plot_residual_stats,
+    )
 
     figures = _labels_of_each_figure(monkeypatch)
     rng = np.random.default_rng(0)
@@ -264,10 +264,10 @@ def test_the_reproduction_figures_carry_units_on_their_axes(tmp_path, monkeypatc
 
 @pytest.mark.slow
 def test_evaluate_command_reports_calibrates_and_attaches_artifacts(tmp_path, monkeypatch, capsys):
-    from conftest import run_tiny_grid_study
+    from helpers import run_tiny_grid_study
 
-    from hpo_nowcast.checkpoint import load_checkpoint
     from hpo_nowcast.cli import main
+    from hpo_nowcast.models.checkpoint import load_checkpoint
 
     run_tiny_grid_study(tmp_path, monkeypatch)
     capsys.readouterr()

@@ -9,14 +9,15 @@ import numpy as np
 import pytest
 import torch
 
-from hpo_nowcast.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from hpo_nowcast.config import DataConfig, ModelConfig, RunConfig
+from hpo_nowcast.data.records import CausalResampler, Record, resample
+from hpo_nowcast.data.windows import prepare_data
 from hpo_nowcast.errors import CheckpointError, NowcastError
-from hpo_nowcast.export import export_model, load_model
-from hpo_nowcast.model import Seq2Seq
-from hpo_nowcast.nowcaster import Nowcaster
-from hpo_nowcast.records import CausalResampler, Record, resample
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.models.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from hpo_nowcast.models.model import Seq2Seq
+from hpo_nowcast.onboard.export import export_model
+from hpo_nowcast.onboard.nowcaster import Nowcaster
+from hpo_nowcast.onboard.runtime import load_model
 
 logging.getLogger("torch.onnx").setLevel(logging.ERROR)
 
@@ -131,7 +132,7 @@ def test_foreign_and_tampered_model_files_are_refused(tmp_path):
 
 @pytest.mark.slow
 def test_round_trip_export_load_nowcast_on_the_embedded_data(tmp_path):
-    from hpo_nowcast import seakeeping
+    from hpo_nowcast.data import seakeeping
 
     config = RunConfig().replace("model", hidden_units=12, dropout=0.0)
     data = prepare_data(config.data)
@@ -259,7 +260,7 @@ def test_nowcast_command_and_its_bad_inputs(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "20 Hz" in printed  # the printed form: the stream's rate, from the record's stamps
     delay = CausalResampler(20.0, 10.0, 1).delay_s
-    from hpo_nowcast.replay import ReplayOptions, replay_record
+    from hpo_nowcast.onboard.replay import ReplayOptions, replay_record
 
     replay = replay_record(model, tmp_path / "run.csv", ReplayOptions(samples=8))
     assert replay.record.rate_hz == pytest.approx(20.0)
@@ -293,7 +294,7 @@ def test_nowcast_command_and_its_bad_inputs(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_cli_export_of_a_study_trial(tmp_path, monkeypatch, capsys):
-    from conftest import run_tiny_grid_study
+    from helpers import run_tiny_grid_study
 
     from hpo_nowcast.cli import main
 
@@ -324,8 +325,8 @@ def test_cli_export_of_a_study_trial(tmp_path, monkeypatch, capsys):
 
 def test_the_nowcaster_band_adapts_as_the_evaluation_replays_it(tmp_path):
     """Its adaptive band equals :func:`adaptive_std` over the same forecasts and truths."""
-    from hpo_nowcast import seakeeping
-    from hpo_nowcast.evaluation import Calibration, MonteCarloForecast, adaptive_std
+    from hpo_nowcast.data import seakeeping
+    from hpo_nowcast.evaluation.forecasts import Calibration, MonteCarloForecast, adaptive_std
 
     config = RunConfig().replace("model", hidden_units=12, dropout=0.3)
     data = prepare_data(config.data)

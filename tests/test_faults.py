@@ -27,9 +27,10 @@ from pathlib import Path
 
 import optuna
 import pytest
+import safetensors.torch
 import sqlalchemy
 import torch
-from conftest import (
+from helpers import (
     TINY_BUDGET,
     postgres_or_skip,
     run_tiny_grid_study,
@@ -38,20 +39,20 @@ from conftest import (
 )
 from optuna.artifacts import FileSystemArtifactStore, get_all_artifact_meta
 
-from hpo_nowcast import checkpoint as checkpoint_module
-from hpo_nowcast import refit as refit_module
-from hpo_nowcast import study as study_module
-from hpo_nowcast import training_state as training_state_module
-from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
 from hpo_nowcast.cli import main
-from hpo_nowcast.model import Seq2Seq
+from hpo_nowcast.models.checkpoint import load_checkpoint, save_checkpoint
+from hpo_nowcast.models.model import Seq2Seq
+from hpo_nowcast.models.training_state import TrainingState, save_training_state
 from hpo_nowcast.paths import RunPaths, calibrated_model
-from hpo_nowcast.refit import RefitRecord
-from hpo_nowcast.search import study_definition_from_dict
-from hpo_nowcast.study import StudyPlan, default_storage_url, open_storage, run_study
-from hpo_nowcast.study_evaluation import EvaluationOptions, evaluate_study, load_study
-from hpo_nowcast.training_state import TrainingState, save_training_state
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.study import objective as objective_module
+from hpo_nowcast.study import refit as refit_module
+from hpo_nowcast.study import storage as storage_module
+from hpo_nowcast.study.definitions import study_definition_from_dict
+from hpo_nowcast.study.evaluate import EvaluationOptions, evaluate_study, load_study
+from hpo_nowcast.study.plan import StudyPlan
+from hpo_nowcast.study.refit import RefitRecord
+from hpo_nowcast.study.run import run_study
+from hpo_nowcast.study.storage import default_storage_url, open_storage
 
 SPAWN = multiprocessing.get_context("spawn")
 
@@ -128,7 +129,7 @@ def held_objective(trial, plan, data):
 def study_process(plan, data, inside, go_on):
     global INSIDE, GO_ON
     INSIDE, GO_ON = inside, go_on
-    study_module.objective = held_objective
+    objective_module.objective = held_objective
     run_study(plan, data, n_trials=None, timeout=None, progress=False)
 
 
@@ -166,11 +167,6 @@ def pg_plan(tmp_path, tiny_config):
         folder=tmp_path / name,
     )
     optuna.delete_study(study_name=name, storage=url)
-
-
-@pytest.fixture
-def data(runs, tiny_config):
-    return prepare_data(tiny_config.data, runs)
 
 
 def start_held_study(plan, data):
@@ -231,8 +227,8 @@ def test_a_study_cut_off_by_a_postgresql_restart_is_resumed_by_the_same_command(
         process.kill()
     # Its trial stays RUNNING until its heartbeat is GRACE_SECONDS old; the same command run
     # after that fails it as stale and runs its point again (here the grace is a second).
-    monkeypatch.setattr(study_module, "GRACE_SECONDS", 1)
-    monkeypatch.setattr(study_module, "objective", held_objective)
+    monkeypatch.setattr(storage_module, "GRACE_SECONDS", 1)
+    monkeypatch.setattr(objective_module, "objective", held_objective)
     time.sleep(2)
     run_study(pg_plan, data, n_trials=None, timeout=None, progress=False)
     study = assert_each_point_complete_once(pg_plan, before)
@@ -312,7 +308,7 @@ def write_training_state(path, config):
 
 @pytest.mark.parametrize(
     ("module", "write"),
-    [(checkpoint_module, write_checkpoint), (training_state_module, write_training_state)],
+    [("checkpoint", write_checkpoint), ("training state", write_training_state)],
     ids=["checkpoint", "training state"],
 )
 def test_a_failing_checkpoint_write_leaves_the_last_file_and_no_tmp(
@@ -326,7 +322,7 @@ def test_a_failing_checkpoint_write_leaves_the_last_file_and_no_tmp(
         Path(filename).write_bytes(b"\0" * 64)  # what it wrote before the disk was full
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(module, "save_file", disk_full)
+    monkeypatch.setattr("safetensors.torch.save_file", disk_full)  # what models.files writes with
     with pytest.raises(OSError, match="No space left"):
         write(path, tiny_config)
     with pytest.raises(OSError, match="No space left"):
@@ -372,13 +368,13 @@ def half_then_killed(path) -> None:
 def evaluate_killed(paths, name, what):
     """evaluate, killed halfway through writing ``what``."""
     if what == "the calibrated model":
-        real_save = checkpoint_module.save_file
+        real_save = safetensors.torch.save_file  # what models.files writes every file with
 
         def save_file(tensors, filename, metadata=None):
             real_save(tensors, filename, metadata=metadata)
             half_then_killed(filename)
 
-        checkpoint_module.save_file = save_file
+        safetensors.torch.save_file = save_file
     else:  # the store writes the file of an attached artifact again, in place
         real_write = FileSystemArtifactStore.write
 
@@ -435,14 +431,14 @@ def test_evaluate_killed_while_writing_keeps_the_last_model_and_runs_again(
 
 
 def refit_killed(arguments):
-    real_save = checkpoint_module.save_file
+    real_save = safetensors.torch.save_file  # what models.files writes every file with
 
     def save_file(tensors, filename, metadata=None):
         real_save(tensors, filename, metadata=metadata)
-        if "seed-2" in filename:
+        if "seed-2" in filename and "progress" not in filename:  # the model, not its progress
             half_then_killed(filename)
 
-    checkpoint_module.save_file = save_file
+    safetensors.torch.save_file = save_file
     main(arguments)
 
 

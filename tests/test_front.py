@@ -7,15 +7,16 @@ import math
 
 import optuna
 import pytest
-from conftest import plan_for
+from helpers import plan_for
 
-from hpo_nowcast import latency
 from hpo_nowcast.config import ModelConfig
 from hpo_nowcast.errors import ConfigError, NowcastError
-from hpo_nowcast.front import fastest_near_best, front_table, pareto_front, within_budget
-from hpo_nowcast.search import make_sampler, study_definition_from_dict
-from hpo_nowcast.study import open_study, run_study, summarize, trials_table, window_shape
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.onboard import latency
+from hpo_nowcast.study.definitions import make_sampler, study_definition_from_dict
+from hpo_nowcast.study.front import fastest_near_best, front_table, pareto_front, within_budget
+from hpo_nowcast.study.plan import open_study, window_shape
+from hpo_nowcast.study.run import run_study
+from hpo_nowcast.study.tables import summarize, trials_table
 
 TWO = {
     "sampler": "tpe",
@@ -29,18 +30,14 @@ TWO = {
 COST = latency.CostModel(1.0, 1000.0, 0.0, "eager", latency.machine_id())
 
 
-@pytest.fixture
-def data(runs, tiny_config):
-    return prepare_data(tiny_config.data, runs)
-
-
 @pytest.fixture(autouse=True)
 def eager_and_few_repeats(monkeypatch):
     """Measure with the eager program (no ONNX export per trial) and few repeats."""
     monkeypatch.setattr(latency, "runtime_name", lambda: "eager")
     measure = latency.measure_latency
     monkeypatch.setattr(
-        "hpo_nowcast.study.measure_latency", lambda model: measure(model, samples=8, repeats=3)
+        "hpo_nowcast.study.objective.measure_latency",
+        lambda model: measure(model, samples=8, repeats=3),
     )
 
 
@@ -129,7 +126,7 @@ def test_a_trial_over_the_limit_is_pruned_before_it_trains(
     plan = dataclasses.replace(plan, max_latency_ms=limit)
     trained = []
     monkeypatch.setattr(
-        "hpo_nowcast.study.train",
+        "hpo_nowcast.study.objective.train",
         lambda config, *a, **k: trained.append(config.model.hidden_units) or pytest.fail("trained"),
     )
     study = open_study(plan, data)
@@ -174,20 +171,18 @@ def test_max_latency_takes_the_most_accurate_front_trial_measured_within_it():
     assert within_budget(front, lambda t: measured[t.number], max_latency_ms=1)[0] is None
     table = front_table(study)
     assert list(table.trial) == [3, 2, 1, 0]
-    from hpo_nowcast.refit import best_trials
+    from hpo_nowcast.study.refit import best_trials
 
     assert [t.number for t in best_trials(study, 2)] == [3, 2]  # --top 2 of evaluate, refit
     assert fastest_near_best(study).number == 3  # none other within 5 % of 0.2
 
 
 def test_export_with_a_latency_budget_names_each_measurement(monkeypatch):
-    from hpo_nowcast import export
+    from hpo_nowcast.study import export
 
     study = hand_built_front()
     lines = []
-    monkeypatch.setattr(
-        "hpo_nowcast.study_evaluation.model_source", lambda s, t, seed=None: (t.number, "")
-    )
+    monkeypatch.setattr(export, "model_source", lambda s, t, seed=None: (t.number, ""))
     monkeypatch.setattr(export, "load_checkpoint", lambda number: type("C", (), {"model": number}))
     speeds = {3: 28.0, 2: 11.0, 1: 4.5, 0: 1.2}
     monkeypatch.setattr(
@@ -206,13 +201,11 @@ def test_export_with_a_latency_budget_names_each_measurement(monkeypatch):
 def test_a_latency_budget_holds_at_the_p99_not_the_median(monkeypatch):
     """An on-board budget must hold at the tail: a model whose median is within it but whose
     p99 is over it is refused, and the next, faster one is taken."""
-    from hpo_nowcast import export
+    from hpo_nowcast.study import export
 
     study = hand_built_front()
     lines = []
-    monkeypatch.setattr(
-        "hpo_nowcast.study_evaluation.model_source", lambda s, t, seed=None: (t.number, "")
-    )
+    monkeypatch.setattr(export, "model_source", lambda s, t, seed=None: (t.number, ""))
     monkeypatch.setattr(export, "load_checkpoint", lambda number: type("C", (), {"model": number}))
     # (median, p99): trial 2 is over at both; trial 1 has a median of 4.5 ms, under a 5 ms
     # budget, and a p99 of 9 ms, over it (the 2 ms case of trial 42: 1.8 ms median, 3.5 p99)
@@ -230,7 +223,7 @@ def test_a_latency_budget_holds_at_the_p99_not_the_median(monkeypatch):
 
 def test_the_packaged_two_objective_space_loads_and_a_limit_needs_it(tmp_path, capsys):
     from hpo_nowcast.cli import main
-    from hpo_nowcast.search import load_study_definition
+    from hpo_nowcast.study.definitions import load_study_definition
 
     definition = load_study_definition("wide-latency")
     assert definition.objectives == ("val_loss", "latency") and definition.pruner == "none"

@@ -6,18 +6,16 @@ import warnings
 
 import optuna
 import pytest
-from conftest import TINY_BUDGET, plan_for, postgres_or_skip
+from helpers import TINY_BUDGET, plan_for, postgres_or_skip
 
-from hpo_nowcast import study as study_module
-from hpo_nowcast.search import study_definition_from_dict
-from hpo_nowcast.study import (
-    StudyPlan,
-    enqueue_missing_grid_points,
-    open_study,
-    run_study,
-    trials_table,
-)
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.study import objective as objective_module
+from hpo_nowcast.study import storage as storage_module
+from hpo_nowcast.study import workers as workers_module
+from hpo_nowcast.study.definitions import study_definition_from_dict
+from hpo_nowcast.study.grid_once import enqueue_missing_grid_points
+from hpo_nowcast.study.plan import StudyPlan, open_study
+from hpo_nowcast.study.run import run_study
+from hpo_nowcast.study.tables import trials_table
 
 GRID = study_definition_from_dict(
     {
@@ -27,11 +25,6 @@ GRID = study_definition_from_dict(
     }
 )
 POINTS = {(p["hidden_units"], p["dropout"]) for p in GRID.grid()}
-
-
-@pytest.fixture
-def data(runs, tiny_config):
-    return prepare_data(tiny_config.data, runs)
 
 
 def quick_objective(trial, plan, data):
@@ -52,7 +45,7 @@ STARTED = OTHER_STARTED = None  # events, set in each study process
 def join_study(plan, data, started, other_started):
     global STARTED, OTHER_STARTED
     STARTED, OTHER_STARTED = started, other_started
-    study_module.objective = quick_objective
+    objective_module.objective = quick_objective
     run_study(plan, data, None, None, progress=False)
 
 
@@ -121,10 +114,17 @@ def test_two_processes_that_both_enqueued_the_grid_run_each_point_once(grid_plan
 
 def start_at_the_same_moment(plan, data, barrier, claim):
     """A study command that reads the trials when the other one does, then enqueues."""
-    study_module.objective = quick_objective
-    study_module._before_enqueue = lambda: barrier.wait(120)
+    objective_module.objective = quick_objective
+    enqueue, waited = optuna.Study.enqueue_trial, []
+
+    def enqueue_once_both_have_read(study, *args, **kwargs):
+        if not waited:  # both processes have read the empty study: now both enqueue
+            waited.append(barrier.wait(120))
+        return enqueue(study, *args, **kwargs)
+
+    optuna.Study.enqueue_trial = enqueue_once_both_have_read  # this spawned process only
     if not claim:  # the code before the fix: a trial runs whatever point it was given
-        study_module._claim_grid_point = lambda trial: None
+        objective_module.claim_grid_point = lambda trial: None
     run_study(plan, data, n_trials=None, timeout=None, progress=False)
 
 
@@ -166,7 +166,7 @@ ENQUEUED = 60
 
 def take_enqueued_trials(url, name, taken):
     """Ask for trials until the queue is empty; put the numbers of the enqueued ones taken."""
-    study = optuna.load_study(study_name=name, storage=study_module.open_storage(url))
+    study = optuna.load_study(study_name=name, storage=storage_module.open_storage(url))
     numbers = []
     while (number := study.ask().number) < ENQUEUED:
         numbers.append(number)
@@ -197,7 +197,7 @@ def test_two_processes_never_take_the_same_enqueued_trial(grid_plan, data):
 
 @pytest.mark.slow
 def test_a_point_enqueued_twice_runs_once_in_one_process(tmp_path, tiny_config, data, monkeypatch):
-    monkeypatch.setattr(study_module, "objective", quick_objective)
+    monkeypatch.setattr(objective_module, "objective", quick_objective)
     plan = plan_for(tmp_path, tiny_config, "grid", GRID)
     study = open_study(plan, data)
     for point in GRID.grid() * 2:
@@ -213,11 +213,11 @@ def test_a_point_enqueued_twice_runs_once_in_one_process(tmp_path, tiny_config, 
 def test_a_grid_run_with_no_waiting_point_samples_nothing(tmp_path, tiny_config, data):
     plan = plan_for(tmp_path, tiny_config, "grid", GRID)
     study = open_study(plan, data)  # nothing enqueued: as when another process took the last
-    study_module._optimize(study, plan, data, 2, None, progress=False)
+    workers_module.optimize(study, plan, data, 2, None, progress=False)
     assert study.trials == []
     # Should a trial start anyway (the last point taken between the look and the ask), it
     # ends at once, stops the study, samples nothing and is no visit of any point.
-    study.optimize(lambda trial: study_module.run_trial(trial, plan, data), n_trials=3)
+    study.optimize(lambda trial: objective_module.run_trial(trial, plan, data), n_trials=3)
     (trial,) = study.trials
     assert trial.state.name == "PRUNED" and trial.params == {}
     assert trial.user_attrs["skipped"] == "no grid point was waiting"
@@ -245,14 +245,14 @@ def add_stale_trial(study, point):
 def test_a_point_that_keeps_killing_its_worker_is_done_after_its_retries(
     tmp_path, tiny_config, data, monkeypatch
 ):
-    monkeypatch.setattr(study_module, "objective", quick_objective)
+    monkeypatch.setattr(objective_module, "objective", quick_objective)
     plan = plan_for(tmp_path, tiny_config, "grid", GRID)
     study = open_study(plan, data)
     point = GRID.grid()[0]
     add_stale_trial(study, point)
     # Each stale run goes through the storage's own retry callback, as fail_stale_trials does;
     # a worker takes the retry and dies again.
-    retry = study_module.open_storage(plan.storage_url).get_heartbeat_stale_trial_callback()
+    retry = storage_module.open_storage(plan.storage_url).get_heartbeat_stale_trial_callback()
     while True:
         retry(study, study.trials[-1])
         if not study.get_trials(states=(optuna.trial.TrialState.WAITING,)):
@@ -260,14 +260,14 @@ def test_a_point_that_keeps_killing_its_worker_is_done_after_its_retries(
         with warnings.catch_warnings():  # ask and tell without optimize's heartbeat
             warnings.simplefilter("ignore")
             study.tell(study.ask(), state=optuna.trial.TrialState.FAIL)
-    assert len(study.trials) == 1 + study_module.STALE_RETRIES
+    assert len(study.trials) == 1 + storage_module.STALE_RETRIES
     run_study(plan, data, None, None, progress=False)
     study = optuna.load_study(study_name=plan.name, storage=plan.storage_url)
     runs = [t for t in study.trials if t.params == point]
-    assert [t.state.name for t in runs] == ["FAIL"] * (1 + study_module.STALE_RETRIES)
+    assert [t.state.name for t in runs] == ["FAIL"] * (1 + storage_module.STALE_RETRIES)
     table = trials_table(study)
     given_up = table[table.trial == runs[-1].number].iloc[0]
-    assert given_up.reason.startswith(f"stale {1 + study_module.STALE_RETRIES} times")
+    assert given_up.reason.startswith(f"stale {1 + storage_module.STALE_RETRIES} times")
     assert (table.state == "COMPLETE").sum() == len(POINTS) - 1
     assert enqueue_missing_grid_points(study, GRID) == 0
 
@@ -276,12 +276,12 @@ def test_a_point_that_keeps_killing_its_worker_is_done_after_its_retries(
 def test_a_retried_stale_trial_is_no_duplicate_of_the_trial_it_retries(
     tmp_path, tiny_config, data, monkeypatch
 ):
-    monkeypatch.setattr(study_module, "objective", quick_objective)
+    monkeypatch.setattr(objective_module, "objective", quick_objective)
     plan = plan_for(tmp_path, tiny_config, "grid", GRID)
     study = open_study(plan, data)
     point = GRID.grid()[0]
     add_stale_trial(study, point)
-    study_module.open_storage(plan.storage_url).get_heartbeat_stale_trial_callback()(
+    storage_module.open_storage(plan.storage_url).get_heartbeat_stale_trial_callback()(
         study, study.trials[0]
     )
     run_study(plan, data, None, None, progress=False)

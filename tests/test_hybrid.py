@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from hpo_nowcast.baselines import linear_baseline
-from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
 from hpo_nowcast.config import RunConfig
-from hpo_nowcast.training import build_model, fit_linear_map, predict, train
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.data.windows import prepare_data
+from hpo_nowcast.models.baselines import linear_baseline
+from hpo_nowcast.models.checkpoint import load_checkpoint, save_checkpoint
+from hpo_nowcast.models.training import build_model, fit_linear_map, predict, train
 
 
 @pytest.fixture
@@ -85,10 +85,10 @@ def test_hybrid_checkpoint_rebuilds_the_model(runs, hybrid_config, tmp_path):
 
 
 def test_training_the_hybrid_trains_the_plain_model_next_to_it(tmp_path, monkeypatch):
-    from conftest import write_records_config, write_runs
+    from helpers import write_records_config, write_runs
 
     from hpo_nowcast.config import load_config
-    from hpo_nowcast.training import train_run
+    from hpo_nowcast.models.train_run import train_run
 
     monkeypatch.chdir(tmp_path)
     write_runs(tmp_path / "runs")
@@ -109,7 +109,7 @@ def test_training_the_hybrid_trains_the_plain_model_next_to_it(tmp_path, monkeyp
 def test_a_resumed_training_is_the_one_run_for_the_hybrid_too(runs, tiny_config, tmp_path, skip):
     """2 + 2 epochs, through a saved training state, give the weights of 4 in one call; a
     resumed frozen hybrid keeps its linear part frozen (it once trained it)."""
-    from hpo_nowcast.training_state import load_training_state, save_training_state
+    from hpo_nowcast.models.training_state import load_training_state, save_training_state
 
     config = tiny_config.replace("model", skip=skip).replace(
         "training", max_epochs=4, patience=10, learning_rate=0.02
@@ -140,7 +140,7 @@ def test_a_hybrid_built_to_be_loaded_has_its_frozen_part_frozen(runs, hybrid_con
 
 def test_the_guard_is_the_best_gain_in_0_1_and_never_worse_than_the_map(runs, hybrid_config):
     from hpo_nowcast.metrics import nrmse
-    from hpo_nowcast.training import GUARD_TOLERANCE, fit_residual_gain
+    from hpo_nowcast.models.training import GUARD_TOLERANCE, fit_residual_gain
 
     data = prepare_data(hybrid_config.data, runs)
     model = train(hybrid_config.replace("training", max_epochs=4), data, progress=False).model
@@ -172,7 +172,7 @@ def test_the_guard_is_fitted_without_the_test_windows(runs, hybrid_config):
     """Another test part (here: the validation windows in its place) changes nothing."""
     import dataclasses
 
-    from hpo_nowcast.training import fit_residual_gain
+    from hpo_nowcast.models.training import fit_residual_gain
 
     data = prepare_data(hybrid_config.data, runs)
     model = train(hybrid_config.replace("training", max_epochs=3), data, progress=False).model

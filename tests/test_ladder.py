@@ -3,23 +3,26 @@
 import math
 
 import pytest
-from conftest import TINY_LADDER_BUDGET, make_runs
+from helpers import TINY_LADDER_BUDGET, make_runs
 
-from hpo_nowcast import ladder as ladder_module
-from hpo_nowcast import study as study_module
 from hpo_nowcast.config import DataConfig, ModelConfig, RunConfig, TrainingConfig
+from hpo_nowcast.data.windows import prepare_data
 from hpo_nowcast.errors import ConfigError
-from hpo_nowcast.ladder import RungResult, ladder_state
-from hpo_nowcast.search import (
+from hpo_nowcast.models.training import train
+from hpo_nowcast.study import ladder as ladder_module
+from hpo_nowcast.study import objective as objective_module
+from hpo_nowcast.study.definitions import (
     BUDGETS,
     Ladder,
     apply_params,
     load_study_definition,
     study_definition_from_dict,
 )
-from hpo_nowcast.study import StudyPlan, default_storage_url, plan_study, run_study, trials_table
-from hpo_nowcast.training import train
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.study.ladder import RungResult, ladder_state
+from hpo_nowcast.study.plan import StudyPlan, plan_study
+from hpo_nowcast.study.run import run_study
+from hpo_nowcast.study.storage import default_storage_url
+from hpo_nowcast.study.tables import trials_table
 
 GRID = study_definition_from_dict(
     {
@@ -173,7 +176,7 @@ def test_a_killed_ladder_resumes_without_running_a_point_twice(
     assert len(study.trials) == 9 and not (tmp_path / "ladder" / "checkpoints").exists()
     # the 3 promoted points' states wait for rung 1; the other 6 are gone
     assert len(list((tmp_path / "ladder" / "rungs").glob("*.safetensors"))) == 3
-    real_train, calls = study_module.train, []
+    real_train, calls = objective_module.train, []
 
     def interrupted_once(config, data, **kwargs):
         calls.append(1)
@@ -181,10 +184,10 @@ def test_a_killed_ladder_resumes_without_running_a_point_twice(
             raise SystemExit(1)  # what Lightning does on Ctrl-C, in rung 1's second trial
         return real_train(config, data, **kwargs)
 
-    monkeypatch.setattr(study_module, "train", interrupted_once)
+    monkeypatch.setattr(objective_module, "train", interrupted_once)
     with pytest.raises(KeyboardInterrupt):
         run_study(plan, data, None, None, progress=False)
-    monkeypatch.setattr(study_module, "train", real_train)
+    monkeypatch.setattr(objective_module, "train", real_train)
     study = run_study(plan, data, None, None, progress=False)
     ran = [(t.user_attrs["point"], t.user_attrs["rung"]) for t in study.trials]
     interrupted = [t for t in study.trials if t.user_attrs.get("interrupted")]
@@ -240,9 +243,9 @@ def test_a_finalist_stopped_midway_continues_from_its_saved_progress(
 ):
     """A finalist saves its progress (here every epoch); stopped after 3 of its epochs, its
     rerun continues from epoch 3, not from the rung before, and the ladder ends as one run."""
-    monkeypatch.setattr(study_module, "FINALIST_SAVE_EVERY", 1)
+    monkeypatch.setattr(objective_module, "FINALIST_SAVE_EVERY", 1)
     plan = ladder_plan(tmp_path)
-    real_train, continued = study_module.train, []
+    real_train, continued = objective_module.train, []
 
     def stopped_after_3_epochs(config, data, **kwargs):
         if kwargs.get("save_progress") and not continued:
@@ -253,7 +256,7 @@ def test_a_finalist_stopped_midway_continues_from_its_saved_progress(
             continued.append(kwargs["paused"].epochs)
         return real_train(config, data, **kwargs)
 
-    monkeypatch.setattr(study_module, "train", stopped_after_3_epochs)
+    monkeypatch.setattr(objective_module, "train", stopped_after_3_epochs)
     with pytest.raises(KeyboardInterrupt):
         run_study(plan, data, None, None, progress=False)
     assert len(list((tmp_path / "ladder" / "rungs").glob("point-*-progress.safetensors"))) == 1

@@ -13,10 +13,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from hpo_nowcast.checkpoint import Checkpoint
 from hpo_nowcast.config import DataConfig, ModelConfig, RecordsConfig, RunConfig, config_from_dict
+from hpo_nowcast.data.records import Record, load_records, read_record
 from hpo_nowcast.errors import ConfigError, RecordError
-from hpo_nowcast.records import Record, load_records, read_record
+from hpo_nowcast.models.checkpoint import Checkpoint
 
 HAKUSAN_SEMICOLON = "YawRate;Rolling\n-2,92;-1,39\n-2,63;-2,34\n-1,48;-2,46\n"
 ISO = "time,a\n2024-05-01T12:00:00.000,1\n2024-05-01T12:00:00.100,2\n2024-05-01T12:00:00.200,3\n"
@@ -255,8 +255,8 @@ def test_a_run_whose_columns_differ_names_both_files(tmp_path):
 
 def tiny_model(folder: Path) -> Path:
     """An exported GRU over variables a and b at 10 Hz (8 steps in, 5 out), untrained."""
-    from hpo_nowcast.export import export_model
-    from hpo_nowcast.model import Seq2Seq
+    from hpo_nowcast.models.model import Seq2Seq
+    from hpo_nowcast.onboard.export import export_model
 
     torch.manual_seed(0)
     config = RunConfig(data=DataConfig(rate_hz=10.0), model=ModelConfig(hidden_units=8))

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from hpo_nowcast.baselines import LinearBaseline, persistence
 from hpo_nowcast.metrics import nrmse
+from hpo_nowcast.models.baselines import LinearBaseline, persistence
 
 
 def test_nrmse_hand_computed():

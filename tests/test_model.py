@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from hpo_nowcast.config import ModelConfig
-from hpo_nowcast.model import Seq2Seq
+from hpo_nowcast.models.model import Seq2Seq
 
 CELLS = ("rnn", "gru", "lstm")
 

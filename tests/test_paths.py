@@ -6,14 +6,14 @@ from pathlib import Path
 
 import optuna
 import pytest
-from conftest import run_tiny_grid_study, write_records_config, write_runs
+from helpers import run_tiny_grid_study, write_records_config, write_runs
 
 from hpo_nowcast.arguments import build_parser as _parser
-from hpo_nowcast.checkpoint import load_checkpoint
 from hpo_nowcast.cli import main
 from hpo_nowcast.errors import ConfigError
+from hpo_nowcast.models.checkpoint import load_checkpoint
 from hpo_nowcast.paths import CALIBRATED, REPORT, RUN_FOLDER, RunPaths, StudyPaths
-from hpo_nowcast.search import definition_file, packaged_definitions
+from hpo_nowcast.study.definitions import definition_file, packaged_definitions
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = "gru-grid-quick-tiny-run"

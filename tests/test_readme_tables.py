@@ -41,7 +41,7 @@ def test_a_csv_becomes_a_markdown_table_with_its_cells_as_written(tmp_path):
 
 
 def test_the_surrogates_parameters_table_is_the_codes():
-    from hpo_nowcast.seakeeping import Hull, parameter_table
+    from hpo_nowcast.data.seakeeping import Hull, parameter_table
 
     table = parameter_table()
     row = table[table.parameter == "gm_m"].iloc[0]

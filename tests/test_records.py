@@ -1,11 +1,11 @@
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import HAKUSAN
+from helpers import HAKUSAN
 
 from hpo_nowcast.config import DataConfig, RecordsConfig
+from hpo_nowcast.data.records import CausalResampler, Record, load_records, read_record, resample
 from hpo_nowcast.errors import RecordError
-from hpo_nowcast.records import CausalResampler, Record, load_records, read_record, resample
 
 
 def write_csv(path, text):

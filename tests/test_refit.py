@@ -4,11 +4,11 @@ import json
 
 import optuna
 import pytest
-from conftest import run_tiny_grid_study
+from helpers import run_tiny_grid_study
 
-from hpo_nowcast import refit as refit_module
-from hpo_nowcast.checkpoint import load_checkpoint
-from hpo_nowcast.refit import REFIT_ATTRIBUTE, refit_record, refit_study
+from hpo_nowcast.models.checkpoint import load_checkpoint
+from hpo_nowcast.study import refit as refit_module
+from hpo_nowcast.study.refit import REFIT_ATTRIBUTE, refit_record, refit_study
 
 STUDY = "gru-grid-quick-tiny-run"
 
@@ -77,8 +77,8 @@ def test_a_refit_seed_stopped_midway_continues_from_its_saved_progress(tmp_path,
     refit continues it from epoch 3 and ends with the model of one uninterrupted training."""
     import torch
 
-    from hpo_nowcast.training_state import load_training_state
-    from hpo_nowcast.windows import prepare_data
+    from hpo_nowcast.data.windows import prepare_data
+    from hpo_nowcast.models.training_state import load_training_state
 
     run_tiny_grid_study(tmp_path, monkeypatch)
     monkeypatch.setattr(refit_module, "REFIT_SAVE_EVERY", 1)
@@ -114,9 +114,9 @@ def test_a_refit_seed_stopped_midway_continues_from_its_saved_progress(tmp_path,
 
 @pytest.mark.slow
 def test_evaluate_and_export_take_the_refit_model(tmp_path, monkeypatch):
-    from hpo_nowcast.export import export_study_model
     from hpo_nowcast.paths import RunPaths
-    from hpo_nowcast.study_evaluation import EvaluationOptions, evaluate_study, load_study
+    from hpo_nowcast.study.evaluate import EvaluationOptions, evaluate_study, load_study
+    from hpo_nowcast.study.export import export_study_model
 
     run_tiny_grid_study(tmp_path, monkeypatch)
     paths = RunPaths(tmp_path / "studies" / "runs")
@@ -155,7 +155,7 @@ def test_evaluate_and_export_take_the_refit_model(tmp_path, monkeypatch):
 def test_refit_seeds_in_worker_processes_train_the_same_models(tmp_path, monkeypatch):
     import torch
 
-    from hpo_nowcast import refit
+    from hpo_nowcast.study import refit
 
     run_tiny_grid_study(tmp_path, monkeypatch)
     seen = []  # the epoch reports the workers send, as this process shows them
@@ -189,7 +189,7 @@ import os, sys, time
 from pathlib import Path
 from types import SimpleNamespace
 from tqdm import tqdm
-from hpo_nowcast import refit
+from hpo_nowcast.study import refit
 from hpo_nowcast.errors import interrupt_on_stop_signals
 
 # module level, so the spawned workers (which import this file again) train so too
@@ -243,7 +243,7 @@ def test_kill_pid_stops_a_refit_and_its_worker_processes(tmp_path):
 
 
 def test_an_epoch_report_says_where_a_refit_model_stands():
-    from hpo_nowcast.refit import EpochReport
+    from hpo_nowcast.study.refit_progress import EpochReport
 
     report = EpochReport(
         trial=10,
@@ -265,7 +265,7 @@ def test_an_epoch_report_says_where_a_refit_model_stands():
 
 
 def test_a_hybrids_refit_table_shows_its_guard_and_who_wins_each_variable():
-    from hpo_nowcast.refit import RefitRecord, RefitRun
+    from hpo_nowcast.study.refit import RefitRecord, RefitRun
 
     runs = [
         RefitRun(

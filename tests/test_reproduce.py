@@ -5,16 +5,17 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from conftest import TINY_LADDER_BUDGET, write_records_config, write_runs
+from helpers import TINY_LADDER_BUDGET, write_records_config, write_runs
 
-from hpo_nowcast import refit as refit_module
-from hpo_nowcast import study as study_module
 from hpo_nowcast.arguments import build_parser
 from hpo_nowcast.config import load_config
+from hpo_nowcast.data.seakeeping import VARIABLES
 from hpo_nowcast.paths import RunPaths
-from hpo_nowcast.reproduce import HORIZONS, PAPER_TABLE2, plan_reproduction, reproduce
-from hpo_nowcast.seakeeping import VARIABLES
-from hpo_nowcast.study_evaluation import EvaluationOptions
+from hpo_nowcast.study import objective as objective_module
+from hpo_nowcast.study import refit as refit_module
+from hpo_nowcast.study.evaluate import EvaluationOptions
+from hpo_nowcast.study.reproduce import reproduce
+from hpo_nowcast.study.reproduce_plan import HORIZONS, PAPER_TABLE2, plan_reproduction
 
 GRID = """sampler: grid
 pruner: none
@@ -45,7 +46,7 @@ def reproduced(tmp_path_factory):
     tmp_path = tmp_path_factory.mktemp("reproduce")
     plan = tiny_plan(tmp_path)
     paths = RunPaths(tmp_path / "studies")
-    real_train, calls = study_module.train, []
+    real_train, calls = objective_module.train, []
 
     def killed_in_rung_1(config, data, **kwargs):
         calls.append(1)
@@ -54,7 +55,7 @@ def reproduced(tmp_path_factory):
         return real_train(config, data, **kwargs)
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(study_module, "train", killed_in_rung_1)
+        patch.setattr(objective_module, "train", killed_in_rung_1)
         with pytest.raises(KeyboardInterrupt):
             reproduce(plan, paths, tmp_path / "results", progress=False)
     killed = json.loads((paths.reproduction(plan.horizon) / "reproduce.json").read_text())
@@ -144,7 +145,7 @@ def test_a_finished_reproduction_runs_nothing_again(reproduced, monkeypatch):
     def no_training(*args, **kwargs):
         raise AssertionError("trained again")
 
-    monkeypatch.setattr(study_module, "train", no_training)
+    monkeypatch.setattr(objective_module, "train", no_training)
     monkeypatch.setattr(refit_module, "train", no_training)
     again = reproduce(plan, paths, None, progress=False)
     assert again.table2.equals(result.table2) and again.results is None
@@ -162,11 +163,44 @@ def test_a_report_gone_from_the_runs_root_is_evaluated_again_without_training(
     def no_training(*args, **kwargs):
         raise AssertionError("trained again")
 
-    monkeypatch.setattr(study_module, "train", no_training)
+    monkeypatch.setattr(objective_module, "train", no_training)
     monkeypatch.setattr(refit_module, "train", no_training)
     again = reproduce(plan, paths, None, progress=False)
     assert (report / "forecasts.npz").is_file()
     pd.testing.assert_frame_equal(again.table2, result.table2, rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_a_cell_whose_results_are_committed_is_not_run_again(reproduced, monkeypatch):
+    """A fresh clone has the committed results and no run state: it takes the finished cells
+    from their committed tables, trains nothing, and leaves the committed figures alone."""
+    tmp_path, plan, _, result, *_ = reproduced
+    copy = tmp_path / "results" / "reproduce-3.5"
+    for cell in plan.cells:
+        assert sorted(p.name for p in (copy / "cells" / cell).iterdir()) == sorted(
+            ["grid.csv", "nrmse.csv", "record.json", "refit.csv"]
+        )
+    figure = (copy / "fig5-examples.png").stat().st_mtime_ns
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("trained again")
+
+    monkeypatch.setattr(objective_module, "train", no_training)
+    monkeypatch.setattr(refit_module, "train", no_training)
+    lines = []
+    fresh = RunPaths(tmp_path / "fresh-clone-runs")
+    again = reproduce(plan, fresh, tmp_path / "results", progress=False, announce=lines.append)
+    assert [line.split(":")[0] for line in lines] == list(plan.cells)
+    assert all("taken from its committed results" in line for line in lines)
+    pd.testing.assert_frame_equal(again.table2, result.table2)
+    assert again.cells.equals(result.cells)
+    assert (copy / "fig5-examples.png").stat().st_mtime_ns == figure  # not redrawn
+    # A part of other settings (another study) is not taken: the cell would run.
+    record = json.loads((copy / "cells" / "rnn" / "record.json").read_text())
+    from hpo_nowcast.study.reproduce_report import read_cell_part
+
+    assert read_cell_part(copy / "cells" / "rnn", record["study"]) is not None
+    assert read_cell_part(copy / "cells" / "rnn", "another-study") is None
 
 
 def test_the_horizons_match_their_committed_configs():

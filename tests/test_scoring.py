@@ -4,12 +4,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import write_records_config, write_runs
+from helpers import write_records_config, write_runs
 
 from hpo_nowcast.cli import main
 from hpo_nowcast.config import load_config
 from hpo_nowcast.errors import RecordError
-from hpo_nowcast.scoring import score_model
+from hpo_nowcast.evaluation.scoring import score_model
 
 
 def trained_model(folder: Path) -> Path:

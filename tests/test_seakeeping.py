@@ -1,4 +1,4 @@
-"""Tests of the physics-based 5415M surrogate (hpo_nowcast.seakeeping)."""
+"""Tests of the physics-based 5415M surrogate (hpo_nowcast.data.seakeeping)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hpo_nowcast import seakeeping as sk
+from hpo_nowcast.data import seakeeping as sk
 
 CONFIG = sk.SurrogateConfig()
 RATE_TOL = 1e-9  # deg/s: float round-off on the rate-limited rudder step

@@ -14,7 +14,7 @@ def test_the_cli_is_under_450_lines():
 
 def test_no_function_outside_the_kernels_is_over_80_lines():
     long = []
-    for path in sorted(PACKAGE.glob("*.py")):
+    for path in sorted(PACKAGE.rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
                 lines = node.end_lineno - node.lineno + 1
@@ -24,7 +24,7 @@ def test_no_function_outside_the_kernels_is_over_80_lines():
 
 
 def test_calls_of_more_than_three_arguments_pass_them_by_keyword():
-    trees = {path.name: ast.parse(path.read_text()) for path in sorted(PACKAGE.glob("*.py"))}
+    trees = {path.name: ast.parse(path.read_text()) for path in sorted(PACKAGE.rglob("*.py"))}
     functions = {
         node.name
         for tree in trees.values()

@@ -6,18 +6,16 @@ from pathlib import Path
 
 import optuna
 import pytest
-from conftest import TINY_BUDGET, plan_for, postgres_or_skip
+from helpers import TINY_BUDGET, plan_for, postgres_or_skip
 
-from hpo_nowcast import study as study_module
+from hpo_nowcast.data.windows import prepare_data
 from hpo_nowcast.errors import ConfigError
-from hpo_nowcast.search import BUDGETS, load_study_definition, study_definition_from_dict
-from hpo_nowcast.study import StudyPlan, default_storage_url, plan_study, run_study
-from hpo_nowcast.windows import prepare_data
-
-
-@pytest.fixture
-def data(runs, tiny_config):
-    return prepare_data(tiny_config.data, runs)
+from hpo_nowcast.study import objective as objective_module
+from hpo_nowcast.study import storage as storage_module
+from hpo_nowcast.study.definitions import BUDGETS, load_study_definition, study_definition_from_dict
+from hpo_nowcast.study.plan import StudyPlan, plan_study
+from hpo_nowcast.study.run import run_study
+from hpo_nowcast.study.storage import default_storage_url
 
 
 def test_the_paper_grid_is_exactly_24_points():
@@ -124,7 +122,7 @@ def test_bayesian_and_random_samplers_run(tmp_path, tiny_config, data, sampler):
 
 
 def test_a_diverged_trial_fails_and_the_study_goes_on(tmp_path, tiny_config, data, monkeypatch):
-    real_train = study_module.train
+    real_train = objective_module.train
     calls = []
 
     def sometimes_diverging(config, data, **kwargs):
@@ -134,7 +132,7 @@ def test_a_diverged_trial_fails_and_the_study_goes_on(tmp_path, tiny_config, dat
             result.best_val_loss = math.nan
         return result
 
-    monkeypatch.setattr(study_module, "train", sometimes_diverging)
+    monkeypatch.setattr(objective_module, "train", sometimes_diverging)
     definition = study_definition_from_dict(
         {
             "sampler": "grid",
@@ -181,7 +179,7 @@ def test_a_study_resumes_from_moved_records_and_with_another_thread_count(tmp_pa
     import dataclasses
     import shutil
 
-    from conftest import write_records_config, write_runs
+    from helpers import write_records_config, write_runs
 
     from hpo_nowcast.config import load_config
 
@@ -223,7 +221,7 @@ def test_budgets_describe_themselves():
 
 
 def test_study_command_runs_and_resumes(tmp_path, monkeypatch, capsys):
-    from conftest import write_records_config, write_runs
+    from helpers import write_records_config, write_runs
 
     from hpo_nowcast.cli import main
 
@@ -263,7 +261,7 @@ def test_study_command_runs_and_resumes(tmp_path, monkeypatch, capsys):
     baselines = study.user_attrs["baselines"]
     assert 0 < baselines["linear"] < baselines["persistence"]  # both on the trials' objective
     assert (tmp_path / "studies" / "runs" / "studies.db").is_file()
-    from hpo_nowcast.checkpoint import load_checkpoint
+    from hpo_nowcast.models.checkpoint import load_checkpoint
 
     kept = sorted(
         (tmp_path / "studies" / "runs" / "rnn-grid-quick-tiny-run").rglob("*.safetensors")
@@ -309,7 +307,7 @@ def test_two_workers_reach_the_requested_number_of_sampled_trials(tmp_path, tiny
 
 @pytest.mark.slow
 def test_an_interrupted_trial_runs_again_on_resume(tmp_path, tiny_config, data, monkeypatch):
-    real_train = study_module.train
+    real_train = objective_module.train
     calls = []
 
     def interrupted_once(config, data, **kwargs):
@@ -318,7 +316,7 @@ def test_an_interrupted_trial_runs_again_on_resume(tmp_path, tiny_config, data, 
             raise SystemExit(1)  # what Lightning does on Ctrl-C
         return real_train(config, data, **kwargs)
 
-    monkeypatch.setattr(study_module, "train", interrupted_once)
+    monkeypatch.setattr(objective_module, "train", interrupted_once)
     definition = study_definition_from_dict(
         {
             "sampler": "grid",
@@ -362,14 +360,16 @@ CHILD = """
 import sys, time
 sys.path.insert(0, {tests!r})
 from pathlib import Path
-from conftest import make_runs
-from hpo_nowcast import study as study_module
+from helpers import make_runs
+from hpo_nowcast.study import objective as objective_module
+from hpo_nowcast.study import storage as storage_module
 from hpo_nowcast.config import DataConfig, ModelConfig, RunConfig, TrainingConfig
-from hpo_nowcast.search import Budget, study_definition_from_dict
-from hpo_nowcast.study import StudyPlan, run_study
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.study.definitions import Budget, study_definition_from_dict
+from hpo_nowcast.study.plan import StudyPlan
+from hpo_nowcast.study.run import run_study
+from hpo_nowcast.data.windows import prepare_data
 
-study_module.train = lambda *args, **kwargs: time.sleep(600)  # a trial that never ends
+objective_module.train = lambda *args, **kwargs: time.sleep(600)  # a trial that never ends
 config = RunConfig(data=DataConfig(rate_hz=10.0, encoder_steps=8, decoder_steps=5),
                    model=ModelConfig(hidden_units=8, dropout=0.1),
                    training=TrainingConfig(batch_size=64, threads=1))
@@ -388,7 +388,7 @@ def test_a_killed_worker_leaves_a_stale_trial_that_runs_again(tmp_path, monkeypa
     import subprocess
     import sys
 
-    from conftest import make_runs
+    from helpers import make_runs
 
     from hpo_nowcast.config import DataConfig, ModelConfig, RunConfig, TrainingConfig
 
@@ -414,8 +414,8 @@ def test_a_killed_worker_leaves_a_stale_trial_that_runs_again(tmp_path, monkeypa
     finally:
         if child.poll() is None:
             child.kill()
-    monkeypatch.setattr(study_module, "HEARTBEAT_SECONDS", 1)
-    monkeypatch.setattr(study_module, "GRACE_SECONDS", 1)
+    monkeypatch.setattr(storage_module, "HEARTBEAT_SECONDS", 1)
+    monkeypatch.setattr(storage_module, "GRACE_SECONDS", 1)
     time.sleep(2)
     config = RunConfig(
         data=DataConfig(rate_hz=10.0, encoder_steps=8, decoder_steps=5),
@@ -442,7 +442,7 @@ def test_where_a_study_trains_is_not_part_of_its_fingerprint(tmp_path, tiny_conf
 
 ORPHAN = """
 import multiprocessing, sys, time
-from hpo_nowcast.study import exit_with_parent
+from hpo_nowcast.study.workers import exit_with_parent
 
 def worker(path):
     exit_with_parent(every_s=0.2)
@@ -496,7 +496,7 @@ def test_a_resumed_study_does_not_draw_its_first_points_again(
 ):
     # A sampler seeded again as in the first run drew the first run's start-up points again.
     monkeypatch.setattr(
-        study_module,
+        objective_module,
         "objective",
         lambda trial, plan, data: trial.suggest_float("dropout", 0.05, 0.5),
     )
@@ -522,16 +522,18 @@ STOPPED_STUDY = """
 import sys, time
 sys.path.insert(0, {tests!r})
 from pathlib import Path
-from conftest import make_runs
-from hpo_nowcast import study as study_module
+from helpers import make_runs
+from hpo_nowcast.study import objective as objective_module
+from hpo_nowcast.study import storage as storage_module
 from hpo_nowcast.config import DataConfig, ModelConfig, RunConfig, TrainingConfig
 from hpo_nowcast.errors import interrupt_on_stop_signals
-from hpo_nowcast.search import Budget, study_definition_from_dict
-from hpo_nowcast.study import StudyPlan, run_study
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.study.definitions import Budget, study_definition_from_dict
+from hpo_nowcast.study.plan import StudyPlan
+from hpo_nowcast.study.run import run_study
+from hpo_nowcast.data.windows import prepare_data
 
 # module level, so the spawned workers (which import this file again) train so too
-study_module.train = lambda *args, **kwargs: time.sleep(600)  # a trial that never ends
+objective_module.train = lambda *args, **kwargs: time.sleep(600)  # a trial that never ends
 
 if __name__ == "__main__":
     interrupt_on_stop_signals()  # as the command line does

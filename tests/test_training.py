@@ -6,18 +6,19 @@ import torch
 from lightning.pytorch.callbacks import Callback
 from safetensors.torch import save_file
 
-from hpo_nowcast.checkpoint import load_checkpoint, save_checkpoint
+from hpo_nowcast.data.windows import prepare_data
 from hpo_nowcast.errors import CheckpointError
-from hpo_nowcast.training import nrmse_table, predict, train
-from hpo_nowcast.training_state import load_training_state, save_training_state
-from hpo_nowcast.windows import prepare_data
+from hpo_nowcast.models.checkpoint import load_checkpoint, save_checkpoint
+from hpo_nowcast.models.train_run import nrmse_table
+from hpo_nowcast.models.training import predict, train
+from hpo_nowcast.models.training_state import load_training_state, save_training_state
 
 
 @pytest.mark.parametrize("cell", ["rnn", "gru", "lstm"])
 def test_short_training_lowers_the_loss(runs, tiny_config, cell):
     config = tiny_config.replace("model", cell=cell).replace("training", max_epochs=8)
     data = prepare_data(config.data, runs)
-    from hpo_nowcast.model import Seq2Seq
+    from hpo_nowcast.models.model import Seq2Seq
 
     torch.manual_seed(config.training.seed)
     untrained = Seq2Seq(3, 3, 8, 5, config.model).eval()
@@ -95,7 +96,7 @@ def test_foreign_and_tampered_checkpoints(runs, tiny_config, tmp_path):
 def test_every_command_that_trains_or_samples_takes_an_accelerator(tiny_config):
     from hpo_nowcast.arguments import build_parser as _parser
     from hpo_nowcast.errors import ConfigError
-    from hpo_nowcast.training import device_of
+    from hpo_nowcast.models.training import device_of
 
     parser = _parser()
     for command in ("train", "study", "compare", "evaluate", "refit"):

@@ -18,9 +18,9 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import write_records_config, write_runs
+from helpers import write_records_config, write_runs
 
-from hpo_nowcast.checkpoint import load_checkpoint
+from hpo_nowcast.models.checkpoint import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 # What other libraries cache under a home of their own: not ours to forbid.

@@ -3,12 +3,12 @@ import logging
 import numpy as np
 import pytest
 import torch
-from conftest import make_runs
+from helpers import make_runs
 
 from hpo_nowcast.config import DataConfig, SplitConfig
+from hpo_nowcast.data.records import Record
+from hpo_nowcast.data.windows import prepare_data, split_runs
 from hpo_nowcast.errors import ConfigError, RecordError
-from hpo_nowcast.records import Record
-from hpo_nowcast.windows import prepare_data, split_runs
 
 
 def data_config(**changes):

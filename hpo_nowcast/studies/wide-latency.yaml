@@ -1,6 +1,6 @@
 # Accuracy against on-board latency: the widened space, two objectives, both minimized: the
 # validation loss and the latency of one 200-realization nowcast on one thread (this machine's
-# cost model, hpo_nowcast/latency.py). No pruning by the loss; --max-latency-ms prunes a trial
+# cost model, hpo_nowcast/onboard/latency.py). No pruning by the loss; --max-latency-ms prunes a trial
 # over the limit before it trains. Every checkpoint on the Pareto front is kept.
 sampler: tpe
 n_startup_trials: 8

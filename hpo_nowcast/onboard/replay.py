@@ -1,0 +1,185 @@
+"""A record replayed through an exported model as a live stream: ``hpo-nowcast nowcast``.
+
+:func:`replay_record` reads a record, pushes it into a
+:class:`~hpo_nowcast.onboard.nowcaster.Nowcaster` one second at a time, as a stream would come,
+and returns every forecast with the band; :func:`forecast_frame` lays them out as a table (one
+row per forecast and step) and :func:`plot_replay` draws the forecasts made some steps ahead
+against the record's truth.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from hpo_nowcast.data.records import Record
+from hpo_nowcast.errors import NowcastError
+from hpo_nowcast.onboard.nowcaster import Forecast, Nowcaster
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    """How a record is read and replayed (the command line's defaults)."""
+
+    samples: int | None = None  # MC realizations per forecast (None: the model's)
+    seed: int = 0
+    adapt: bool = True  # the band adapts online where the stream carries the targets
+    time_column: str | None = "time"  # None: rows are evenly spaced at sample_rate_hz
+    sample_rate_hz: float | None = None
+    delimiter: str | None = None  # the CSV dialect, as in data.records (None: detected)
+    decimal: str | None = None
+    skip_rows: int = 0
+    time_format: str = "seconds"
+
+
+@dataclass
+class Replay:
+    """What :func:`replay_record` returns."""
+
+    record: Record
+    nowcaster: Nowcaster
+    forecasts: list[Forecast]
+    seconds: float  # wall time of the replay itself
+
+    @property
+    def horizon_s(self) -> float:
+        """The median effective horizon past the latest raw sample."""
+        return float(np.median([f.horizon_s for f in self.forecasts]))
+
+    def describe(self) -> list[str]:
+        """What the replay read and how far ahead it forecast, in words."""
+        record, nowcaster = self.record, self.nowcaster
+        step_s = 1 / nowcaster.model_rate_hz
+        return [
+            f"{record.name}: {len(record.values)} samples at {record.rate_hz:g} Hz -> model "
+            f"rate {nowcaster.model_rate_hz:.4g} Hz; {nowcaster.samples} MC samples per "
+            "forecast"
+            + ("" if nowcaster.calibrated else "; no calibration in the model (raw MC band)")
+            + ("; the band adapts online" if nowcaster.adaptive else ""),
+            f"effective horizon {self.horizon_s:.3f} s past the latest raw sample "
+            f"({nowcaster.decoder_steps} steps of {step_s:.3f} s from the window's latest "
+            f"sample, which holds the raw signal {nowcaster.delay_s:.3f} s earlier: the "
+            "anti-aliasing filter's delay; forecast times are true times)",
+        ]
+
+    def coverage(self) -> str | None:
+        """The band's coverage over the replay per target, where the stream verified it."""
+        if not self.nowcaster.verifies:
+            return None
+        pairs = zip(self.nowcaster.targets, self.nowcaster.coverage, strict=True)
+        return ", ".join(f"{v} {100 * c:.1f}" for v, c in pairs)
+
+
+def replay_record(
+    model: str | Path,
+    path: str | Path,
+    options: ReplayOptions = ReplayOptions(),
+    progress: Callable[[int], None] | None = None,
+) -> Replay:
+    """Replay the record at ``path`` through the exported ``model``; ``progress`` is called
+    with the samples pushed at each block."""
+    from hpo_nowcast.config import RecordsConfig
+    from hpo_nowcast.data.records import read_record
+
+    path = Path(path)
+    loaded = Nowcaster.load(model, samples=options.samples, seed=options.seed, threads=1)
+    records = RecordsConfig(
+        files=(str(path),),
+        time_column=options.time_column,
+        sample_rate_hz=options.sample_rate_hz,
+        delimiter=options.delimiter,
+        decimal=options.decimal,
+        skip_rows=options.skip_rows,
+        time_format=options.time_format,
+    )
+    if not path.is_file():
+        raise NowcastError(f"{path}: no such input file")
+    record = read_record(path, records, set(loaded.inputs) | set(loaded.targets))
+    missing = [v for v in loaded.inputs if v not in record.variables]
+    if missing:
+        raise NowcastError(
+            f"{path}: missing column(s) {', '.join(missing)} that the model reads "
+            f"(it has: {', '.join(record.variables)})"
+        )
+    nowcaster = Nowcaster(
+        loaded.model, record.rate_hz, options.samples, options.seed, adapt=options.adapt
+    )
+    values = record.values[:, [record.variables.index(v) for v in nowcaster.inputs]]
+    times = record.start_s + np.arange(len(values)) / record.rate_hz  # the record's clock
+    started = time.perf_counter()
+    forecasts: list[Forecast] = []
+    block = max(1, int(round(record.rate_hz)))  # one second at a time, as a stream would come
+    for start in range(0, len(values), block):
+        forecasts += nowcaster.push(values[start : start + block], times[start : start + block])
+        if progress is not None:
+            progress(min(block, len(values) - start))
+    if not forecasts:
+        raise NowcastError(f"{path}: too short for one window of {nowcaster.encoder_steps} steps")
+    return Replay(record, nowcaster, forecasts, time.perf_counter() - started)
+
+
+def forecast_frame(forecasts: list[Forecast], targets: tuple[str, ...]) -> pd.DataFrame:
+    """One row per forecast and step: when it was issued, its origin, the step's time, and
+    per target the mean and the band's lower and upper edges."""
+    steps = len(forecasts[0].times_s)
+    columns = {
+        "issued_s": np.repeat([f.issued_s for f in forecasts], steps),
+        "origin_s": np.repeat([f.time_s for f in forecasts], steps),
+        "time_s": np.concatenate([f.times_s for f in forecasts]),
+        "step": np.tile(np.arange(1, steps + 1), len(forecasts)),
+    }
+    for k, variable in enumerate(targets):
+        for name in ("mean", "lower", "upper"):
+            columns[f"{variable}_{name}"] = np.concatenate(
+                [getattr(f, name)[:, k] for f in forecasts]
+            )
+    return pd.DataFrame(columns)
+
+
+def plot_replay(replay: Replay, path: Path, step: int) -> Path:
+    """Forecasts made ``step`` steps ahead against the record's truth, per target."""
+    from hpo_nowcast.evaluation.figures import axis_label, pyplot
+
+    plt = pyplot()
+    record, nowcaster, forecasts = replay.record, replay.nowcaster, replay.forecasts
+    trained_on = nowcaster.model.metadata.get("config", {}).get("data", {}).get("source")
+    if trained_on == "embedded":  # the surrogate's variables, in its units (m, deg)
+        from hpo_nowcast.data.seakeeping import UNITS as units
+    else:
+        units = {}  # users' records: the package is not told their units
+    step = min(max(step, 1), nowcaster.decoder_steps) - 1
+    times = np.array([f.times_s[step] for f in forecasts])
+    truth_t = record.start_s + np.arange(len(record.values)) / record.rate_hz
+    count = len(nowcaster.targets)
+    rows = -(-count // 2)
+    figure, axes = plt.subplots(rows, 2, figsize=(14, 2.2 * rows), sharex=True, squeeze=False)
+    for axis in axes.flat[count:]:
+        axis.set_visible(False)
+    for k, (axis, variable) in enumerate(zip(axes.flat, nowcaster.targets, strict=False)):
+        if variable in record.variables:
+            truth = record.values[:, record.variables.index(variable)]
+            axis.plot(truth_t, truth, color="black", linewidth=0.8, label="truth")
+        low = np.array([f.lower[step, k] for f in forecasts])
+        high = np.array([f.upper[step, k] for f in forecasts])
+        axis.fill_between(times, low, high, color="tab:blue", alpha=0.25, label="+-2 sigma")
+        mean = np.array([f.mean[step, k] for f in forecasts])
+        axis.plot(times, mean, color="tab:blue", linewidth=0.9, label="forecast")
+        axis.set_ylabel(axis_label(variable, units))
+        axis.grid(True, alpha=0.3)
+    axes.flat[0].legend(fontsize=7, loc="upper right")
+    lead = (step + 1) / nowcaster.model_rate_hz
+    figure.suptitle(
+        f"{record.name}: forecasts {step + 1} steps ({lead:.1f} s) ahead against the truth"
+    )
+    for axis in axes[-1]:
+        axis.set_xlabel("time (s)")
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+    return path

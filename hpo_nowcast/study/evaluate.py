@@ -1,0 +1,327 @@
+"""MC-dropout evaluation of a study's best trials: what ``hpo-nowcast evaluate`` does.
+
+:func:`evaluate_study` takes each chosen trial's model (its refit model where there is one,
+:func:`model_source`), forecasts with ``samples`` MC-dropout realizations, fits the band's
+calibration on validation, writes the per-trial report and the study's ``report.md`` and
+``table2*.csv`` (:mod:`hpo_nowcast.evaluation.report`), saves the calibrated model, attaches
+the files to the trial in the artifact store, and records where all of it went in the study's
+user attributes. It returns what it computed; the command line only prints it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import optuna
+import pandas as pd
+
+from hpo_nowcast.config import CELLS
+from hpo_nowcast.errors import NowcastError
+from hpo_nowcast.evaluation.forecasts import TrialEvaluation, evaluate_model
+from hpo_nowcast.paths import (
+    ARTIFACT_STORE,
+    REPORT,
+    ReportPaths,
+    RunPaths,
+    record,
+    record_calibrated,
+    recorded,
+    study_paths,
+)
+
+
+@dataclass(frozen=True)
+class EvaluationOptions:
+    """How ``evaluate`` forecasts (the command line's defaults)."""
+
+    samples: int = 200  # MC-dropout realizations
+    seed: int = 0  # of the dropout masks
+    train_stride: int = 16  # every Nth training window (neighbours overlap almost entirely)
+    validation_stride: int = 4  # every Nth validation window, for the calibration
+    calibration: str = "per-variable"  # or "per-step"
+    accelerator: str = "cpu"
+
+
+@dataclass
+class StudyEvaluation:
+    """What :func:`evaluate_study` returns."""
+
+    study: str
+    evaluations: list[TrialEvaluation]
+    sources: dict[int, str]  # trial -> which model it took, in words
+    calibrated: dict[int, Path]  # trial -> the calibrated model written
+    table2: pd.DataFrame  # the trials and the other cells' evaluated studies side by side
+    report: Path
+    store: Path
+    seconds: float
+    peak_mib: float
+
+
+def load_study(paths: RunPaths, name: str) -> tuple[optuna.Study, optuna.storages.BaseStorage]:
+    """The study ``name`` in the storage of ``paths``, and that storage."""
+    from hpo_nowcast.study.storage import open_storage
+
+    storage_url = paths.existing_storage()
+    storage = open_storage(storage_url)
+    try:
+        return optuna.load_study(study_name=name, storage=storage), storage
+    except KeyError:
+        names = ", ".join(s.study_name for s in optuna.get_all_study_summaries(storage)) or "none"
+        raise NowcastError(f"no study '{name}' in {storage_url} (studies there: {names})") from None
+
+
+def complete_trial(study: optuna.Study, number: int) -> optuna.trial.FrozenTrial:
+    """A complete trial of a study by number."""
+    matching = [t for t in study.get_trials(deepcopy=False) if t.number == number]
+    if not matching or matching[0].state != optuna.trial.TrialState.COMPLETE:
+        raise NowcastError(f"study '{study.study_name}': no complete trial {number}")
+    return matching[0]
+
+
+def final_trial(study: optuna.Study, number: int | None = None) -> optuna.trial.FrozenTrial:
+    """The trial a command takes: ``number``; else the best refit configuration's; else the
+    best trial."""
+    from hpo_nowcast.study.refit import best_trials, refit_record
+
+    if number is not None:
+        return complete_trial(study, number)
+    record_ = refit_record(study)
+    if record_ is not None and record_.runs:
+        return complete_trial(study, record_.choose().trial)
+    return best_trials(study, 1)[0]
+
+
+def model_source(
+    study: optuna.Study, trial: optuna.trial.FrozenTrial, seed: int | None = None
+) -> tuple[Path, str]:
+    """The model a command takes for a trial: its refit model where there is one (the seed
+    with the lowest validation loss, or ``seed``), else the trial's own checkpoint."""
+    from hpo_nowcast.study.refit import describe, refit_record
+
+    record_ = refit_record(study)
+    if record_ is not None and record_.of_trial(trial.number):
+        run = record_.choose(trial.number, seed)
+        return Path(run.checkpoint), describe(record_, run)
+    if seed is not None:
+        raise NowcastError(f"trial {trial.number} has no refit models (run hpo-nowcast refit)")
+    path = Path(trial.user_attrs.get("checkpoint", ""))
+    if not path.is_file():
+        raise NowcastError(
+            f"study '{study.study_name}': no checkpoint file for trial {trial.number} (a study "
+            "keeps only its keep_best best checkpoints; ask for fewer with --top)"
+        )
+    return path, (
+        f"the trial's search-budget checkpoint {path} (no refit model; "
+        f"hpo-nowcast refit --study {study.study_name} trains the final one)"
+    )
+
+
+def evaluated_table2(storage: optuna.storages.BaseStorage, name: str) -> Path | None:
+    """The Table 2 that ``evaluate`` wrote for study ``name`` of this storage, if any."""
+    try:
+        study = optuna.load_study(study_name=name, storage=storage)
+    except KeyError:
+        return None
+    folder = recorded(study, REPORT)
+    try:  # a study evaluated before the report was recorded: where evaluate wrote it
+        report = ReportPaths(folder) if folder else study_paths(study).report
+    except NowcastError:
+        return None
+    return report.table2 if report.table2.is_file() else None
+
+
+def sibling_tables(storage: optuna.storages.BaseStorage, name: str) -> dict[str, Path]:
+    """The evaluated Table 2 of the same study for the other cells (``gru-x`` -> ``rnn-x``)."""
+    cell, _, rest = name.partition("-")
+    siblings = {}
+    if rest and cell in CELLS:
+        for other in CELLS:
+            table = None if other == cell else evaluated_table2(storage, f"{other}-{rest}")
+            if table is not None:
+                siblings[f"{other}-{rest}"] = table
+    return siblings
+
+
+def _evaluate_trial(
+    study: optuna.Study,
+    trial: optuna.trial.FrozenTrial,
+    source: Path,
+    options: EvaluationOptions,
+    report_paths: ReportPaths,
+    prepared: dict,
+    progress: bool,
+) -> tuple[TrialEvaluation, Path]:
+    """One trial's MC forecasts, report files and calibrated model (recorded in the study)."""
+    from tqdm import tqdm
+
+    from hpo_nowcast.data.windows import prepare_data
+    from hpo_nowcast.evaluation.figures import variable_units
+    from hpo_nowcast.evaluation.report import write_trial_report
+    from hpo_nowcast.models.checkpoint import load_checkpoint, save_checkpoint
+    from hpo_nowcast.models.train_run import model_label
+
+    checkpoint = load_checkpoint(source)
+    config = checkpoint.config.replace("data", train_stride=1, validation_stride=1)
+    key = repr(config.data)
+    if key not in prepared:  # the trials of one study share their data
+        prepared[key] = prepare_data(config.data)
+    data = prepared[key]
+    trained_on = checkpoint.scaler
+    if trained_on.variables != data.scaler.variables or not np.allclose(
+        trained_on.minimum, data.scaler.minimum
+    ):
+        raise NowcastError(
+            f"trial {trial.number}: the data differ from those it was trained on "
+            "(another scaler); evaluate it on the study's data"
+        )
+    label = f"{model_label(checkpoint.config.model)} trial {trial.number}"
+    total = (
+        -(-len(data.train) // options.train_stride)
+        + -(-len(data.validation) // options.validation_stride)
+        + len(data.test)
+    )
+    description = f"{label}: {options.samples} MC samples"
+    with tqdm(total=total, desc=description, unit="window", disable=not progress) as bar:
+        evaluation = evaluate_model(
+            checkpoint.model,
+            data,
+            label,
+            trial=trial.number,
+            params=trial.params,
+            samples=options.samples,
+            seed=options.seed,
+            train_stride=options.train_stride,
+            validation_stride=options.validation_stride,
+            progress=bar.update,
+            calibration=options.calibration,
+            linear_ridge=checkpoint.config.baselines.linear_ridge,
+            accelerator=options.accelerator,
+        )
+    units = variable_units(checkpoint.config.data)  # the figures' axes
+    write_trial_report(evaluation, report_paths.trial(trial.number), units=units)
+    extra = {
+        **checkpoint.extra,
+        "calibration": evaluation.calibration.to_dict(),
+        "mc_samples": options.samples,
+        "study": study.study_name,
+        "trial": trial.number,
+        "source": str(source),  # export takes this calibration only for this model
+    }
+    calibrated = save_checkpoint(
+        report_paths.calibrated(trial.number),
+        checkpoint.model,
+        checkpoint.config,
+        data=checkpoint.data,
+        extra=extra,
+    )
+    record_calibrated(study, trial.number, calibrated)  # where export takes it from
+    return evaluation, calibrated
+
+
+def _attach(storage, store, trial: optuna.trial.FrozenTrial, path: Path) -> None:
+    """Attach ``path`` to the trial in the artifact store, or replace the file attached."""
+    from optuna.artifacts import get_all_artifact_meta
+
+    from hpo_nowcast.study.storage import attach_to_trial
+
+    attached = {m.filename: m.artifact_id for m in get_all_artifact_meta(trial, storage=storage)}
+    if path.name in attached:
+        with path.open("rb") as content:
+            store.write(attached[path.name], content)
+    else:
+        attach_to_trial(storage, trial, store, path=path)
+
+
+def _summary(evaluation: TrialEvaluation, calibrated: Path) -> str:
+    from hpo_nowcast.evaluation.forecasts import fraction
+
+    scores = evaluation.scores
+    calibrated_share = scores["coverage_calibrated"].drop("mean")
+    adaptive_share = scores["coverage_adaptive"].drop("mean")
+    return (
+        f"{evaluation.label}: {evaluation.seconds:.0f} s; test NRMSE (MC mean) "
+        f"{scores.loc['mean', 'nrmse']:.4f}; band coverage on test "
+        f"{fraction(scores.loc['mean', 'coverage'])} -> "
+        f"{fraction(scores.loc['mean', 'coverage_calibrated'])} calibrated "
+        f"(per variable {fraction(calibrated_share.min())} to "
+        f"{fraction(calibrated_share.max())}); adaptive "
+        f"{fraction(adaptive_share.min())} to {fraction(adaptive_share.max())}; "
+        f"calibrated model {calibrated}"
+    )
+
+
+def evaluate_study(
+    study: optuna.Study,
+    storage: optuna.storages.BaseStorage,
+    paths: RunPaths,
+    trials: list[optuna.trial.FrozenTrial],
+    options: EvaluationOptions = EvaluationOptions(),
+    refit_seed: int | None = None,
+    out: Path | None = None,
+    reseed: pd.DataFrame | None = None,
+    command: str = "hpo-nowcast evaluate",
+    progress: bool = True,
+    announce: Callable[[str], None] = print,
+) -> StudyEvaluation:
+    """Evaluate ``trials`` of ``study`` (see the module's docstring); ``out``: the report
+    folder (default: the study's ``report/``), recorded in the study."""
+    import resource
+
+    from optuna.artifacts import FileSystemArtifactStore
+
+    from hpo_nowcast.evaluation.report import table2, write_study_report
+
+    started = time.perf_counter()
+    sources = {t.number: model_source(study, t, refit_seed) for t in trials}
+    report_paths = ReportPaths(Path(out).absolute()) if out else study_paths(study, paths).report
+    store_folder = paths.artifacts or recorded(study, ARTIFACT_STORE) or paths.artifact_store
+    store_folder.mkdir(parents=True, exist_ok=True)
+    store = FileSystemArtifactStore(store_folder)
+    prepared: dict = {}
+    evaluations, calibrated_models = [], {}
+    for trial in trials:
+        source, taken = sources[trial.number]
+        announce(f"evaluating trial {trial.number}: {taken}")
+        evaluation, calibrated = _evaluate_trial(
+            study=study,
+            trial=trial,
+            source=source,
+            options=options,
+            report_paths=report_paths,
+            prepared=prepared,
+            progress=progress,
+        )
+        for path in evaluation.files:  # evaluating again replaces a file, attaches it once
+            _attach(storage, store, trial, path=path)
+        calibrated_models[trial.number] = calibrated
+        announce(_summary(evaluation, calibrated))
+        evaluations.append(evaluation)
+    record(study, REPORT, report_paths.folder)
+    record(study, ARTIFACT_STORE, store_folder)
+    siblings = sibling_tables(storage, study.study_name)
+    peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    report = write_study_report(
+        study.study_name,
+        evaluations,
+        folder=report_paths.folder,
+        siblings=siblings,
+        command=command,
+        seconds=time.perf_counter() - started,
+        peak_mib=peak_mib,
+        reseed=reseed,
+    )
+    return StudyEvaluation(
+        study=study.study_name,
+        evaluations=evaluations,
+        sources={number: taken for number, (_, taken) in sources.items()},
+        calibrated=calibrated_models,
+        table2=table2(evaluations, siblings),
+        report=report,
+        store=store_folder,
+        seconds=time.perf_counter() - started,
+        peak_mib=peak_mib,
+    )

@@ -1,0 +1,160 @@
+"""The objective: one trial trains one network with the trial's parameters.
+
+A grid trial first claims its point (:mod:`hpo_nowcast.study.grid_once`); a ladder's trial
+continues its point from the rung before (:mod:`hpo_nowcast.study.climb`); a trial of a
+two-objective study over the latency limit ends PRUNED before it trains.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+import optuna
+
+from hpo_nowcast.config import RunConfig
+from hpo_nowcast.data.windows import PreparedData
+from hpo_nowcast.metrics import nrmse
+from hpo_nowcast.models.checkpoint import save_checkpoint
+from hpo_nowcast.models.model import parameter_count
+from hpo_nowcast.models.training import predict, train
+from hpo_nowcast.models.training_state import (
+    TrainingState,
+    load_training_state,
+    save_training_state,
+)
+from hpo_nowcast.onboard.latency import CostModel, architecture, measure_latency, nowcast_work
+from hpo_nowcast.study.definitions import apply_params
+from hpo_nowcast.study.front import COST_MODEL, OVER_LIMIT
+from hpo_nowcast.study.grid_once import claim_grid_point
+from hpo_nowcast.study.ladder import CONTINUES, POINT, RUNG, STATE
+from hpo_nowcast.study.plan import StudyPlan, window_shape
+
+_logger = logging.getLogger(__name__)
+
+FINALIST_SAVE_EVERY = 10  # epochs between a finalist's saves of its progress
+
+
+class TrialDiverged(Exception):
+    """A trial whose loss became NaN or infinite; it ends as FAIL and the study goes on."""
+
+
+def run_trial(trial: optuna.Trial, plan: StudyPlan, data: PreparedData) -> float:
+    """One trial of the study: a grid trial first makes sure that its point is its to run."""
+    if plan.sampler == "grid":
+        claim_grid_point(trial)
+    return objective(trial, plan, data)
+
+
+def objective(
+    trial: optuna.Trial, plan: StudyPlan, data: PreparedData
+) -> float | tuple[float, float]:
+    """Train one network with the trial's parameters; return its best validation loss (and
+    the latency its nowcast costs, for two objectives).
+
+    A ladder's trial continues its point from the rung before and trains to its rung's end;
+    below the finalists' rung it reports its loss and ends PRUNED. A trial whose latency is
+    over ``plan.max_latency_ms`` ends PRUNED before it trains.
+    """
+    params = {d.name: d.suggest(trial) for d in plan.definition.space}
+    config = plan.budget.apply(apply_params(plan.config, params))
+    latency_ms = _latency_before_training(trial, plan, data, config=config)
+    rung = trial.user_attrs.get(RUNG)
+    paused, final = None, True
+    if rung is not None:
+        config, paused, final = _rung_start(trial, plan, config, rung=rung)
+    callbacks = []
+    if plan.sampler != "grid" and plan.definition.pruner != "none":
+        from optuna_integration import PyTorchLightningPruningCallback
+
+        callbacks.append(PyTorchLightningPruningCallback(trial, monitor="val_loss"))
+    saving = None
+    if rung is not None and final:  # a finalist may train for an hour: keep its progress
+        saving = (plan.paths.finalist_progress(trial.user_attrs[POINT]), FINALIST_SAVE_EVERY)
+    cpu_started = time.process_time()  # all threads of this process
+    try:
+        result = train(
+            config, data, progress=False, callbacks=callbacks, paused=paused, save_progress=saving
+        )
+    except optuna.TrialPruned:
+        trial.set_user_attr("cpu_seconds", round(time.process_time() - cpu_started, 2))
+        raise
+    except (KeyboardInterrupt, SystemExit):  # Lightning turns Ctrl-C into sys.exit(1)
+        trial.set_user_attr("interrupted", True)  # run again on resume, not counted as done
+        raise KeyboardInterrupt from None
+    trial.set_user_attr("epochs", result.epochs)
+    trial.set_user_attr("train_seconds", round(result.seconds, 2))
+    trial.set_user_attr("cpu_seconds", round(time.process_time() - cpu_started, 2))
+    trial.set_user_attr("parameters", parameter_count(result.model))
+    if not math.isfinite(result.best_val_loss):
+        trial.set_user_attr("fail_reason", "diverged: validation loss NaN or infinite")
+        raise TrialDiverged(f"trial {trial.number} diverged")
+    x, y = data.validation.tensors()
+    scores = nrmse(
+        data.to_physical(y.numpy()), data.to_physical(predict(result.model, data.validation))
+    )
+    trial.set_user_attr("val_nrmse", dict(zip(data.targets, map(float, scores), strict=True)))
+    trial.set_user_attr("val_nrmse_mean", float(np.nanmean(scores)))
+    if rung is not None:
+        trial.report(result.best_val_loss, step=result.epochs)  # the value if it ends PRUNED
+        if not final:
+            state = save_training_state(plan.paths.training_state(trial.number), result.state)
+            trial.set_user_attr(STATE, str(state))
+            raise optuna.TrialPruned(f"rung {rung}: {result.epochs} epochs in all")
+    path = plan.paths.checkpoint(trial.number)
+    save_checkpoint(
+        path,
+        result.model,
+        config,
+        data=data.describe(),
+        extra={"study": plan.name, "trial": trial.number, "params": params},
+    )
+    trial.set_user_attr("checkpoint", str(path))
+    if saving is not None:
+        saving[0].unlink(missing_ok=True)
+    if latency_ms is not None:
+        # What the proxy stands for, measured with the runtime export would use.
+        trial.set_user_attr("latency", measure_latency(result.model).to_attrs())
+        return result.best_val_loss, latency_ms
+    return result.best_val_loss
+
+
+def _latency_before_training(
+    trial: optuna.Trial, plan: StudyPlan, data: PreparedData, config: RunConfig
+) -> float | None:
+    """The trial's latency from its architecture (two objectives; else None); a trial over
+    the limit ends PRUNED here, having trained nothing."""
+    if not plan.definition.multi_objective:
+        return None
+    model = CostModel.from_dict(trial.study.user_attrs[COST_MODEL])
+    work = nowcast_work(architecture(config.model, window_shape(data)), samples=model.samples)
+    latency_ms = model.predict_ms(work)
+    trial.set_user_attr("latency_gflop", round(work.gflop, 6))
+    trial.set_user_attr("latency_ms", round(latency_ms, 4))
+    if plan.max_latency_ms is not None and latency_ms > plan.max_latency_ms:
+        why = f"latency {latency_ms:.2f} ms is over the limit {plan.max_latency_ms:g} ms"
+        trial.set_user_attr(OVER_LIMIT, why)
+        raise optuna.TrialPruned(why)
+    return latency_ms
+
+
+def _rung_start(
+    trial: optuna.Trial, plan: StudyPlan, config: RunConfig, rung: int
+) -> tuple[RunConfig, TrainingState | None, bool]:
+    """A ladder trial's config (its rung's epochs), the training it continues, and whether
+    it is a finalist (trains on to early stopping)."""
+    ladder = plan.budget.ladder
+    final = rung == len(ladder.sizes(len(plan.definition.grid()))) - 1
+    if not final:
+        config = config.replace("training", max_epochs=ladder.epochs(rung, plan.budget.max_epochs))
+    if rung == 0:
+        return config, None, final
+    progress = plan.paths.finalist_progress(trial.user_attrs[POINT])
+    if final and progress.exists():  # an earlier try of this finalist was stopped
+        _logger.info("trial %d continues its point's progress %s", trial.number, progress)
+        return config, load_training_state(progress), final
+    number = trial.user_attrs[CONTINUES]
+    before = next(t for t in trial.study.get_trials(deepcopy=False) if t.number == number)
+    return config, load_training_state(before.user_attrs[STATE]), final
