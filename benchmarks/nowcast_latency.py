@@ -15,9 +15,11 @@ one run, side by side:
 Next to them, the FLOP bound: the floating-point work of our algorithm divided by this
 machine's measured single-thread GEMM rate on the decoder's matrix shape.
 
-Last, ``--cold-start`` fresh processes each load the GRU's ``.onnx`` nowcaster and make its
-first forecast (``benchmarks/results/nowcast-cold-start.csv``): the wall time, the peak
-resident memory, and which of torch, Lightning, Optuna and pandas they loaded (none should).
+The table is printed and written to ``benchmarks/results/nowcast-latency.csv`` (``--results``
+moves it). Last, ``--cold-start`` fresh processes each load the GRU's ``.onnx`` nowcaster and
+make its first forecast (``benchmarks/results/nowcast-cold-start.csv``): the wall time, the
+peak resident memory, and which of torch, Lightning, Optuna and pandas they loaded (none
+should).
 
     python benchmarks/nowcast_latency.py [--repeats 300] [--samples 200] [--cold-start 5]
 
@@ -49,11 +51,12 @@ import pandas as pd
 import torch
 from torch import nn
 
-from hpo_nowcast.checkpoint import Checkpoint
 from hpo_nowcast.config import RunConfig
-from hpo_nowcast.export import MonteCarloProgram, export_model, load_model
-from hpo_nowcast.model import CELL_TYPES, Seq2Seq
-from hpo_nowcast.nowcaster import Nowcaster
+from hpo_nowcast.models.checkpoint import Checkpoint
+from hpo_nowcast.models.model import CELL_TYPES, Seq2Seq
+from hpo_nowcast.onboard.export import MonteCarloProgram, export_model
+from hpo_nowcast.onboard.nowcaster import Nowcaster
+from hpo_nowcast.onboard.runtime import load_model
 
 T, T2, D, H = 25, 30, 10, 100
 GATES = {"rnn": 1, "gru": 3, "lstm": 4}
@@ -319,7 +322,7 @@ def main() -> None:
     torch.set_num_threads(1)
     folder = Path(tempfile.mkdtemp())
     if args.model:
-        from hpo_nowcast.checkpoint import load_checkpoint
+        from hpo_nowcast.models.checkpoint import load_checkpoint
 
         models = {Path(m).name: load_checkpoint(m) for m in args.model}
         models.update({f"untrained {a}": hybrid_of(a) for a in args.architecture})
@@ -340,12 +343,24 @@ def main() -> None:
         f"one nowcast, {args.samples} MC realizations, 1 thread, hidden {H}, 1 layer, "
         f"{args.repeats} repeats; the sample period at 8.6 Hz is 116 ms\n"
     )
-    print("| cell | what | median (ms) | p99 (ms) | share of FLOP bound | file |")
-    print("|---|---|---|---|---|---|")
-    for cell, label, p50, p99, share, size in rows:
-        p99_text = "" if p99 is None else f"{p99:.2f}"
-        size_text = "" if size is None else f"{size / 1024:.0f} KiB"
-        print(f"| {cell} | {label} | {p50:.2f} | {p99_text} | {share:.2f} | {size_text} |")
+    table = [
+        {
+            "cell": cell,
+            "what": label,
+            "median (ms)": f"{p50:.2f}",
+            "p99 (ms)": "" if p99 is None else f"{p99:.2f}",
+            "share of FLOP bound": f"{share:.2f}",
+            "file": "" if size is None else f"{size / 1024:.0f} KiB",
+        }
+        for cell, label, p50, p99, share, size in rows
+    ]
+    results = Path(args.results)
+    results.mkdir(parents=True, exist_ok=True)
+    pd.DataFrame(table).to_csv(results / "nowcast-latency.csv", index=False)
+    print("| " + " | ".join(table[0]) + " |")
+    print("|" + "---|" * len(table[0]))
+    for row in table:
+        print("| " + " | ".join(row.values()) + " |")
     onnx = folder / "gru.onnx"
     if args.cold_start and onnx.is_file():
         row = cold_start(onnx, args.cold_start)

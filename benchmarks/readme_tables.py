@@ -8,10 +8,10 @@ The README and each page of ``docs/`` mark each included table with a pair of co
     <!-- end table -->
 
 A ``.md`` file is included as it is; a ``.csv`` file becomes a Markdown table with its cells
-exactly as written; ``code:NAME`` is a table the package computes (:data:`CODE_TABLES`), such
-as the surrogate's parameters, which stand only in the code. ``tests/test_readme_tables.py``
-checks that the README agrees with the files, so a figure is never retyped by hand. Paths
-are relative to the repository's root.
+exactly as written (a ``|`` in one escaped); ``code:NAME`` is a table the package computes
+(:data:`CODE_TABLES`), such as the surrogate's parameters, which stand only in the code.
+``tests/test_readme_tables.py`` checks that the README agrees with the files, so a figure is
+never retyped by hand. Paths are relative to the repository's root.
 
     python benchmarks/readme_tables.py          # rewrite the tables of README.md and docs/
     python benchmarks/readme_tables.py --check  # exit 1 where one is stale
@@ -30,7 +30,7 @@ BLOCK = re.compile(r"(<!-- table: (?P<path>\S+) -->\n)(?P<body>.*?)(<!-- end tab
 
 
 def _surrogate_parameters() -> list[list[str]]:
-    from hpo_nowcast.seakeeping import parameter_table
+    from hpo_nowcast.data.seakeeping import parameter_table
 
     table = parameter_table()
     return [list(table.columns)] + [[str(v) for v in row] for row in table.itertuples(index=False)]
@@ -41,6 +41,7 @@ CODE_TABLES = {"surrogate-parameters": _surrogate_parameters}
 
 
 def _rows_markdown(rows: list[list[str]]) -> str:
+    rows = [[cell.replace("|", "\\|") for cell in row] for row in rows]  # a "|" in a cell
     header, body = rows[0], rows[1:]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(row) + " |" for row in body]
