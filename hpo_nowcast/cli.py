@@ -169,13 +169,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     paths = _paths(args)
     config = _with_accelerator(_config(args.config), args)
     out = Path(args.out) if args.out else paths.comparison(args.cell, args.budget)
+    parts, progress = paths.comparison_parts(out), not args.no_progress
     histories = run_comparison(
-        plan,
-        config,
-        paths,
-        progress=not args.no_progress,
-        report_only=args.report_only,
-        parts=out / "studies",
+        plan, config, paths, progress=progress, report_only=args.report_only, parts=parts
     )
     files = write_comparison(histories, out, within=args.n_trials)
     print(f"{len(histories)} studies in {time.perf_counter() - started:.0f} s (this run)")

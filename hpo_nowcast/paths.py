@@ -218,6 +218,11 @@ class RunPaths:
         """``compare``'s default output folder."""
         return self.root / f"compare-{cell}-{budget}"
 
+    @staticmethod
+    def comparison_parts(folder: Path) -> Path:
+        """Where ``compare`` keeps one small file per finished study, in its output folder."""
+        return Path(folder) / "studies"
+
     def reproduction(self, horizon: str) -> Path:
         """``reproduce``'s folder: its record, tables, figures and ``reproduce.md``."""
         return self.root / f"reproduce-{horizon}"

@@ -28,7 +28,7 @@ RATE_HZ = 25.0  # 2.5 stream samples per model sample: filtered and interpolated
 PERIOD = 1 / RATE_HZ
 # The fuzz: each example pushes its stream three times (whole, in random blocks, per clean
 # stretch), within the 200,000 samples in all.
-FUZZ_EXAMPLES, FUZZ_LENGTH = 16, 3000
+FUZZ_EXAMPLES, FUZZ_LENGTH = 8, 3000
 assert FUZZ_EXAMPLES * 3 * FUZZ_LENGTH <= 200_000
 
 

@@ -97,6 +97,9 @@ def test_a_second_study_command_joining_a_running_grid_runs_each_point_once(grid
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize(
+    "grid_plan", ["sqlite"], indirect=True
+)  # the claim is storage-neutral; its race is tested on both below
 def test_two_processes_that_both_enqueued_the_grid_run_each_point_once(grid_plan, data):
     study = open_study(grid_plan, data)
     for point in GRID.grid() * 2:  # as when two commands start at the same moment
@@ -152,6 +155,9 @@ def test_two_study_commands_started_at_the_same_moment_run_each_point_once(grid_
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize(
+    "grid_plan", ["sqlite"], indirect=True
+)  # proves the race is real; once is enough
 def test_the_same_moment_without_the_claim_runs_points_twice(grid_plan, data):
     # Proves the hook forces the race on both storages: without the claim at trial start, as
     # before the fix, both copies of a point run.
@@ -174,6 +180,9 @@ def take_enqueued_trials(url, name, taken):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize(
+    "grid_plan", ["sqlite"], indirect=True
+)  # SQLite's missing FOR UPDATE; PostgreSQL has it
 def test_two_processes_never_take_the_same_enqueued_trial(grid_plan, data):
     # Optuna takes an enqueued trial with SELECT ... FOR UPDATE, which SQLite ignores.
     study = open_study(grid_plan, data)

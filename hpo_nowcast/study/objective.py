@@ -19,7 +19,6 @@ from hpo_nowcast.data.windows import PreparedData
 from hpo_nowcast.metrics import nrmse
 from hpo_nowcast.models.checkpoint import save_checkpoint
 from hpo_nowcast.models.model import parameter_count
-from hpo_nowcast.models.training import predict, train
 from hpo_nowcast.models.training_state import (
     TrainingState,
     load_training_state,
@@ -35,6 +34,21 @@ from hpo_nowcast.study.plan import StudyPlan, window_shape
 _logger = logging.getLogger(__name__)
 
 FINALIST_SAVE_EVERY = 10  # epochs between a finalist's saves of its progress
+
+
+def train(config: RunConfig, data: PreparedData, **options):
+    """:func:`hpo_nowcast.models.training.train`, with Lightning imported at the first
+    training: a process that only claims, skips or waits for grid points (a command that
+    joins a study whose points run elsewhere) starts without it."""
+    from hpo_nowcast.models.training import train as train_now
+
+    return train_now(config, data, **options)
+
+
+def predict(model, windows):
+    from hpo_nowcast.models.training import predict as predict_now
+
+    return predict_now(model, windows)
 
 
 class TrialDiverged(Exception):

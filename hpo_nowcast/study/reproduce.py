@@ -124,7 +124,7 @@ def reproduce(
                 f"{cell}: study {study_plan.name}, trial {trial.number} {trial.params}; "
                 f"{record.seconds(cell):.0f} s in all"
             )
-    return write_reproduction(plan=plan, record=record, cells=cells, folder=folder, results=results)
+    return write_reproduction(plan=plan, record=record, parts=cells, folder=folder, results=results)
 
 
 def _grid(run: _Run, cell: str, study_plan) -> optuna.Study:

@@ -96,7 +96,7 @@ def read_cell_part(folder: Path, study: str) -> CellResults | None:
 def write_reproduction(
     plan: ReproductionPlan,
     record: ReproductionRecord,
-    cells: dict[str, CellResults],
+    parts: dict[str, CellResults],
     folder: Path,
     results: Path | None,
 ) -> Reproduction:
@@ -108,11 +108,11 @@ def write_reproduction(
     folder.mkdir(parents=True, exist_ok=True)
     grids, refits = [], []
     for cell in plan.cells:
-        entry, part = record.cells[cell], cells[cell]
+        entry, part = record.cells[cell], parts[cell]
         grid = part.grid
         grids.append(grid.assign(cell=cell, winner=grid.trial == entry["evaluated"]["trial"]))
         refits.append(part.refit.assign(cell=cell))
-    table2 = combined_table2({cell: cells[cell].nrmse for cell in plan.cells})
+    table2 = combined_table2({cell: parts[cell].nrmse for cell in plan.cells})
     versus = versus_paper(table2)
     grid = pd.concat(grids, ignore_index=True)
     grid = grid[["cell", *[c for c in grid.columns if c != "cell"]]]
@@ -129,8 +129,8 @@ def write_reproduction(
     grid.to_csv(files[2], index=False, float_format="%.5g")
     files.append(folder / "refit.csv")
     refit.to_csv(files[-1], index=False, float_format="%.5g")
-    if all(cells[cell].forecasts is not None for cell in plan.cells):
-        forecasts = {cell: cells[cell].forecasts for cell in plan.cells}
+    if all(parts[cell].forecasts is not None for cell in plan.cells):
+        forecasts = {cell: parts[cell].forecasts for cell in plan.cells}
         rate_hz, units = plan.config.data.rate_hz, variable_units(plan.config.data)
         files += [
             plot_residual_stats(forecasts, folder / "fig3-residual-stats.png"),
