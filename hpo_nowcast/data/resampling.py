@@ -7,7 +7,6 @@ resampler, so a replayed record and a live stream give identical inputs.
 from __future__ import annotations
 
 import numpy as np
-from scipy import signal
 
 from hpo_nowcast.errors import RecordError
 
@@ -76,6 +75,7 @@ class CausalResampler:
         if self.passthrough or len(block) == 0:
             self._consumed += len(block)
             return block, times_s
+        signal = _signal()
         if self._state is None:
             # Start in steady state at the first sample, so there is no start-up transient.
             self._state = signal.sosfilt_zi(self._sos)[:, :, None] * block[0]
@@ -121,12 +121,21 @@ def anti_aliasing_filter(
 ) -> np.ndarray:
     """The causal Butterworth low-pass run before down-sampling, as second-order sections;
     ``cutoff`` is a fraction of the output Nyquist frequency."""
-    return signal.butter(order, cutoff * output_rate_hz / input_rate_hz, output="sos")
+    return _signal().butter(order, cutoff * output_rate_hz / input_rate_hz, output="sos")
 
 
 def filter_delay_s(sos: np.ndarray, input_rate_hz: float) -> float:
     """The filter's group delay averaged over the motion band, in seconds."""
+    signal = _signal()
     b, a = signal.sos2tf(sos)
     band = np.linspace(*MOTION_BAND_HZ, 50)
     _, delay = signal.group_delay((b, a), w=band, fs=input_rate_hz)  # in input samples
     return float(np.mean(delay)) / input_rate_hz
+
+
+def _signal():
+    """``scipy.signal``, imported when a stream is first resampled: it takes seconds to import,
+    and most processes that import this package (a study's workers, say) never resample."""
+    from scipy import signal
+
+    return signal
