@@ -122,3 +122,16 @@ def test_a_history_leaves_out_skipped_and_interrupted_trials():
         )
     history = compare.RunHistory.of(study, "tpe", "paper", 0)
     assert history.values == (0.3, 0.2)  # a skipped or interrupted trial is no result
+
+
+def test_a_damaged_committed_study_is_one_line_naming_it(tmp_path):
+    from hpo_nowcast.errors import NowcastError
+
+    compare.save_part(tmp_path, history("tpe", [0.3, NAN]), fingerprint="abc")
+    loaded = compare.load_part(tmp_path, "tpe-paper-0", "abc")
+    assert loaded.values[0] == 0.3 and math.isnan(loaded.values[1])
+    assert compare.load_part(tmp_path, "tpe-paper-0", "other settings") is None
+    assert compare.load_part(tmp_path, "never-run", "abc") is None
+    (tmp_path / "tpe-paper-0.json").write_text("{ half a fi")
+    with pytest.raises(NowcastError, match=r"tpe-paper-0\.json: not a finished study"):
+        compare.load_part(tmp_path, "tpe-paper-0", "abc")

@@ -240,3 +240,16 @@ def test_the_accelerator_moves_grid_refit_and_evaluation_but_names_no_new_study(
     assert plan.study_plan("gru", paths).name == on_cpu.study_plan("gru", paths).name
     args = build_parser().parse_args(["reproduce", "--accelerator", "gpu"])
     assert args.accelerator == "gpu"
+
+
+def test_a_damaged_committed_cell_is_one_line_naming_it(tmp_path):
+    from hpo_nowcast.errors import NowcastError
+    from hpo_nowcast.study.reproduce_report import CELL_FILES, read_cell_part
+
+    for name in CELL_FILES:
+        (tmp_path / name).write_text("a\n1\n")
+    assert read_cell_part(tmp_path / "absent", "s") is None
+    with pytest.raises(NowcastError, match=r"record\.json: damaged"):
+        read_cell_part(tmp_path, "s")
+    (tmp_path / "record.json").write_text('{"study": "other", "evaluated": {}}')
+    assert read_cell_part(tmp_path, "s") is None  # of other settings: not taken

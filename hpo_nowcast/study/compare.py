@@ -23,7 +23,7 @@ import pandas as pd
 
 from hpo_nowcast.config import RunConfig
 from hpo_nowcast.data.windows import PreparedData, prepare_data
-from hpo_nowcast.errors import ConfigError
+from hpo_nowcast.errors import ConfigError, NowcastError
 from hpo_nowcast.paths import RunPaths, write_atomically
 from hpo_nowcast.study.plan import StudyPlan, plan_study
 from hpo_nowcast.study.run import run_study
@@ -187,11 +187,16 @@ def load_part(folder: Path, name: str, fingerprint: str | None) -> RunHistory | 
     path = Path(folder) / f"{name}.json"
     if not path.is_file():
         return None
-    record = json.loads(path.read_text())
-    if fingerprint is not None and record.pop("fingerprint", None) != fingerprint:
-        return None
-    record.pop("fingerprint", None)
-    return RunHistory(**{**record, "values": tuple(record["values"])})
+    try:
+        record = json.loads(path.read_text())
+        recorded = record.pop("fingerprint", None)
+        history = RunHistory(**{**record, "values": tuple(record["values"])})
+    except (json.JSONDecodeError, TypeError, KeyError) as error:
+        raise NowcastError(
+            f"{path}: not a finished study of compare ({type(error).__name__}: {error}); "
+            "delete it to run that study again"
+        ) from None
+    return None if fingerprint is not None and recorded != fingerprint else history
 
 
 def _median_and_range(values: list[float], digits: str) -> tuple[str, str]:

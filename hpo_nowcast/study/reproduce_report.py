@@ -16,6 +16,7 @@ import numpy as np
 import optuna
 import pandas as pd
 
+from hpo_nowcast.errors import NowcastError
 from hpo_nowcast.metrics import normalized_residuals, nrmse, residual_moments
 from hpo_nowcast.paths import write_atomically
 from hpo_nowcast.study.reproduce_plan import (
@@ -82,7 +83,13 @@ def read_cell_part(folder: Path, study: str) -> CellResults | None:
     another study, that is of other settings)."""
     if not all((folder / name).is_file() for name in CELL_FILES):
         return None
-    record = json.loads((folder / "record.json").read_text())
+    try:
+        record = json.loads((folder / "record.json").read_text())
+    except json.JSONDecodeError:
+        raise NowcastError(
+            f"{folder / 'record.json'}: damaged (not valid JSON); restore it from git, or "
+            "delete the folder to run that cell again"
+        ) from None
     if record.get("study") != study or "evaluated" not in record:
         return None
     return CellResults(
