@@ -253,14 +253,36 @@ def test_a_finalist_stopped_midway_continues_from_its_saved_progress(
             real_train(config.replace("training", max_epochs=3), data, **kwargs)
             raise SystemExit(1)  # what Lightning does on Ctrl-C
         if kwargs.get("save_progress"):
-            continued.append(kwargs["paused"].epochs)
+            continued.append(kwargs["paused"])
+            resumed.append(real_train(config, data, **kwargs))
+            return resumed[-1]
         return real_train(config, data, **kwargs)
 
+    resumed = []
     monkeypatch.setattr(objective_module, "train", stopped_after_3_epochs)
     with pytest.raises(KeyboardInterrupt):
         run_study(plan, data, None, None, progress=False)
     assert len(list((tmp_path / "ladder" / "rungs").glob("point-*-progress.safetensors"))) == 1
     study = run_study(plan, data, None, None, progress=False)
-    assert continued[1] == 3  # the rerun finalist continued from its saved epoch 3
+    saved = continued[1]
+    assert saved.epochs == 3  # the rerun finalist continued from its saved epoch 3
     assert outcome(study) == outcome(climbed[1])
     assert not list((tmp_path / "ladder" / "rungs").glob("point-*-progress.safetensors"))
+    # Its recorded seconds are those of both tries at its rung: before the stop and after.
+    finalist = next(t for t in study.trials if t.state.name == "COMPLETE")
+    before = next(t for t in study.trials if t.number == finalist.user_attrs["continues"])
+    rung_before = before.user_attrs[objective_module.POINT_SECONDS]
+    first_try = (saved.seconds - rung_before[0], saved.cpu_seconds - rung_before[1])
+    assert first_try[0] > 0 and first_try[1] > 0
+    assert finalist.user_attrs["train_seconds"] == pytest.approx(
+        first_try[0] + resumed[-1].seconds, abs=0.02
+    )
+    assert finalist.user_attrs["cpu_seconds"] >= first_try[1]
+    table = trials_table(study).set_index("point")
+    point = finalist.user_attrs["point"]
+    spent = sum(
+        t.user_attrs["train_seconds"]
+        for t in study.trials
+        if t.user_attrs.get("point") == point and t.state.name != "FAIL"
+    )
+    assert table.loc[point, "seconds"] == pytest.approx(spent, abs=0.02)

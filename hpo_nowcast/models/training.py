@@ -160,6 +160,7 @@ class SaveProgress(Callback):
             stopped=False,
             model=module.model,
             seconds=self.clock.seconds(),
+            cpu_seconds=self.clock.cpu_seconds(),
         )
         save_training_state(self.path, state)
 
@@ -172,6 +173,7 @@ def _training_state(
     stopped: bool,
     model,
     seconds: float,
+    cpu_seconds: float,
 ) -> TrainingState:
     """What continuing a training needs, from the callbacks that followed it."""
     return TrainingState(
@@ -186,21 +188,31 @@ def _training_state(
         random=pause.random,
         linear_ridges=getattr(model, "linear_ridges", None),
         seconds=seconds,
+        cpu_seconds=cpu_seconds,
     )
 
 
 @dataclass
 class TrainingClock:
-    """Wall-clock seconds of one training, counted on from those of the calls before it."""
+    """Wall-clock and CPU seconds of one training (CPU: all threads of this process),
+    counted on from those of the calls before it."""
 
     before: float = 0.0
+    cpu_before: float = 0.0
     started: float = field(default_factory=time.perf_counter)
+    cpu_started: float = field(default_factory=time.process_time)
 
     def seconds(self) -> float:
         return self.before + self.this_call()
 
     def this_call(self) -> float:
         return time.perf_counter() - self.started
+
+    def cpu_seconds(self) -> float:
+        return self.cpu_before + self.cpu_this_call()
+
+    def cpu_this_call(self) -> float:
+        return time.process_time() - self.cpu_started
 
 
 class EpochClock(Callback):
@@ -371,7 +383,7 @@ def train(
         torch.set_num_threads(training.threads)
     pl.seed_everything(training.seed, verbose=False)
     # the hybrid's ridge fit counts in its training time
-    clock = TrainingClock(before=0.0 if paused is None else paused.seconds)
+    clock = TrainingClock(*((0.0, 0.0) if paused is None else (paused.seconds, paused.cpu_seconds)))
     model = build_model(config.model, data)
     if paused is not None:
         model.load_state_dict(paused.weights)
@@ -418,6 +430,7 @@ def train(
         stopped=stopped,
         model=model,
         seconds=clock.before + seconds,
+        cpu_seconds=clock.cpu_seconds(),
     )
     return TrainResult(
         model=model,

@@ -41,6 +41,7 @@ class TrainingState:
     random: dict[str, torch.Tensor]  # the random streams' states (random_states)
     linear_ridges: list[float] | None = None  # a hybrid's ridges (checkpoint metadata)
     seconds: float = 0.0  # wall-clock training seconds so far, over the calls that continued it
+    cpu_seconds: float = 0.0  # CPU seconds (all threads) so far, over the same calls
 
 
 def save_training_state(path: str | Path, state: TrainingState) -> Path:
@@ -63,6 +64,7 @@ def save_training_state(path: str | Path, state: TrainingState) -> Path:
         "stopped": state.stopped,
         "linear_ridges": state.linear_ridges,
         "seconds": state.seconds,
+        "cpu_seconds": state.cpu_seconds,
     }
     return save_tensors(path, tensors, metadata)
 
@@ -94,6 +96,7 @@ def load_training_state(path: str | Path) -> TrainingState:
         random=parts["random"],
         linear_ridges=metadata["linear_ridges"],
         seconds=float(metadata.get("seconds", 0.0)),  # absent from states written before
+        cpu_seconds=float(metadata.get("cpu_seconds", 0.0)),
     )
 
 

@@ -34,6 +34,9 @@ from hpo_nowcast.study.plan import StudyPlan, window_shape
 _logger = logging.getLogger(__name__)
 
 FINALIST_SAVE_EVERY = 10  # epochs between a finalist's saves of its progress
+#: A ladder trial's attr: its point's training seconds so far, [wall, CPU], over every rung
+#: and every try; a trial's own ``train_seconds`` and ``cpu_seconds`` are its rung's share.
+POINT_SECONDS = "point_seconds"
 
 
 def train(config: RunConfig, data: PreparedData, **options):
@@ -76,9 +79,9 @@ def objective(
     config = plan.budget.apply(apply_params(plan.config, params))
     latency_ms = _latency_before_training(trial, plan, data, config=config)
     rung = trial.user_attrs.get(RUNG)
-    paused, final = None, True
+    paused, final, before = None, True, (0.0, 0.0)
     if rung is not None:
-        config, paused, final = _rung_start(trial, plan, config, rung=rung)
+        config, paused, final, before = _rung_start(trial, plan, config, rung=rung)
     callbacks = []
     if plan.sampler != "grid" and plan.definition.pruner != "none":
         from optuna_integration import PyTorchLightningPruningCallback
@@ -99,8 +102,14 @@ def objective(
         trial.set_user_attr("interrupted", True)  # run again on resume, not counted as done
         raise KeyboardInterrupt from None
     trial.set_user_attr("epochs", result.epochs)
-    trial.set_user_attr("train_seconds", round(result.seconds, 2))
-    trial.set_user_attr("cpu_seconds", round(time.process_time() - cpu_started, 2))
+    if rung is None:
+        trial.set_user_attr("train_seconds", round(result.seconds, 2))
+        trial.set_user_attr("cpu_seconds", round(time.process_time() - cpu_started, 2))
+    else:  # this rung's seconds, with those of an earlier try that saved its progress
+        state = result.state
+        trial.set_user_attr(POINT_SECONDS, [round(state.seconds, 2), round(state.cpu_seconds, 2)])
+        trial.set_user_attr("train_seconds", round(state.seconds - before[0], 2))
+        trial.set_user_attr("cpu_seconds", round(state.cpu_seconds - before[1], 2))
     trial.set_user_attr("parameters", parameter_count(result.model))
     if not math.isfinite(result.best_val_loss):
         trial.set_user_attr("fail_reason", "diverged: validation loss NaN or infinite")
@@ -156,19 +165,26 @@ def _latency_before_training(
 
 def _rung_start(
     trial: optuna.Trial, plan: StudyPlan, config: RunConfig, rung: int
-) -> tuple[RunConfig, TrainingState | None, bool]:
-    """A ladder trial's config (its rung's epochs), the training it continues, and whether
-    it is a finalist (trains on to early stopping)."""
+) -> tuple[RunConfig, TrainingState | None, bool, tuple[float, float]]:
+    """A ladder trial's config (its rung's epochs), the training it continues, whether it is
+    a finalist (trains on to early stopping), and its point's seconds, [wall, CPU], before
+    this rung."""
     ladder = plan.budget.ladder
     final = rung == len(ladder.sizes(len(plan.definition.grid()))) - 1
     if not final:
         config = config.replace("training", max_epochs=ladder.epochs(rung, plan.budget.max_epochs))
     if rung == 0:
-        return config, None, final
+        return config, None, final, (0.0, 0.0)
+    number = trial.user_attrs[CONTINUES]
+    before = next(t for t in trial.study.get_trials(deepcopy=False) if t.number == number)
     progress = plan.paths.finalist_progress(trial.user_attrs[POINT])
     if final and progress.exists():  # an earlier try of this finalist was stopped
         _logger.info("trial %d continues its point's progress %s", trial.number, progress)
-        return config, load_training_state(progress), final
-    number = trial.user_attrs[CONTINUES]
-    before = next(t for t in trial.study.get_trials(deepcopy=False) if t.number == number)
-    return config, load_training_state(before.user_attrs[STATE]), final
+        paused = load_training_state(progress)
+    else:
+        paused = load_training_state(before.user_attrs[STATE])
+    seconds = before.user_attrs.get(POINT_SECONDS)
+    if seconds is None:  # a trial run before the point's seconds were kept: its state's
+        state = paused if paused.epochs == before.user_attrs.get("epochs") else None
+        seconds = (0.0, 0.0) if state is None else (state.seconds, state.cpu_seconds)
+    return config, paused, final, (float(seconds[0]), float(seconds[1]))
