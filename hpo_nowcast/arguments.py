@@ -134,7 +134,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _training_commands(command, p: SimpleNamespace) -> None:
     """train, study and compare."""
-    from hpo_nowcast.study.compare import COMPARED, SPACES
     from hpo_nowcast.study.definitions import BUDGETS, SAMPLERS
 
     _add(
@@ -176,9 +175,9 @@ def _training_commands(command, p: SimpleNamespace) -> None:
         p.config,
         (
             "--space",
-            "a packaged study definition by name (hybrid-space, paper-grid, paper-space, "
-            "wide-space, wide-latency: two objectives) or a YAML file (default: paper-grid "
-            "for the grid, nsga2: wide-latency, else hybrid-space)",
+            "a packaged study definition by name (hybrid-space, paper-grid, hybrid-grid, "
+            "paper-space, wide-space, wide-latency: two objectives) or a YAML file "
+            "(default: paper-grid for the grid, nsga2: wide-latency, else hybrid-space)",
         ),
         (
             "--budget",
@@ -189,25 +188,41 @@ def _training_commands(command, p: SimpleNamespace) -> None:
         ("--jobs", "worker processes of one torch thread each (1)", {"type": int, "default": 1}),
         ("--max-latency-ms", "two objectives: prune trials slower, untrained", {"type": float}),
     )
+    _compare_command(command, p)
+
+
+def _compare_command(command, p: SimpleNamespace) -> None:
+    from hpo_nowcast.study.compare import COMPARED, SPACES
+
     _add(
-        command("compare", "the grid against seeded TPE, GP and random studies", p.paths, p.trains),
+        command(
+            "compare",
+            "grid, random, TPE and GP at equal CPU seconds, over seeds, in two spaces",
+            p.paths,
+            p.trains,
+        ),
         ("--cell", "recurrent cell (gru)", {"choices": CELLS, "default": "gru"}),
-        ("--seeds", "seeded studies per sampler (3)", {"type": int, "default": 3}),
-        ("--budget", "of every study (quick)", {"choices": ("quick", "paper"), "default": "quick"}),
+        ("--seeds", "runs per method and space (5)", {"type": int, "default": 5}),
+        ("--budget", "of every trial (quick)", {"choices": ("quick", "paper"), "default": "quick"}),
         (
-            "--samplers",
-            "Bayesian and random samplers",
+            "--methods",
+            "the methods given the grid's CPU seconds",
             {"nargs": "+", "choices": COMPARED, "default": list(COMPARED)},
         ),
         (
             "--spaces",
-            "spaces searched",
+            "paper: the paper's model and space; default: the main job's hybrid space",
             {"nargs": "+", "choices": tuple(SPACES), "default": list(SPACES)},
         ),
-        ("--n-trials", "trials per study (24)", {"type": int, "default": 24}),
+        ("--max-trials", "a cap on one run's trials (240)", {"type": int, "default": 240}),
+        (
+            "--noise",
+            "the objective's seed noise (benchmarks/objective_noise.py's CSV), for the table",
+            {"metavar": "CSV"},
+        ),
         p.config,
         ("--out", "folder of the table and figure (default <runs root>/compare-CELL-BUDGET)"),
-        ("--report-only", "train nothing: the studies run so far", {"action": "store_true"}),
+        ("--report-only", "train nothing: the runs made so far", {"action": "store_true"}),
     )
 
 

@@ -151,32 +151,27 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    """Grid against TPE, GP and random search at one budget: table, CSV and figure."""
+    """Grid, random, TPE and GP at equal CPU seconds: table, CSV and figure."""
     import optuna
 
-    from hpo_nowcast.study.compare import ComparisonPlan, run_comparison, write_comparison
+    from hpo_nowcast.study.compare import ComparisonPlan, run_comparison
+    from hpo_nowcast.study.compare_report import read_noise, write_comparison
 
-    plan = ComparisonPlan(
-        cell=args.cell,
-        budget=args.budget,
-        seeds=tuple(range(args.seeds)),
-        samplers=tuple(args.samplers),
-        spaces=tuple(args.spaces),
-        n_trials=args.n_trials,
-    )
+    seeds, methods, spaces = tuple(range(args.seeds)), tuple(args.methods), tuple(args.spaces)
+    plan = ComparisonPlan(args.cell, args.budget, seeds, methods, spaces, args.max_trials)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     started = time.perf_counter()
     paths = _paths(args)
     config = _with_accelerator(_config(args.config), args)
     out = Path(args.out) if args.out else paths.comparison(args.cell, args.budget)
-    parts, progress = paths.comparison_parts(out), not args.no_progress
-    histories = run_comparison(
-        plan, config, paths, progress=progress, report_only=args.report_only, parts=parts
+    parts, progress, only = paths.comparison_parts(out), not args.no_progress, args.report_only
+    histories, budgets = run_comparison(
+        plan, config, paths, progress=progress, report_only=only, parts=parts
     )
-    files = write_comparison(histories, out, within=args.n_trials)
-    print(f"{len(histories)} studies in {time.perf_counter() - started:.0f} s (this run)")
-    print(files[1].read_text().strip())
-    print(f"wrote {', '.join(map(str, files))}")
+    noise = read_noise(Path(args.noise)) if args.noise else None
+    files = write_comparison(histories, budgets, out, noise=noise)
+    print(f"{len(histories)} runs in {time.perf_counter() - started:.0f} s (this call)")
+    print(files[1].read_text().strip() + f"\nwrote {', '.join(map(str, files))}")
     return 0
 
 

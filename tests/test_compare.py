@@ -1,137 +1,176 @@
-"""Grid against Bayesian optimization: the numbers of the table, and the command end to end."""
+"""Grid, random and Bayesian search at equal compute: the budget rule, the table's numbers,
+and the command end to end."""
 
 import math
 import shutil
 
+import optuna
 import pandas as pd
 import pytest
 from helpers import write_records_config, write_runs
 
 from hpo_nowcast.cli import main
 from hpo_nowcast.study import compare
-from hpo_nowcast.study.compare import NOT_REACHED, RunHistory, comparison_table
+from hpo_nowcast.study.compare import CPUBudget, RunHistory, Space, grid_budget
+from hpo_nowcast.study.compare_report import NOT_REACHED, comparison_table, headline
 
 NAN = math.nan
 
 
-def history(sampler, values, space="paper", seed=0, cpu=10.0):
-    return RunHistory(sampler, space, seed, f"{sampler}-{space}-{seed}", tuple(values), cpu)
-
-
-def test_trials_to_reach_the_grid_best_and_not_reached_runs():
-    grid = history("grid", [0.5, 0.3, 0.4, 0.2, 0.6])  # its best, 0.2, at trial 4
-    runs = [
-        history("tpe", [0.4, NAN, 0.2, 0.1], seed=0),  # reaches 0.2 at trial 3 (2 is pruned)
-        history("tpe", [0.3, 0.25, 0.21, 0.22], seed=1),  # never does
-        history("tpe", [0.19], seed=2),  # at trial 1
-    ]
-    assert runs[0].trials_to_reach(0.2) == 3 and math.isinf(runs[1].trials_to_reach(0.2))
-    assert runs[0].best_within(2) == 0.4 and runs[0].best_within(24) == 0.1
-    table = comparison_table([grid, *runs], within=3).set_index("sampler")
-    assert table.loc["grid", "trials to grid best (median)"] == "4"
-    tpe = table.loc["tpe"]
-    assert tpe["reached grid best"] == "2/3"
-    assert tpe["trials to grid best (median)"] == "3"  # median of 1, 3 and not reached
-    assert tpe["trials to grid best (range)"] == f"1 to {NOT_REACHED}"
-    assert tpe["best in 3 trials (median)"] == "0.20000"  # of 0.2, 0.21 and 0.19
-    assert tpe["CPU s in all"] == 30
-
-
-def test_a_median_of_mostly_unreached_runs_is_not_reached():
-    grid = history("grid", [0.1])
-    runs = [history("random", [0.5], seed=s) for s in range(2)] + [
-        history("random", [0.05], seed=2)
-    ]
-    table = comparison_table([grid, *runs]).set_index("sampler")
-    assert table.loc["random", "trials to grid best (median)"] == NOT_REACHED
-    assert table.loc["random", "reached grid best"] == "1/3"
-
-
-@pytest.mark.slow
-def test_compare_command_writes_table_runs_and_figure(tmp_path, monkeypatch, capsys):
-    monkeypatch.chdir(tmp_path)
-    write_runs(tmp_path / "records")
-    write_records_config(
-        tmp_path / "run.yaml", folder="records", training="{batch_size: 64, threads: 1}"
+def history(method, values, cpu=None, space="paper", seed=0, params=None):
+    cpu = cpu or [10.0] * len(values)
+    params = params or [{"hidden_units": i} for i in range(len(values))]
+    return RunHistory(
+        method, space, seed, f"{method}-{space}-{seed}", tuple(values), tuple(cpu), tuple(params)
     )
-    spaces = tmp_path / "spaces"  # tiny stand-ins for the packaged definitions
-    spaces.mkdir()
-    (spaces / "paper-grid.yaml").write_text(
-        "sampler: grid\npruner: none\nspace:\n  hidden_units: {choices: [4, 8]}\n"
-    )
-    for name in ("paper-space", "wide-space"):
-        (spaces / f"{name}.yaml").write_text(
-            "sampler: tpe\nn_startup_trials: 1\npruner: median\n"
-            "space:\n  hidden_units: {low: 4, high: 8}\n"
-        )
-    monkeypatch.setattr(compare, "GRID", spaces / "paper-grid.yaml")
-    monkeypatch.setattr(
-        compare, "SPACES", {s: spaces / f"{s}-space.yaml" for s in ("paper", "wide")}
-    )
-    args = ["compare", "--config", "run.yaml", "--seeds", "2", "--samplers", "tpe", "random"]
-    assert main([*args, "--n-trials", "2", "--no-progress"]) == 0
-    out = capsys.readouterr().out
-    assert "[9/9] gru-random-quick-wide-seed1: random, wide space, seed 1" in out
-    folder = tmp_path / "studies" / "runs" / "compare-gru-quick"
-    table = pd.read_csv(folder / "comparison.csv")
-    assert list(zip(table["sampler"], table["space"], strict=True)) == [
-        ("grid", "paper"),
-        ("tpe", "paper"),
-        ("tpe", "wide"),
-        ("random", "paper"),
-        ("random", "wide"),
-    ]
-    assert (table["runs"] == [1, 2, 2, 2, 2]).all() and (table["CPU s in all"] >= 0).all()
-    runs = pd.read_csv(folder / "runs.csv")
-    assert len(runs) == 9 and (runs["trials"] == [2] + [2] * 8).all()
-    assert (folder / "history.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "| sampler" in (folder / "comparison.md").read_text()
-    # Run again: every study is finished, so nothing trains and the table is the same.
-    assert main([*args, "--n-trials", "2", "--no-progress"]) == 0
-    assert pd.read_csv(folder / "comparison.csv").equals(table)
-    # Report only, with a sampler never run: it is left out, and nothing trains.
-    assert main([*args, "gp", "--n-trials", "2", "--report-only"]) == 0
-    assert "gru-gp-quick: gp, paper space, seed 0: not run yet, left out" in capsys.readouterr().out
-    assert "gp" not in set(pd.read_csv(folder / "comparison.csv")["sampler"])
-    # Each finished study is a small file beside the table; a fresh clone with the folder and
-    # no storage takes the studies from there and trains nothing.
-    assert len(list((folder / "studies").glob("*.json"))) == 9
-    committed = tmp_path / "committed"
-    shutil.copytree(folder, committed)
-    shutil.rmtree(tmp_path / "studies")
-    monkeypatch.setattr("hpo_nowcast.study.compare.run_study", trained_again)
-    assert main([*args, "--n-trials", "2", "--no-progress", "--out", str(committed)]) == 0
-    assert "finished, taken from" in capsys.readouterr().out
-    assert pd.read_csv(committed / "comparison.csv").equals(table)
 
 
-def trained_again(*args, **kwargs):
-    raise AssertionError("a committed study was run again")
-
-
-def test_a_history_leaves_out_skipped_and_interrupted_trials():
-    import optuna
-
+def test_a_study_stops_at_the_first_trial_past_the_cpu_budget_and_that_trial_counts():
     study = optuna.create_study()
-    attrs = ({}, {"skipped": "a duplicate"}, {"interrupted": True}, {})
+    costs = iter([40.0, 30.0, 45.0, 10.0, 10.0])
+
+    def objective(trial):
+        trial.set_user_attr("cpu_seconds", next(costs))
+        return trial.suggest_float("x", 0, 1)
+
+    study.optimize(objective, n_trials=5, callbacks=[CPUBudget(100.0)])
+    assert [t.user_attrs["cpu_seconds"] for t in study.trials] == [40.0, 30.0, 45.0]
+    assert CPUBudget(100.0).spent(study) == 115.0  # the trial that crossed it counts
+    # The same rule cuts a history, so every run is read at one budget.
+    run = history("tpe", [0.3, 0.2, 0.1, 0.05], cpu=[40.0, 30.0, 45.0, 10.0])
+    assert run.within(100.0).values == (0.3, 0.2, 0.1)
+    assert run.within(70.0).values == (0.3, 0.2)  # a trial that ends on the budget counts
+    assert run.within(1e9).values == run.values
+
+
+def test_the_budget_is_the_median_grid_seeds_cpu_seconds():
+    grids = [
+        history("grid", [0.1] * 3, cpu=c, seed=s) for s, c in enumerate(([1] * 3, [2] * 3, [9] * 3))
+    ]
+    assert grid_budget(grids) == 6.0
+
+
+def test_the_grid_takes_its_points_in_an_order_drawn_from_its_seed():
+    values = [0.1 * i for i in range(1, 25)]
+    orders = [history("grid", values, seed=s).in_order().values for s in (0, 1)]
+    assert sorted(orders[0]) == sorted(values) and orders[0] != orders[1]
+    assert history("grid", values, seed=1).in_order().values == orders[1]  # drawn, not random
+    assert history("tpe", values).in_order().values == tuple(values)  # samplers: as they ran
+
+
+def test_cpu_seconds_to_the_grid_median_best_and_the_rank_test():
+    grids = [
+        history("grid", [0.5, 0.2], cpu=[10, 10], seed=0),  # best 0.2
+        history("grid", [0.3, 0.4], cpu=[10, 10], seed=1),  # best 0.3
+        history("grid", [0.25, 0.6], cpu=[10, 10], seed=2),  # best 0.25: the median
+    ]
+    budgets = {"paper": 20.0}
+    tpe = [
+        history("tpe", [0.3, 0.24, 0.1], cpu=[5, 5, 5], seed=0),  # reaches 0.25 at 10 s
+        history("tpe", [0.3, 0.26, 0.27], cpu=[5, 5, 5], seed=1),  # never does
+        history("tpe", [0.2], cpu=[25], seed=2),  # at 25 s, past the budget: it counts
+    ]
+    random = [history("random", [0.4, 0.35], cpu=[10, 10], seed=s) for s in range(3)]
+    runs = [*grids, *tpe, *random]
+    table = comparison_table(runs, budgets).set_index("method")
+    row = table.loc["tpe"]
+    assert row["reached grid median best"] == "2/3"
+    assert row["CPU s to grid median best (median)"] == "25"  # of 10, 25 and not reached
+    assert row["CPU s to grid median best (range)"] == f"10 to {NOT_REACHED}"
+    assert row["best (median)"] == "0.20000"  # of 0.1, 0.26 and 0.2
+    assert float(row["rank test vs random (p)"]) < 0.1  # every tpe best beats every random one
+    assert table.loc["random", "rank test vs random (p)"] == ""
+    line = headline(runs, budgets, "paper")
+    assert "tpe 25 CPU s (median; reached in 2 of 3 seeds)" in line
+    assert "random not reached" in line
+
+
+def test_a_history_keeps_its_trials_and_gives_them_back_to_optuna():
+    study = optuna.create_study()
+    distribution = optuna.distributions.IntDistribution(4, 8)
+    attrs = ({"cpu_seconds": 3.0}, {"skipped": "a duplicate"}, {"interrupted": True}, {})
     for value, user_attrs in zip((0.3, 0.1, 0.05, 0.2), attrs, strict=True):
         study.add_trial(
             optuna.trial.create_trial(
-                params={}, distributions={}, value=value, user_attrs=user_attrs
+                params={"hidden_units": 5},
+                distributions={"hidden_units": distribution},
+                value=value,
+                user_attrs=user_attrs,
             )
         )
-    history = compare.RunHistory.of(study, "tpe", "paper", 0)
-    assert history.values == (0.3, 0.2)  # a skipped or interrupted trial is no result
+    run = RunHistory.of(study, "tpe", "paper", 0)
+    assert run.values == (0.3, 0.2) and run.cpu_seconds == (3.0, 0.0)  # no skipped, interrupted
+    trials = run.frozen_trials()
+    assert [t.value for t in trials] == [0.3, 0.2]
+    assert trials[0].distributions == {"hidden_units": distribution}
 
 
-def test_a_damaged_committed_study_is_one_line_naming_it(tmp_path):
+def test_a_damaged_committed_run_is_one_line_naming_it(tmp_path):
     from hpo_nowcast.errors import NowcastError
 
     compare.save_part(tmp_path, history("tpe", [0.3, NAN]), fingerprint="abc")
     loaded = compare.load_part(tmp_path, "tpe-paper-0", "abc")
     assert loaded.values[0] == 0.3 and math.isnan(loaded.values[1])
+    assert loaded.params == ({"hidden_units": 0}, {"hidden_units": 1})
     assert compare.load_part(tmp_path, "tpe-paper-0", "other settings") is None
     assert compare.load_part(tmp_path, "never-run", "abc") is None
     (tmp_path / "tpe-paper-0.json").write_text("{ half a fi")
-    with pytest.raises(NowcastError, match=r"tpe-paper-0\.json: not a finished study"):
+    with pytest.raises(NowcastError, match=r"tpe-paper-0\.json: not a finished run"):
         compare.load_part(tmp_path, "tpe-paper-0", "abc")
+
+
+@pytest.mark.slow
+def test_compare_command_runs_every_method_at_the_grid_budget_and_resumes(
+    tmp_path, monkeypatch, capsys
+):
+    monkeypatch.chdir(tmp_path)
+    write_runs(tmp_path / "records")
+    write_records_config(
+        tmp_path / "run.yaml", folder="records", training="{batch_size: 64, threads: 1}"
+    )
+    spaces = tmp_path / "spaces"  # a tiny stand-in for the packaged definitions
+    spaces.mkdir()
+    (spaces / "grid.yaml").write_text(
+        "sampler: grid\npruner: none\nspace:\n  hidden_units: {choices: [4, 8]}\n"
+    )
+    (spaces / "space.yaml").write_text(
+        "sampler: tpe\nn_startup_trials: 1\npruner: median\n"
+        "space:\n  hidden_units: {low: 4, high: 8}\n"
+    )
+    tiny = Space("paper", str(spaces / "space.yaml"), str(spaces / "grid.yaml"))
+    monkeypatch.setattr(compare, "SPACES", {"paper": tiny})
+    args = ["compare", "--config", "run.yaml", "--seeds", "2", "--spaces", "paper"]
+    args += ["--methods", "random", "tpe", "--no-progress"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "[6/6] gru-compare-quick-paper-tpe-seed1" in out
+    folder = tmp_path / "studies" / "runs" / "compare-gru-quick"
+    runs = pd.read_csv(folder / "runs.csv")
+    assert list(runs["method"]) == ["grid", "grid", "random", "tpe", "random", "tpe"]
+    assert (runs["trials"][runs["method"] == "grid"] == 2).all()
+    part = {s: compare.load_part(compare_parts(folder), s, None) for s in runs["study"]}
+    budget = grid_budget([part[s] for s in runs["study"][runs["method"] == "grid"]])
+    for study in runs["study"][runs["method"] != "grid"]:  # ended at the first trial past it
+        assert sum(part[study].cpu_seconds) >= budget > sum(part[study].cpu_seconds[:-1])
+    assert (folder / "history.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "| space" in (folder / "comparison.md").read_text()
+    # Every run is a small file beside the table; a fresh clone with the folder and no
+    # storage takes the runs from there and trains nothing.
+    assert len(list(compare_parts(folder).glob("*.json"))) == 6
+    committed = tmp_path / "committed"
+    shutil.copytree(folder, committed)
+    shutil.rmtree(tmp_path / "studies")
+    monkeypatch.setattr("hpo_nowcast.study.compare.run_study", trained_again)
+    assert main([*args, "--out", str(committed)]) == 0
+    assert "finished, taken from" in capsys.readouterr().out
+    assert pd.read_csv(committed / "runs.csv").equals(runs)
+
+
+def compare_parts(folder):
+    from hpo_nowcast.paths import RunPaths
+
+    return RunPaths.comparison_parts(folder)
+
+
+def trained_again(*args, **kwargs):
+    raise AssertionError("a committed run was run again")

@@ -60,6 +60,7 @@ def test_every_command_with_paths_says_the_precedence_in_its_help(capsys):
 def test_study_definitions_ship_in_the_package_and_load_by_name_or_path(tmp_path):
     packaged = packaged_definitions()
     assert set(packaged) == {
+        "hybrid-grid",
         "hybrid-space",
         "paper-grid",
         "paper-space",

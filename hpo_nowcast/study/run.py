@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import optuna
 
@@ -22,6 +23,7 @@ def run_study(
     timeout: float | None,
     progress: bool = True,
     jobs: int = 1,
+    callbacks: list[Callable[[optuna.Study, optuna.trial.FrozenTrial], None]] | None = None,
 ) -> optuna.Study:
     """Run (or resume) a study: the grid's missing points, or ``n_trials`` sampled trials.
 
@@ -29,6 +31,8 @@ def run_study(
     on the same storage. The grid's points are enqueued first; without ``n_trials`` each
     process, and each other command that joins, runs until no point is waiting, and a copy
     of a point that another trial holds is skipped (see the module's docstring).
+    ``callbacks``: Optuna's, called after each trial in every process (picklable, for
+    workers), e.g. :class:`hpo_nowcast.study.compare.CPUBudget` or a stopping rule.
     """
     study = open_study(plan, data)
     # Trials a dead worker left RUNNING fail as stale now, and the storage's retry callback
@@ -52,6 +56,7 @@ def run_study(
         timeout=timeout,
         progress=progress,
         jobs=jobs,
+        callbacks=callbacks or [],
     )
 
 

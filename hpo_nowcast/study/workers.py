@@ -39,10 +39,21 @@ def run_trials(
     timeout: float | None,
     progress: bool,
     jobs: int,
+    callbacks: list | None = None,
 ) -> optuna.Study:
-    """Run ``limit`` trials (None: until no grid point waits) here or in ``jobs`` workers."""
+    """Run ``limit`` trials (None: until no grid point waits) here or in ``jobs`` workers;
+    ``callbacks``: Optuna's, after each trial, in every process."""
+    callbacks = callbacks or []
     if jobs == 1:
-        optimize(study, plan, data, n_trials=limit, timeout=timeout, progress=progress)
+        optimize(
+            study,
+            plan,
+            data,
+            n_trials=limit,
+            timeout=timeout,
+            progress=progress,
+            callbacks=callbacks,
+        )
         return study
     jobs = min(jobs, count)
     if limit is None:
@@ -51,7 +62,7 @@ def run_trials(
         shares = [limit // jobs + (1 if i < limit % jobs else 0) for i in range(jobs)]
     context = multiprocessing.get_context("spawn")
     workers = [
-        context.Process(target=_worker, args=(plan, data, share, timeout, index))
+        context.Process(target=_worker, args=(plan, data, share, timeout, index, callbacks))
         for index, share in enumerate(shares)
     ]
     for worker in workers:
@@ -69,14 +80,27 @@ def run_trials(
 
 
 def _worker(
-    plan: StudyPlan, data: PreparedData, n_trials: int | None, timeout: float | None, index: int
+    plan: StudyPlan,
+    data: PreparedData,
+    n_trials: int | None,
+    timeout: float | None,
+    index: int,
+    callbacks: list,
 ) -> None:
     setup_worker()
     logging.basicConfig(level=logging.INFO, format=f"worker {index} %(levelname)s: %(message)s")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = connect_study(plan, worker=index)
     try:
-        optimize(study, plan, data, n_trials=n_trials, timeout=timeout, progress=False)
+        optimize(
+            study,
+            plan,
+            data,
+            n_trials=n_trials,
+            timeout=timeout,
+            progress=False,
+            callbacks=callbacks,
+        )
     except KeyboardInterrupt:  # its trial is marked interrupted; exit 130, no traceback
         raise SystemExit(130) from None
 
@@ -132,6 +156,7 @@ def optimize(
     n_trials: int | None,
     timeout: float | None,
     progress: bool,
+    callbacks: list | None = None,
 ) -> None:
     """Run ``n_trials`` trials here; the grid: that many points, or (None) until none waits."""
     started = time.perf_counter()
@@ -168,7 +193,7 @@ def optimize(
         n_trials=asked,
         timeout=timeout,
         catch=(TrialDiverged,),
-        callbacks=[after_trial],
+        callbacks=[after_trial, *(callbacks or [])],
         show_progress_bar=progress and (asked is not None or timeout is not None),
         gc_after_trial=True,
     )
