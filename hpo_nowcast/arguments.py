@@ -135,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _training_commands(command, p: SimpleNamespace) -> None:
     """train, study and compare."""
     from hpo_nowcast.study.definitions import BUDGETS, SAMPLERS
+    from hpo_nowcast.study.stopping import Noise
 
     _add(
         command("train", "train one network and report its NRMSE", p.runs_only, p.trains),
@@ -187,6 +188,12 @@ def _training_commands(command, p: SimpleNamespace) -> None:
         ("--seed", "the study's training and sampler seed (0)", {"type": int, "default": 0}),
         ("--jobs", "worker processes of one torch thread each (1)", {"type": int, "default": 1}),
         ("--max-latency-ms", "two objectives: prune trials slower, untrained", {"type": float}),
+        (
+            "--stop-below-noise",
+            "end the study once its regret bound is below this noise of the objective: a "
+            "number, or a share of the best value (3%%); see docs/studies.md",
+            {"type": Noise.parse, "metavar": "NOISE"},
+        ),
     )
     _compare_command(command, p)
 

@@ -89,6 +89,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     from hpo_nowcast.data.windows import prepare_data
     from hpo_nowcast.study.plan import plan_study
     from hpo_nowcast.study.run import run_study
+    from hpo_nowcast.study.stopping import StopBelowNoise
     from hpo_nowcast.study.tables import summarize
 
     config = _with_accelerator(_config(args.config), args)
@@ -122,6 +123,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         timeout=args.timeout,
         progress=not args.no_progress,
         jobs=args.jobs,
+        callbacks=[StopBelowNoise(args.stop_below_noise)] if args.stop_below_noise else None,
     )
     if paths.artifacts is not None:  # evaluate attaches its figures there
         record(study, ARTIFACT_STORE, paths.artifacts)

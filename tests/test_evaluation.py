@@ -269,7 +269,7 @@ def test_evaluate_command_reports_calibrates_and_attaches_artifacts(tmp_path, mo
     from hpo_nowcast.cli import main
     from hpo_nowcast.models.checkpoint import load_checkpoint
 
-    run_tiny_grid_study(tmp_path, monkeypatch)
+    run_tiny_grid_study(tmp_path, monkeypatch, hidden=(4, 6, 8, 10))  # 4: importances
     capsys.readouterr()
     evaluate = [
         "evaluate",
@@ -290,8 +290,11 @@ def test_evaluate_command_reports_calibrates_and_attaches_artifacts(tmp_path, mo
     report = tmp_path / "studies" / "runs" / "gru-grid-quick-tiny-run" / "report"
     text = (report / "report.md").read_text()
     assert "Table 2" in text and "examples.png" in text
+    assert "## Which hyperparameters matter" in text and "importances.png" in text
     storage = optuna.storages.RDBStorage(f"sqlite:///{tmp_path}/studies/runs/studies.db")
     loaded = optuna.load_study(study_name="gru-grid-quick-tiny-run", storage=storage)
+    on_study = {m.filename for m in optuna.artifacts.get_all_artifact_meta(loaded)}
+    assert on_study == {"importances.csv", "importances.png"}  # the dashboard's study page
     best = loaded.best_trial
     metas = optuna.artifacts.get_all_artifact_meta(best, storage=storage)
     assert "examples.png" in {m.filename for m in metas}

@@ -302,6 +302,24 @@ def table2(evaluations: list[TrialEvaluation], siblings: dict[str, Path] | None 
     return table[order]
 
 
+def _importance_section(importance: pd.DataFrame | None) -> list[str]:
+    """The report's lines on which hyperparameters matter (none without importances)."""
+    if importance is None or not len(importance):
+        return []
+    return [
+        "## Which hyperparameters matter",
+        "",
+        "Optuna's fANOVA (a random forest's variance split) and PED-ANOVA (the best "
+        "trials' parameters against all), each normalized to sum to 1, over the study's "
+        f"{int(importance['trials'].iloc[0])} complete trials:",
+        "",
+        markdown_table(importance, ".3f", index=False),
+        "",
+        "![importances](importances.png)",
+        "",
+    ]
+
+
 def write_study_report(
     study: str,
     evaluations: list[TrialEvaluation],
@@ -311,8 +329,10 @@ def write_study_report(
     seconds: float,
     peak_mib: float,
     reseed: pd.DataFrame | None = None,
+    importance: pd.DataFrame | None = None,
 ) -> Path:
-    """``report.md`` and ``table2.csv`` of a study's evaluated trials under ``folder``."""
+    """``report.md`` and ``table2.csv`` of a study's evaluated trials under ``folder``;
+    ``importance``: the study's hyperparameter importances (``importances.png`` beside it)."""
     folder.mkdir(parents=True, exist_ok=True)
     own = table2(evaluations[:1])
     own.to_csv(folder / "table2.csv")  # this study's best model, for other cells' reports
@@ -369,6 +389,7 @@ def write_study_report(
             f"![NRMSE by step]({base}/nrmse_by_step.png)",
             "",
         ]
+    lines += _importance_section(importance)
     if reseed is not None and len(reseed):
         lines += [
             "## Refit at the full budget (every seed)",

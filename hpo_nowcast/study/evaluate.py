@@ -274,6 +274,7 @@ def evaluate_study(
     from optuna.artifacts import FileSystemArtifactStore
 
     from hpo_nowcast.evaluation.report import table2, write_study_report
+    from hpo_nowcast.study.importance import attach_to_study, write_importances
 
     started = time.perf_counter()
     sources = {t.number: model_source(study, t, refit_seed) for t in trials}
@@ -302,6 +303,10 @@ def evaluate_study(
         evaluations.append(evaluation)
     record(study, REPORT, report_paths.folder)
     record(study, ARTIFACT_STORE, store_folder)
+    importance, files = write_importances(
+        study.get_trials(deepcopy=False), report_paths.folder, title=study.study_name
+    )
+    attach_to_study(study, store, files)
     siblings = sibling_tables(storage, study.study_name)
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     report = write_study_report(
@@ -313,6 +318,7 @@ def evaluate_study(
         seconds=time.perf_counter() - started,
         peak_mib=peak_mib,
         reseed=reseed,
+        importance=importance,
     )
     return StudyEvaluation(
         study=study.study_name,

@@ -43,7 +43,7 @@ def run_study(
             study, plan, data, n_trials=n_trials, timeout=timeout, progress=progress, jobs=jobs
         )
     count = trials_to_run(study, plan, n_trials)
-    if count == 0:
+    if count == 0 or _rule_holds(callbacks or [], study):
         return study
     # None: until no grid point is waiting, as other processes may take some of them.
     limit = None if plan.sampler == "grid" and n_trials is None else count
@@ -70,3 +70,13 @@ def trials_to_run(study: optuna.Study, plan: StudyPlan, n_trials: int | None) ->
     # n_trials is the study's total, so running the same command again resumes it.
     target = DEFAULT_TRIALS if n_trials is None else n_trials
     return max(0, target - sum(is_done(t) for t in study.get_trials(deepcopy=False)))
+
+
+def _rule_holds(callbacks: list, study: optuna.Study) -> bool:
+    """A stopping rule among the callbacks that holds already: a resumed study it stopped
+    (:class:`hpo_nowcast.study.stopping.StopBelowNoise`) starts no trial."""
+    for rule in callbacks:
+        if hasattr(rule, "should_stop") and rule.should_stop(study.get_trials(deepcopy=False))[0]:
+            _logger.warning("the study's stopping rule holds already: no trial to run")
+            return True
+    return False

@@ -1,0 +1,214 @@
+"""What a finished comparison (``hpo-nowcast compare``) says beyond its table, from its
+committed runs (``<out>/studies/*.json``) alone: no storage is needed.
+
+    python benchmarks/compare_analysis.py importance [--out DIR]
+    python benchmarks/compare_analysis.py stopping [--noise benchmarks/results/objective-noise.csv]
+    python benchmarks/compare_analysis.py fidelity [--threads 2]
+
+- ``importance``: fANOVA and PED-ANOVA importances per space, over every sampled trial of the
+  space's runs (random, TPE and GP search the same distributions; the grid's categorical
+  points are reported apart), and per method: ``importance-<space>.csv`` and ``.png``,
+  ``importance-by-method.csv``.
+- ``stopping``: each sampled run replayed through ``study --stop-below-noise`` with the
+  space's measured seed noise (:mod:`hpo_nowcast.study.stopping`): where it would have
+  stopped, the trials it saves against the 24-trial default, and the loss it gives up:
+  ``stopping.csv`` and ``stopping-summary.csv``.
+- ``fidelity``: each method's best configuration (over its seeds, at the budget) trained once
+  at refit's full budget (``paper-stride2``, seed 0), its validation loss and test NRMSE, and
+  the rank correlation of the quick objective with the full-budget loss over them:
+  ``fidelity.csv`` (appended per configuration: kill it and run it again, it trains only
+  what is not there) and ``fidelity-summary.csv``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+import warnings
+from pathlib import Path
+
+import pandas as pd
+
+from hpo_nowcast.paths import RunPaths
+from hpo_nowcast.study.compare import COMPARED, RunHistory, grid_budget, load_part
+from hpo_nowcast.study.compare_report import budgeted, read_noise
+from hpo_nowcast.study.importance import importance_table, plot_importances
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+COMPARISON = RESULTS / "compare-gru-quick-equal-cpu"
+DEFAULT_TRIALS = 24  # the main job's fixed trial count, that the stopping rule is set against
+
+
+def histories(folder: Path) -> tuple[list[RunHistory], dict[str, float]]:
+    """Every committed run, each in its order and cut at its space's budget."""
+    parts = RunPaths.comparison_parts(folder)
+    runs = [load_part(parts, path.stem, None) for path in sorted(parts.glob("*.json"))]
+    budgets = {
+        space: grid_budget([h for h in runs if h.space == space and h.method == "grid"])
+        for space in {h.space for h in runs}
+        if any(h.space == space and h.method == "grid" for h in runs)
+    }
+    return budgeted(runs, budgets), budgets
+
+
+def importance(folder: Path, out: Path) -> None:
+    runs, _ = histories(folder)
+    by_method = []
+    for space in sorted({h.space for h in runs}):
+        here = [h for h in runs if h.space == space]
+        sampled = [t for h in here if h.method in COMPARED for t in h.frozen_trials()]
+        table = importance_table(sampled)
+        table.to_csv(out / f"importance-{space}.csv", index=False)
+        plot_importances(
+            table, out / f"importance-{space}.png", title=f"{space} space, every sampled run"
+        )
+        print(f"{space} space, {len(sampled)} sampled trials:\n{table.to_string(index=False)}")
+        for method in ("grid", *COMPARED):
+            trials = [t for h in here if h.method == method for t in h.frozen_trials()]
+            found = importance_table(trials)
+            if len(found):
+                by_method.append(found.assign(space=space, method=method))
+    if by_method:
+        pd.concat(by_method).to_csv(out / "importance-by-method.csv", index=False)
+
+
+def stopping(folder: Path, out: Path, noise_file: Path) -> None:
+    from hpo_nowcast.study.stopping import Noise, StopBelowNoise, replay
+
+    runs, _ = histories(folder)
+    noise = read_noise(noise_file)
+    rows = []
+    for h in runs:
+        if h.method not in COMPARED or h.space not in noise:
+            continue
+        rule = StopBelowNoise(Noise(noise[h.space]))
+        trials = h.frozen_trials()
+        stop = replay(rule, trials)
+        at_stop = h.best_so_far()[(stop or len(trials)) - 1]
+        fixed = h.best_so_far()[min(DEFAULT_TRIALS, len(trials)) - 1]
+        rows.append(
+            {
+                "space": h.space,
+                "method": h.method,
+                "seed": h.seed,
+                "noise": noise[h.space],
+                "trials_in_run": len(trials),
+                "stopped_after": stop,
+                "best_at_stop": at_stop,
+                "best_at_24": fixed,
+                "best_at_budget": h.best(),
+                "trials_saved_vs_24": None if stop is None else max(0, DEFAULT_TRIALS - stop),
+                "loss_given_up_vs_24": None if stop is None else at_stop - fixed,
+                "loss_given_up_vs_24_relative": None if stop is None else (at_stop - fixed) / fixed,
+            }
+        )
+        print(rows[-1], flush=True)
+    table = pd.DataFrame(rows)
+    table.to_csv(out / "stopping.csv", index=False)
+    summary = (
+        table.groupby(["space", "method"], sort=False)
+        .agg(
+            runs=("seed", "size"),
+            stopped=("stopped_after", lambda s: int(s.notna().sum())),
+            stopped_after_median=("stopped_after", "median"),
+            trials_saved_median=("trials_saved_vs_24", "median"),
+            loss_given_up_relative_median=("loss_given_up_vs_24_relative", "median"),
+            loss_given_up_relative_max=("loss_given_up_vs_24_relative", "max"),
+        )
+        .reset_index()
+    )
+    summary.to_csv(out / "stopping-summary.csv", index=False)
+    print(summary.to_string(index=False))
+
+
+def fidelity(folder: Path, out: Path, threads: int) -> None:
+    import torch
+
+    from hpo_nowcast.config import RunConfig
+    from hpo_nowcast.data.windows import prepare_data
+    from hpo_nowcast.models.train_run import nrmse_table
+    from hpo_nowcast.models.training import train
+    from hpo_nowcast.study.compare import ComparisonPlan
+    from hpo_nowcast.study.definitions import BUDGETS, REFIT_BUDGET, apply_params
+
+    torch.set_num_threads(threads)
+    runs, _ = histories(folder)
+    file = out / "fidelity.csv"
+    done = pd.read_csv(file) if file.exists() else pd.DataFrame()
+    seen = set() if done.empty else set(zip(done["space"], done["method"], strict=True))
+    plan, budget = ComparisonPlan(), BUDGETS[REFIT_BUDGET]
+    scored: dict[str, object] = {}
+    for space in sorted({h.space for h in runs}):
+        for method in ("grid", *COMPARED):
+            here = [h for h in runs if h.space == space and h.method == method]
+            if not here or (space, method) in seen:
+                continue
+            best = min(here, key=lambda h: h.best())
+            params = best.best_params()
+            study = plan.study(RunConfig(), method, space, seed=0)
+            config = budget.apply(apply_params(study.config, params))
+            config = config.replace("training", seed=0, threads=threads)
+            started = time.perf_counter()
+            result = train(config, prepare_data(config.data), progress=False)
+            if space not in scored:  # every window, as refit scores
+                scored[space] = prepare_data(
+                    config.replace("data", train_stride=1, validation_stride=1).data
+                )
+            table = nrmse_table(result.model, scored[space], parts=("test",))
+            row = {
+                "space": space,
+                "method": method,
+                "params": json.dumps(params, sort_keys=True),
+                "from_seed": best.seed,
+                "quick_objective": best.best(),
+                "full_val_loss": result.best_val_loss,
+                "epochs": result.epochs,
+                "seconds": round(time.perf_counter() - started, 1),
+                "test_nrmse_mean": float(table.iloc[-1, 0]),
+                "test_nrmse_linear_mean": float(table[("test", "linear")].iloc[-1]),
+            }
+            done = pd.concat([done, pd.DataFrame([row])], ignore_index=True)
+            done.to_csv(file, index=False)
+            print(row, flush=True)
+    from scipy.stats import spearmanr
+
+    rows = []
+    for space, group in [*done.groupby("space"), ("both", done)]:
+        rho = spearmanr(group["quick_objective"], group["full_val_loss"])
+        rows.append(
+            {
+                "space": space,
+                "configurations": len(group),
+                "spearman_quick_vs_full_val": float(rho.statistic),
+                "p": float(rho.pvalue),
+            }
+        )
+    pd.DataFrame(rows).to_csv(out / "fidelity-summary.csv", index=False)
+    print(pd.DataFrame(rows).to_string(index=False))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("what", choices=("importance", "stopping", "fidelity"))
+    parser.add_argument("--comparison", type=Path, default=COMPARISON)
+    parser.add_argument("--out", type=Path, default=None, help="default: the comparison's folder")
+    parser.add_argument("--noise", type=Path, default=RESULTS / "objective-noise.csv")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
+    warnings.filterwarnings("ignore")
+    out = args.out or args.comparison
+    out.mkdir(parents=True, exist_ok=True)
+    if args.what == "importance":
+        importance(args.comparison, out)
+    elif args.what == "stopping":
+        stopping(args.comparison, out, args.noise)
+    else:
+        fidelity(args.comparison, out, args.threads)
+
+
+if __name__ == "__main__":
+    main()
