@@ -1,4 +1,5 @@
-"""Each grid point runs exactly once, however many processes join the study.
+"""Each grid point runs exactly once, and a study never runs more trials than its total,
+however many processes join it.
 
 A grid point runs exactly once, however many processes join the study and whenever they do.
 Each process enqueues the points no trial has visited and runs until none is waiting. A grid
@@ -7,6 +8,10 @@ trial runs its point only if no other trial has done that point and no other liv
 ``skipped``, and counts for nothing. Trial numbers never change and a finished trial never
 becomes live again, so of two copies enqueued by two processes exactly one runs; another
 only after that run failed without counting (interrupted, or stale and so retried).
+
+A sampled study's total (``--n-trials N``) is kept the same way (:func:`claim_slot`): a trial
+runs only if fewer than N trials of lower number count, done or live; otherwise it ends at
+once, skipped, and its process stops.
 """
 
 from __future__ import annotations
@@ -125,3 +130,23 @@ def claim_grid_point(trial: optuna.Trial) -> None:
 def _skip(trial: optuna.Trial, why: str) -> None:
     trial.set_user_attr(SKIPPED, why)
     raise optuna.TrialPruned(why)
+
+
+def counts_for_total(trial: optuna.trial.FrozenTrial) -> bool:
+    """A trial that takes one of a study's ``--n-trials`` slots: done, or running; not a
+    skipped one, nor one interrupted (it runs again) or stale before its retry."""
+    if SKIPPED in trial.user_attrs or trial.user_attrs.get("interrupted"):
+        return False
+    return is_done(trial) or trial.state == optuna.trial.TrialState.RUNNING
+
+
+def claim_slot(trial: optuna.Trial, total: int) -> None:
+    """Let a sampled trial go on only if fewer than ``total`` trials of lower number take a
+    slot (:func:`counts_for_total`); else end it as skipped (PRUNED) and stop this process's
+    study. Trial numbers follow the order the storage created the trials in, so of the
+    processes that race for the last slot, the trial created first takes it."""
+    trials = trial.study.get_trials(deepcopy=False)
+    taken = sum(counts_for_total(t) for t in trials if t.number < trial.number)
+    if taken >= total:
+        trial.study.stop()
+        _skip(trial, f"the study has its {total} trials")

@@ -27,7 +27,7 @@ from hpo_nowcast.models.training_state import (
 from hpo_nowcast.onboard.latency import CostModel, architecture, measure_latency, nowcast_work
 from hpo_nowcast.study.definitions import apply_params
 from hpo_nowcast.study.front import COST_MODEL, OVER_LIMIT
-from hpo_nowcast.study.grid_once import claim_grid_point
+from hpo_nowcast.study.grid_once import claim_grid_point, claim_slot
 from hpo_nowcast.study.ladder import CONTINUES, POINT, RUNG, STATE
 from hpo_nowcast.study.plan import StudyPlan, window_shape
 
@@ -58,10 +58,15 @@ class TrialDiverged(Exception):
     """A trial whose loss became NaN or infinite; it ends as FAIL and the study goes on."""
 
 
-def run_trial(trial: optuna.Trial, plan: StudyPlan, data: PreparedData) -> float:
-    """One trial of the study: a grid trial first makes sure that its point is its to run."""
+def run_trial(
+    trial: optuna.Trial, plan: StudyPlan, data: PreparedData, total: int | None = None
+) -> float:
+    """One trial of the study: a grid trial first makes sure that its point is its to run,
+    a sampled one that the study's ``total`` leaves it a slot."""
     if plan.sampler == "grid":
         claim_grid_point(trial)
+    elif total is not None and RUNG not in trial.user_attrs:
+        claim_slot(trial, total)
     return objective(trial, plan, data)
 
 

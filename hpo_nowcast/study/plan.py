@@ -16,6 +16,9 @@ import dataclasses
 import hashlib
 import json
 import logging
+import os
+import secrets
+import socket
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -227,30 +230,38 @@ def connect_study(plan: StudyPlan, worker: int, create: bool = False) -> optuna.
     """The study as process ``worker`` of a run sees it, with its own sampler and pruner: the
     one factory of both. ``create``: create the study where it does not exist yet.
 
-    On an empty study, worker *i* samples with seed ``seed + i``. A process that joins a
-    study which already has trials would, seeded so, draw that process's random start-up
-    points again (a resumed TPE study ran its first trials twice); its seed mixes in the
-    trial count instead, so a resumed run is still reproducible from the same storage.
+    The process that creates the study samples with ``seed`` (worker *i*: ``seed + i``), so
+    a single-process study is the same from scratch every time. Every other process (one
+    that joins or resumes a study, a spawned worker) mixes fresh entropy into its seed: two
+    processes seeded alike would propose the same points. It records what it drew as the
+    study's user attr ``sampler:<host>:<pid>:<worker>`` (seed, entropy, the trial count it
+    joined at), so its draws can be replayed: ``SeedSequence([seed, worker, entropy])``.
     """
-    sampler = make_sampler(plan.sampler, plan.definition.n_startup_trials, plan.seed + worker)
     pruner = make_pruner(plan.definition.pruner if plan.sampler != "grid" else "none")
     storage = open_storage(plan.storage_url)
+    created = False
     if create:
-        study = optuna.create_study(
-            study_name=plan.name,
-            storage=storage,
-            sampler=sampler,
-            pruner=pruner,
-            directions=["minimize"] * len(plan.definition.objectives),
-            load_if_exists=True,
+        try:
+            study = optuna.create_study(
+                study_name=plan.name,
+                storage=storage,
+                pruner=pruner,
+                directions=["minimize"] * len(plan.definition.objectives),
+            )
+            created = True  # the storage's unique name: exactly one process creates it
+        except optuna.exceptions.DuplicatedStudyError:
+            pass
+    if not created:
+        study = optuna.load_study(study_name=plan.name, storage=storage, pruner=pruner)
+    entropy = None if created else secrets.randbits(63)
+    seed = plan.seed + worker
+    if entropy is not None:
+        seed = int(np.random.SeedSequence([plan.seed, worker, entropy]).generate_state(1)[0])
+        key = f"sampler:{socket.gethostname()}:{os.getpid()}:{worker}"
+        study.set_user_attr(
+            key, {"seed": plan.seed, "entropy": entropy, "joined_at_trial": len(study.trials)}
         )
-    else:
-        study = optuna.load_study(
-            study_name=plan.name, storage=storage, sampler=sampler, pruner=pruner
-        )
-    if study.trials:  # joined: the sampler goes on from fresh draws, not its first ones again
-        state = np.random.SeedSequence([plan.seed, worker, len(study.trials)]).generate_state(1)
-        study.sampler = make_sampler(plan.sampler, plan.definition.n_startup_trials, int(state[0]))
+    study.sampler = make_sampler(plan.sampler, plan.definition.n_startup_trials, seed)
     return study
 
 

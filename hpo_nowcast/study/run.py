@@ -47,11 +47,13 @@ def run_study(
         return study
     # None: until no grid point is waiting, as other processes may take some of them.
     limit = None if plan.sampler == "grid" and n_trials is None else count
+    total = None if plan.sampler == "grid" else (n_trials or DEFAULT_TRIALS)
     return run_trials(
         study,
         plan,
         data,
         count=count,
+        total=total,
         limit=limit,
         timeout=timeout,
         progress=progress,

@@ -40,9 +40,11 @@ def run_trials(
     progress: bool,
     jobs: int,
     callbacks: list | None = None,
+    total: int | None = None,
 ) -> optuna.Study:
     """Run ``limit`` trials (None: until no grid point waits) here or in ``jobs`` workers;
-    ``callbacks``: Optuna's, after each trial, in every process."""
+    ``callbacks``: Optuna's, after each trial, in every process; ``total``: the sampled
+    study's trial total, that no trial of any process may pass (``claim_slot``)."""
     callbacks = callbacks or []
     if jobs == 1:
         optimize(
@@ -53,6 +55,7 @@ def run_trials(
             timeout=timeout,
             progress=progress,
             callbacks=callbacks,
+            total=total,
         )
         return study
     jobs = min(jobs, count)
@@ -62,7 +65,7 @@ def run_trials(
         shares = [limit // jobs + (1 if i < limit % jobs else 0) for i in range(jobs)]
     context = multiprocessing.get_context("spawn")
     workers = [
-        context.Process(target=_worker, args=(plan, data, share, timeout, index, callbacks))
+        context.Process(target=_worker, args=(plan, data, share, timeout, index, callbacks, total))
         for index, share in enumerate(shares)
     ]
     for worker in workers:
@@ -86,6 +89,7 @@ def _worker(
     timeout: float | None,
     index: int,
     callbacks: list,
+    total: int | None,
 ) -> None:
     setup_worker()
     logging.basicConfig(level=logging.INFO, format=f"worker {index} %(levelname)s: %(message)s")
@@ -100,6 +104,7 @@ def _worker(
             timeout=timeout,
             progress=False,
             callbacks=callbacks,
+            total=total,
         )
     except KeyboardInterrupt:  # its trial is marked interrupted; exit 130, no traceback
         raise SystemExit(130) from None
@@ -157,8 +162,10 @@ def optimize(
     timeout: float | None,
     progress: bool,
     callbacks: list | None = None,
+    total: int | None = None,
 ) -> None:
-    """Run ``n_trials`` trials here; the grid: that many points, or (None) until none waits."""
+    """Run ``n_trials`` trials here; the grid: that many points, or (None) until none waits;
+    ``total``: a sampled study's trial total, over every process that runs it."""
     started = time.perf_counter()
     grid = plan.sampler == "grid"
     if grid and not any_waiting(study):
@@ -189,7 +196,7 @@ def optimize(
             study.stop()
 
     study.optimize(
-        lambda trial: run_trial(trial, plan, data),
+        lambda trial: run_trial(trial, plan, data, total=total),
         n_trials=asked,
         timeout=timeout,
         catch=(TrialDiverged,),
