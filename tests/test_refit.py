@@ -1,6 +1,7 @@
 """refit: the study's final model, resumable, and the model evaluate and export take."""
 
 import json
+from pathlib import Path
 
 import optuna
 import pytest
@@ -186,16 +187,26 @@ def test_refit_seeds_in_worker_processes_train_the_same_models(tmp_path, monkeyp
 
 STOPPED_REFIT = """
 import os, sys, time
+sys.path.insert(0, {tests!r})
 from pathlib import Path
 from types import SimpleNamespace
 from tqdm import tqdm
+from helpers import make_runs
+from hpo_nowcast.config import DataConfig, ModelConfig, RunConfig, TrainingConfig
+from hpo_nowcast.data.windows import prepare_data
+from hpo_nowcast.models.training import train
 from hpo_nowcast.study import refit
 from hpo_nowcast.errors import interrupt_on_stop_signals
 
 # module level, so the spawned workers (which import this file again) train so too
 def never_ending(task, data, report=None):
+    config = RunConfig(data=DataConfig(rate_hz=10.0, encoder_steps=8, decoder_steps=5),
+                       model=ModelConfig(hidden_units=8, dropout=0.1),
+                       training=TrainingConfig(batch_size=64, threads=1, max_epochs=100000,
+                                               patience=100000))
+    prepared = prepare_data(config.data, make_runs())
     Path({folder!r}, str(os.getpid())).touch()
-    time.sleep(600)
+    train(config, prepared, progress=False)  # Lightning's, with its own SIGTERM handler
 
 refit.trained_as = lambda trial, config: False
 refit.prepare_data = lambda data: None
@@ -212,9 +223,11 @@ if __name__ == "__main__":
 
 
 @pytest.mark.slow
-def test_kill_pid_stops_a_refit_and_its_worker_processes(tmp_path):
-    """`kill PID` to a refit training its seeds in worker processes ends them too, at once,
-    instead of waiting for their trainings (a seed cut off is trained again next time)."""
+@pytest.mark.parametrize("signalled", ["parent", "process group"])
+def test_kill_pid_stops_a_refit_and_its_worker_processes(tmp_path, signalled):
+    """`kill PID` to a refit training its seeds in worker processes, or a scheduler's SIGTERM
+    to its whole process group, ends them too, at once, instead of waiting for their
+    trainings; no worker takes the next seed (a seed cut off is trained again next time)."""
     import os
     import signal
     import subprocess
@@ -224,19 +237,25 @@ def test_kill_pid_stops_a_refit_and_its_worker_processes(tmp_path):
     folder = tmp_path / "started"
     folder.mkdir()
     script = tmp_path / "stopped.py"
-    script.write_text(STOPPED_REFIT.format(folder=str(folder)))
-    parent = subprocess.Popen([sys.executable, str(script)], cwd=tmp_path)
+    tests = str(Path(__file__).parent)
+    script.write_text(STOPPED_REFIT.format(folder=str(folder), tests=tests))
+    parent = subprocess.Popen([sys.executable, str(script)], cwd=tmp_path, start_new_session=True)
     try:
         deadline = time.time() + 120
         while len(list(folder.iterdir())) < 2 and time.time() < deadline:
             time.sleep(0.2)
         workers = [int(p.name) for p in folder.iterdir()]
         assert len(workers) == 2, "the workers never started their trainings"
-        parent.send_signal(signal.SIGTERM)
+        time.sleep(2)  # into their epochs, Lightning's SIGTERM handler set
+        if signalled == "parent":
+            parent.send_signal(signal.SIGTERM)
+        else:
+            os.killpg(parent.pid, signal.SIGTERM)
         assert parent.wait(timeout=60) == 130
     finally:
         if parent.poll() is None:
-            parent.kill()
+            os.killpg(parent.pid, signal.SIGKILL)
+    assert len(list(folder.iterdir())) == 2  # no worker took the third seed
     for worker in workers:
         with pytest.raises(ProcessLookupError):
             os.kill(worker, 0)  # gone

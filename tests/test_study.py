@@ -532,9 +532,6 @@ from hpo_nowcast.study.plan import StudyPlan
 from hpo_nowcast.study.run import run_study
 from hpo_nowcast.data.windows import prepare_data
 
-# module level, so the spawned workers (which import this file again) train so too
-objective_module.train = lambda *args, **kwargs: time.sleep(600)  # a trial that never ends
-
 if __name__ == "__main__":
     interrupt_on_stop_signals()  # as the command line does
     config = RunConfig(data=DataConfig(rate_hz=10.0, encoder_steps=8, decoder_steps=5),
@@ -542,7 +539,8 @@ if __name__ == "__main__":
                        training=TrainingConfig(batch_size=64, threads=1))
     definition = study_definition_from_dict(
         {{"sampler": "grid", "pruner": "none", "space": {{"hidden_units": {{"choices": [4, 8]}}}}}})
-    plan = StudyPlan("stopped", config, definition, "grid", Budget("tiny", 2, 2, 4), 0,
+    never_ending = Budget("long", max_epochs=100000, patience=100000, train_stride=4)
+    plan = StudyPlan("stopped", config, definition, "grid", never_ending, 0,
                      {url!r}, Path({folder!r}))
     try:
         run_study(plan, prepare_data(config.data, make_runs()), None, None, progress=False,
@@ -553,9 +551,12 @@ if __name__ == "__main__":
 
 
 @pytest.mark.slow
-def test_kill_pid_stops_a_study_and_its_workers_their_trials_interrupted(tmp_path):
+@pytest.mark.parametrize("signalled", ["parent", "process group"])
+def test_kill_pid_stops_a_study_and_its_workers_their_trials_interrupted(tmp_path, signalled):
     """`kill PID` reaches the parent only: its workers, training on, are interrupted in
-    turn, so the parent neither waits for their trials to end nor leaves them running."""
+    turn, so the parent neither waits for their trials to end nor leaves them running. A
+    scheduler's SIGTERM to the whole process group does the same."""
+    import os
     import signal
     import subprocess
     import sys
@@ -564,7 +565,7 @@ def test_kill_pid_stops_a_study_and_its_workers_their_trials_interrupted(tmp_pat
     script = tmp_path / "stopped.py"
     tests = str(Path(__file__).parent)
     script.write_text(STOPPED_STUDY.format(tests=tests, url=url, folder=str(tmp_path / "s")))
-    parent = subprocess.Popen([sys.executable, str(script)], cwd=tmp_path)
+    parent = subprocess.Popen([sys.executable, str(script)], cwd=tmp_path, start_new_session=True)
     try:
         deadline = time.time() + 120
         while time.time() < deadline:
@@ -577,11 +578,15 @@ def test_kill_pid_stops_a_study_and_its_workers_their_trials_interrupted(tmp_pat
             time.sleep(0.5)
         else:
             pytest.fail("the workers never started their trials")
-        parent.send_signal(signal.SIGTERM)
+        time.sleep(3)  # into their trainings (Lightning's)
+        if signalled == "parent":
+            parent.send_signal(signal.SIGTERM)
+        else:
+            os.killpg(parent.pid, signal.SIGTERM)
         assert parent.wait(timeout=60) == 130
     finally:
         if parent.poll() is None:
-            parent.kill()
+            os.killpg(parent.pid, signal.SIGKILL)
     trials = optuna.load_study(study_name="stopped", storage=url).trials
     assert [t.state.name for t in trials] == ["FAIL", "FAIL"]
     assert all(t.user_attrs.get("interrupted") for t in trials)  # run again on resume

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import multiprocessing
+import os
 import threading
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -320,7 +321,12 @@ def _setup_refit_worker(epochs) -> None:
 
 def _refit_in_worker(task: _RefitTask) -> tuple[RefitRun, pd.DataFrame]:
     report = None if _worker_epochs is None else _worker_epochs.put
-    return _refit_one(task, prepare_data(task.config.data), report=report)
+    try:
+        return _refit_one(task, prepare_data(task.config.data), report=report)
+    except (KeyboardInterrupt, SystemExit):  # stopped (Lightning exits on an interrupt)
+        # End the process: a pool worker that returned would take the next seed and train
+        # on. This seed continues from its last saved progress next time.
+        os._exit(130)
 
 
 def _refit_one(

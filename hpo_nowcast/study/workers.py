@@ -20,6 +20,7 @@ import optuna
 import torch
 
 from hpo_nowcast.data.windows import PreparedData
+from hpo_nowcast.errors import interrupt_on_stop_signals
 from hpo_nowcast.study.front import loss, pareto_front
 from hpo_nowcast.study.grid_once import SKIPPED
 from hpo_nowcast.study.ladder import RUNG
@@ -131,9 +132,11 @@ def stop_workers(workers: list, grace_s: float = 3.0, wait_s: float = 60.0) -> N
 
 def setup_worker() -> None:
     """A spawned training worker: one torch thread, gone with its parent, interrupted by
-    SIGINT, Lightning quiet."""
+    SIGINT and SIGTERM alike (a scheduler stops a job's whole process group with SIGTERM;
+    Lightning's own SIGTERM handler would only end the training at the epoch's end, and
+    calls ours too), Lightning quiet."""
     exit_with_parent()
-    signal.signal(signal.SIGINT, signal.default_int_handler)  # stop_workers interrupts with it
+    interrupt_on_stop_signals()  # stop_workers interrupts with SIGINT
     torch.set_num_threads(1)
     for noisy in ("lightning.pytorch", "lightning.fabric", "lightning"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
