@@ -29,7 +29,10 @@ The paths are plain values; the records go through the study object a command ho
 from __future__ import annotations
 
 import contextlib
+import glob
 import os
+import secrets
+import socket
 import sqlite3
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -293,9 +296,13 @@ def recorded_artifact_store(storage, study: str | None = None) -> Path | None:
 def replace_atomically(path: Path, write: Callable[[Path], object]) -> Path:
     """Have ``write`` write a temporary file beside ``path``, then rename it to ``path``: a
     kill leaves the old file or the new one, never half of one, and a failed write (a full
-    disk, say) leaves no ``.tmp``."""
+    disk, say) leaves no ``.tmp``. The temporary name is this process's own (host, pid): two
+    processes writing one file each write their own, and the last rename wins whole. A
+    temporary that a killed process of this host left is removed by the next write."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(path.name + ".tmp")
+    _remove_orphaned_temporaries(path)
+    host = socket.gethostname().replace(".", "_")
+    temporary = path.with_name(f"{path.name}.{host}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
     try:
         write(temporary)
         os.replace(temporary, path)
@@ -303,6 +310,26 @@ def replace_atomically(path: Path, write: Callable[[Path], object]) -> Path:
         temporary.unlink(missing_ok=True)
         raise
     return path
+
+
+def _remove_orphaned_temporaries(path: Path) -> None:
+    """Delete the temporaries of ``path`` whose writer, a process of this host, is gone (and
+    those of the older fixed name, ``<name>.tmp``)."""
+    host = socket.gethostname().replace(".", "_")
+    for temporary in path.parent.glob(f"{glob.escape(path.name)}.*tmp"):
+        parts = temporary.name[len(path.name) + 1 :].split(".")
+        if parts == ["tmp"] or (len(parts) == 4 and parts[0] == host and not _alive(parts[1])):
+            temporary.unlink(missing_ok=True)
+
+
+def _alive(pid: str) -> bool:
+    try:
+        os.kill(int(pid), 0)
+    except (ValueError, ProcessLookupError):
+        return False
+    except PermissionError:  # another user's process: alive
+        return True
+    return True
 
 
 def write_atomically(path: Path, text: str) -> Path:

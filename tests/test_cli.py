@@ -119,8 +119,8 @@ STOPPED_CHILD = textwrap.dedent(
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # as a shell's `cmd &` leaves it
     from hpo_nowcast import cli
     def long_study(args):
-        print("started", flush=True)
-        try:
+        try:  # "started" inside: a signal right after it still runs the clean-up
+            print("started", flush=True)
             time.sleep(120)
         finally:
             print("cleaned up", flush=True)

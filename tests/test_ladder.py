@@ -1,5 +1,6 @@
 """The grid's synchronous ladder: promotion, continuation, order independence and resume."""
 
+import dataclasses
 import math
 
 import pytest
@@ -286,3 +287,37 @@ def test_a_finalist_stopped_midway_continues_from_its_saved_progress(
         if t.user_attrs.get("point") == point and t.state.name != "FAIL"
     )
     assert table.loc[point, "seconds"] == pytest.approx(spent, abs=0.02)
+
+
+@pytest.mark.slow
+def test_a_ladder_of_only_finalists_resumes_them_from_their_progress(data, tmp_path, monkeypatch):
+    """Two points and two finalists: rung 0 is the finalists' rung, and a finalist stopped
+    midway continues from its saved progress there too."""
+    monkeypatch.setattr(objective_module, "FINALIST_SAVE_EVERY", 1)
+    grid = study_definition_from_dict(
+        {"sampler": "grid", "pruner": "none", "space": {"hidden_units": {"choices": [4, 6]}}}
+    )
+    budget = dataclasses.replace(
+        TINY_LADDER_BUDGET, ladder=dataclasses.replace(TINY_LADDER_BUDGET.ladder, finalists=2)
+    )
+    plan = dataclasses.replace(ladder_plan(tmp_path, "small"), definition=grid, budget=budget)
+    real_train, continued = objective_module.train, []
+
+    def stopped_after_3_epochs(config, data, **kwargs):
+        if not continued:
+            continued.append(None)
+            real_train(config.replace("training", max_epochs=3), data, **kwargs)
+            raise SystemExit(1)
+        continued.append(kwargs["paused"])
+        return real_train(config, data, **kwargs)
+
+    monkeypatch.setattr(objective_module, "train", stopped_after_3_epochs)
+    with pytest.raises(KeyboardInterrupt):
+        run_study(plan, data, None, None, progress=False)
+    study = run_study(plan, data, None, None, progress=False)
+    resumed = [state.epochs for state in continued[1:] if state is not None]
+    assert resumed == [3]  # the stopped finalist went on from its epoch 3, not its first
+    assert sorted(t.state.name for t in study.trials if "interrupted" not in t.user_attrs) == [
+        "COMPLETE",
+        "COMPLETE",
+    ]

@@ -34,6 +34,7 @@ from hpo_nowcast.models.training_state import (
     random_states,
     restore_random_states,
     save_training_state,
+    training_identity,
 )
 
 _logger = logging.getLogger(__name__)
@@ -142,9 +143,10 @@ class SaveProgress(Callback):
         best: BestWeights,
         stopper: EarlyStopping,
         clock: TrainingClock,
+        identity: str | None = None,
     ) -> None:
         self.path, self.every, self.taken = Path(path), every, Pause(shuffle)
-        self.best, self.stopper, self.clock = best, stopper, clock
+        self.best, self.stopper, self.clock, self.identity = best, stopper, clock, identity
 
     def on_train_epoch_end(self, trainer: pl.Trainer, module: pl.LightningModule) -> None:
         # after the epoch's validation and its early-stopping check (Lightning's order)
@@ -161,6 +163,7 @@ class SaveProgress(Callback):
             model=module.model,
             seconds=self.clock.seconds(),
             cpu_seconds=self.clock.cpu_seconds(),
+            identity=self.identity,
         )
         save_training_state(self.path, state)
 
@@ -174,6 +177,7 @@ def _training_state(
     model,
     seconds: float,
     cpu_seconds: float,
+    identity: str | None = None,
 ) -> TrainingState:
     """What continuing a training needs, from the callbacks that followed it."""
     return TrainingState(
@@ -189,6 +193,7 @@ def _training_state(
         linear_ridges=getattr(model, "linear_ridges", None),
         seconds=seconds,
         cpu_seconds=cpu_seconds,
+        identity=identity,
     )
 
 
@@ -397,14 +402,12 @@ def train(
         if paused.stopped or epochs_before >= training.max_epochs:
             return _nothing_left(model, paused, data=data, clock=clock)
         restore_random_states(paused.random, shuffle)
-    module = NowcastModule(
-        model, training.learning_rate, None if paused is None else paused.optimizer
-    )
+    module = NowcastModule(model, training.learning_rate, paused and paused.optimizer)
     best, epoch_clock, pause = BestWeights(paused), EpochClock(), Pause(shuffle)
     stopper = _early_stopping(training.patience, paused)
-    saving = []
+    identity, saving = training_identity(config, data), []
     if save_progress is not None:
-        saving = [SaveProgress(*save_progress, shuffle, best, stopper, clock=clock)]
+        saving = [SaveProgress(*save_progress, shuffle, best, stopper, clock, identity)]
     trainer = make_trainer(
         training,
         [best, epoch_clock, stopper, *saving, pause, *(callbacks or [])],
@@ -431,6 +434,7 @@ def train(
         model=model,
         seconds=clock.before + seconds,
         cpu_seconds=clock.cpu_seconds(),
+        identity=identity,
     )
     return TrainResult(
         model=model,

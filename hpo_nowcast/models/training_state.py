@@ -13,14 +13,21 @@ JSON in its header. Nothing is unpickled on load.
 
 from __future__ import annotations
 
+import hashlib
+import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from hpo_nowcast.config import RunConfig
+from hpo_nowcast.data.windows import PreparedData
 from hpo_nowcast.errors import CheckpointError
 from hpo_nowcast.models.files import load_tensors, save_tensors
+
+_logger = logging.getLogger(__name__)
 
 FORMAT = "hpo-nowcast-training-state"
 VERSION = 1
@@ -42,6 +49,7 @@ class TrainingState:
     linear_ridges: list[float] | None = None  # a hybrid's ridges (checkpoint metadata)
     seconds: float = 0.0  # wall-clock training seconds so far, over the calls that continued it
     cpu_seconds: float = 0.0  # CPU seconds (all threads) so far, over the same calls
+    identity: str | None = None  # the training it belongs to (training.training_identity)
 
 
 def save_training_state(path: str | Path, state: TrainingState) -> Path:
@@ -65,12 +73,17 @@ def save_training_state(path: str | Path, state: TrainingState) -> Path:
         "linear_ridges": state.linear_ridges,
         "seconds": state.seconds,
         "cpu_seconds": state.cpu_seconds,
+        "identity": state.identity,
     }
     return save_tensors(path, tensors, metadata)
 
 
-def load_training_state(path: str | Path) -> TrainingState:
-    """Read a state that :func:`save_training_state` wrote; else a CheckpointError."""
+def load_training_state(path: str | Path, identity: str | None = None) -> TrainingState:
+    """Read a state that :func:`save_training_state` wrote; else a CheckpointError.
+
+    ``identity``: the training about to continue it (``training.training_identity``); a state
+    saved by another training (other model or training settings, other data) is refused, one
+    saved before states carried their identity is taken as it is, with a line saying so."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such training state (deleted, or never written)")
@@ -84,7 +97,7 @@ def load_training_state(path: str | Path) -> TrainingState:
             moments.setdefault(int(index), {})[name] = tensor
         else:
             parts[part][name] = tensor
-    return TrainingState(
+    state = TrainingState(
         weights=parts["weights"],
         best_weights=parts["best"],
         optimizer={"state": moments, "param_groups": metadata["param_groups"]},
@@ -97,7 +110,35 @@ def load_training_state(path: str | Path) -> TrainingState:
         linear_ridges=metadata["linear_ridges"],
         seconds=float(metadata.get("seconds", 0.0)),  # absent from states written before
         cpu_seconds=float(metadata.get("cpu_seconds", 0.0)),
+        identity=metadata.get("identity"),
     )
+    if identity is not None and state.identity is None:
+        _logger.info("%s: saved before training states carried their identity; continued", path)
+    elif identity is not None and state.identity != identity:
+        raise CheckpointError(
+            f"{path}: saved by another training than the one that would continue it (other "
+            "model or training settings, or other data); delete it to start that training over"
+        )
+    return state
+
+
+def training_identity(config: RunConfig, data: PreparedData) -> str:
+    """What a paused training may only be continued under: the model and training settings
+    (not ``max_epochs``, which a ladder's rung raises, nor threads or the accelerator) and a
+    digest of the training and validation windows."""
+    sections = config.to_dict()
+    training = {
+        k: v
+        for k, v in sections["training"].items()
+        if k not in ("max_epochs", "threads", "accelerator")
+    }
+    digest = hashlib.sha256()
+    for name in ("train", "validation"):
+        windows = data.part(name)
+        for tensor in (windows.series_in, windows.series_out, windows.starts):
+            digest.update(tensor.numpy().tobytes())
+    payload = {"model": sections["model"], "training": training, "windows": digest.hexdigest()}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
 
 
 def random_states(shuffle: torch.Generator) -> dict[str, torch.Tensor]:

@@ -23,6 +23,7 @@ from hpo_nowcast.models.training_state import (
     TrainingState,
     load_training_state,
     save_training_state,
+    training_identity,
 )
 from hpo_nowcast.onboard.latency import CostModel, architecture, measure_latency, nowcast_work
 from hpo_nowcast.study.definitions import apply_params
@@ -86,7 +87,7 @@ def objective(
     rung = trial.user_attrs.get(RUNG)
     paused, final, before = None, True, (0.0, 0.0)
     if rung is not None:
-        config, paused, final, before = _rung_start(trial, plan, config, rung=rung)
+        config, paused, final, before = _rung_start(trial, plan, config, data=data, rung=rung)
     callbacks = []
     if plan.sampler != "grid" and plan.definition.pruner != "none":
         from optuna_integration import PyTorchLightningPruningCallback
@@ -169,25 +170,30 @@ def _latency_before_training(
 
 
 def _rung_start(
-    trial: optuna.Trial, plan: StudyPlan, config: RunConfig, rung: int
+    trial: optuna.Trial, plan: StudyPlan, config: RunConfig, data: PreparedData, rung: int
 ) -> tuple[RunConfig, TrainingState | None, bool, tuple[float, float]]:
     """A ladder trial's config (its rung's epochs), the training it continues, whether it is
     a finalist (trains on to early stopping), and its point's seconds, [wall, CPU], before
-    this rung."""
+    this rung. A saved state of another training (another study's under the same name, say)
+    is refused (``load_training_state``)."""
     ladder = plan.budget.ladder
     final = rung == len(ladder.sizes(len(plan.definition.grid()))) - 1
     if not final:
         config = config.replace("training", max_epochs=ladder.epochs(rung, plan.budget.max_epochs))
-    if rung == 0:
-        return config, None, final, (0.0, 0.0)
-    number = trial.user_attrs[CONTINUES]
-    before = next(t for t in trial.study.get_trials(deepcopy=False) if t.number == number)
+    identity = training_identity(config, data)
     progress = plan.paths.finalist_progress(trial.user_attrs[POINT])
-    if final and progress.exists():  # an earlier try of this finalist was stopped
+    before = None  # the trial of the rung before (none at rung 0)
+    if rung > 0:
+        number = trial.user_attrs[CONTINUES]
+        before = next(t for t in trial.study.get_trials(deepcopy=False) if t.number == number)
+    paused = None
+    if final and progress.exists():  # an earlier try of this finalist (any rung) was stopped
         _logger.info("trial %d continues its point's progress %s", trial.number, progress)
-        paused = load_training_state(progress)
-    else:
-        paused = load_training_state(before.user_attrs[STATE])
+        paused = load_training_state(progress, identity=identity)
+    elif before is not None:
+        paused = load_training_state(before.user_attrs[STATE], identity=identity)
+    if before is None:
+        return config, paused, final, (0.0, 0.0)
     seconds = before.user_attrs.get(POINT_SECONDS)
     if seconds is None:  # a trial run before the point's seconds were kept: its state's
         state = paused if paused.epochs == before.user_attrs.get("epochs") else None

@@ -39,7 +39,7 @@ from hpo_nowcast.errors import NowcastError
 from hpo_nowcast.models.checkpoint import load_checkpoint, save_checkpoint
 from hpo_nowcast.models.train_run import nrmse_table
 from hpo_nowcast.models.training import train
-from hpo_nowcast.models.training_state import load_training_state
+from hpo_nowcast.models.training_state import load_training_state, training_identity
 from hpo_nowcast.paths import StudyPaths, study_paths, write_atomically
 from hpo_nowcast.study.definitions import BUDGETS, REFIT_BUDGET, Budget
 from hpo_nowcast.study.refit_progress import EpochBoard, EpochReport, ReportEpochs
@@ -220,8 +220,8 @@ def refit_study(
     record = earlier or RefitRecord(study.study_name, budget.name)
     if record.budget != budget.name:
         raise NowcastError(
-            f"{path}: refit at budget '{record.budget}', not '{budget.name}'; delete it to "
-            "start over"
+            f"{path}: refit at budget '{record.budget}', not '{budget.name}'; delete it and "
+            "the refit's *-progress.safetensors beside it to start over"
         )
     study.set_user_attr(REFIT_ATTRIBUTE, str(path))
     chosen = trials or best_trials(study, top)
@@ -343,7 +343,8 @@ def _refit_one(
         seconds = float(trial.user_attrs.get("train_seconds", 0.0))
     else:
         progress = paths.refit_progress(trial.number, seed)  # a paper-budget refit takes hours
-        paused = load_training_state(progress) if progress.exists() else None
+        identity = training_identity(config, data)  # a state of another training: refused
+        paused = load_training_state(progress, identity=identity) if progress.exists() else None
         callbacks = []
         if report is not None:
             callbacks = [ReportEpochs(report, trial.number, seed, config.training, paused)]
