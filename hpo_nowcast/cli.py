@@ -25,7 +25,7 @@ from hpo_nowcast.tables import markdown_table
 def _paths(args: argparse.Namespace) -> RunPaths:
     """The run paths of a command's --runs, --storage and --artifacts (hpo_nowcast.paths)."""
     runs, storage, artifacts = (getattr(args, k, None) for k in ("runs", "storage", "artifacts"))
-    return RunPaths.resolve(runs, storage, artifacts)
+    return RunPaths.resolve(runs, storage, artifacts).for_this_command()
 
 
 def _config(path: str | None) -> RunConfig:
@@ -428,7 +428,8 @@ def main(argv: list[str] | None = None) -> int:
     interrupt_on_stop_signals()
     try:
         key = " ".join(filter(None, (args.command, getattr(args, "data_command", None))))
-        return _COMMANDS[key](args)
+        with RunPaths.one_command():  # the runs root the storage's paths are relative to
+            return _COMMANDS[key](args)
     except NowcastError as error:
         print(f"hpo-nowcast: error: {error}", file=sys.stderr)
         return 2

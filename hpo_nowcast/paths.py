@@ -170,6 +170,26 @@ class RunPaths:
         store = Path(artifacts).expanduser().absolute() if artifacts else None
         return cls(runs_root(runs), storage or None, store)
 
+    @staticmethod
+    @contextlib.contextmanager
+    def one_command():
+        """A command's length, for :meth:`for_this_command`: ``$HPO_NOWCAST_RUNS`` is restored
+        after it (a command called in-process, as the tests do, leaves no trace)."""
+        before = os.environ.get(RUNS_VARIABLE)
+        try:
+            yield
+        finally:
+            if before is None:
+                os.environ.pop(RUNS_VARIABLE, None)
+            else:
+                os.environ[RUNS_VARIABLE] = before
+
+    def for_this_command(self) -> RunPaths:
+        """These paths, with their runs root made this process's (``$HPO_NOWCAST_RUNS``, which
+        the workers it spawns inherit): what the storage's relative paths resolve against."""
+        os.environ[RUNS_VARIABLE] = str(self.root)
+        return self
+
     @property
     def storage_url(self) -> str:
         return self.storage or f"sqlite:///{self.root / STORAGE_FILE}"
@@ -236,37 +256,59 @@ class RunPaths:
 RESULTS = Path("benchmarks", "results")
 
 
-def record(study: optuna.Study, key: str, path: Path) -> None:
-    """Record, as a study user attribute, where a command wrote something (absolute)."""
-    value = str(Path(path).absolute())
+def portable(path: str | Path, root: str | Path | None = None) -> str:
+    """``path`` as the storage records it: relative to the runs root ``root`` (default: this
+    command's, :func:`runs_root`) where it lies under it, so that the runs root moved or
+    copied elsewhere, or mounted elsewhere on another host, still finds it; absolute where
+    it lies outside (a folder the user named)."""
+    path, root = Path(path).absolute(), runs_root(root)
+    try:
+        return path.relative_to(root).as_posix()
+    except ValueError:
+        return str(path)
+
+
+def located(value: str | Path, root: str | Path | None = None) -> Path:
+    """Where a recorded path lies now: a relative one under the runs root ``root`` (default:
+    this command's); an absolute one (recorded before paths were portable) as it is."""
+    path = Path(value)
+    return path if path.is_absolute() else runs_root(root) / path
+
+
+def record(study: optuna.Study, key: str, path: Path, root: Path | None = None) -> None:
+    """Record, as a study user attribute, where a command wrote something (:func:`portable`)."""
+    value = portable(path, root)
     if study.user_attrs.get(key) != value:
         study.set_user_attr(key, value)
 
 
-def recorded(study: optuna.Study, key: str) -> Path | None:
+def recorded(study: optuna.Study, key: str, root: Path | None = None) -> Path | None:
     value = study.user_attrs.get(key)
-    return Path(value) if value else None
+    return located(value, root) if value else None
 
 
 def study_paths(study: optuna.Study, runs: RunPaths | None = None) -> StudyPaths:
     """A study's folder as ``study`` recorded it; for a study started before that record,
     where its trials' checkpoints lie; else (no trial yet) under ``runs``."""
-    folder = recorded(study, RUN_FOLDER)
+    root = None if runs is None else runs.root
+    folder = recorded(study, RUN_FOLDER, root)
     if folder is not None:
         return StudyPaths(folder)
     for trial in study.get_trials(deepcopy=False):
         path = trial.user_attrs.get("checkpoint")
         if path:  # <run folder>/checkpoints/trial-N.safetensors
-            return StudyPaths(Path(path).absolute().parent.parent)
+            return StudyPaths(located(path, root).parent.parent)
     if runs is not None:
         return runs.study(study.study_name)
     raise NowcastError(f"study '{study.study_name}' has no trial with a checkpoint yet")
 
 
-def record_calibrated(study: optuna.Study, trial: int, path: Path) -> None:
+def record_calibrated(
+    study: optuna.Study, trial: int, path: Path, root: Path | None = None
+) -> None:
     """Record the calibrated model ``evaluate`` wrote for ``trial``."""
     models = dict(study.user_attrs.get(CALIBRATED, {}))
-    models[str(trial)] = str(Path(path).absolute())
+    models[str(trial)] = portable(path, root)
     study.set_user_attr(CALIBRATED, models)
 
 
@@ -275,7 +317,7 @@ def calibrated_model(study: optuna.Study, trial: int) -> Path | None:
     before that record, where ``evaluate`` wrote it by default; None if neither."""
     value = study.user_attrs.get(CALIBRATED, {}).get(str(trial))
     if value:
-        return Path(value)
+        return located(value)
     try:
         return study_paths(study).report.calibrated(trial)
     except NowcastError:
@@ -290,7 +332,7 @@ def recorded_artifact_store(storage, study: str | None = None) -> Path | None:
         for frozen in storage.get_all_studies()
         if ARTIFACT_STORE in frozen.user_attrs and study in (None, frozen.study_name)
     }
-    return Path(stores.pop()) if len(stores) == 1 else None
+    return located(stores.pop()) if len(stores) == 1 else None
 
 
 def replace_atomically(path: Path, write: Callable[[Path], object]) -> Path:

@@ -1,6 +1,7 @@
 """Run paths: one object owns them, commands record what they write, and any folder works."""
 
 import ast
+import json
 import tomllib
 from pathlib import Path
 
@@ -145,7 +146,7 @@ def test_evaluate_out_then_export_takes_the_calibrated_model_from_any_folder(
     provenance = load_checkpoint(exported).extra["provenance"]
     assert provenance["source"] == str(out / "trial-0" / "model.safetensors")
     study = optuna.load_study(study_name=STUDY, storage=f"sqlite:///{runs}/studies.db")
-    assert study.user_attrs[RUN_FOLDER] == str(runs / STUDY)
+    assert study.user_attrs[RUN_FOLDER] == STUDY  # under the runs root: relative to it
     assert study.user_attrs[REPORT] == str(out)
     assert study.user_attrs[CALIBRATED] == {"0": str(out / "trial-0" / "model.safetensors")}
     capsys.readouterr()
@@ -162,3 +163,32 @@ def test_evaluate_out_then_export_takes_the_calibrated_model_from_any_folder(
     capsys.readouterr()
     assert main(["export", "--study", STUDY, "--runs", str(tmp_path / "empty")]) == 2
     assert "no storage" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_moved_runs_root_refits_evaluates_and_exports_and_the_storage_holds_no_path(
+    tmp_path, monkeypatch, capsys
+):
+    """The storage records paths relative to the runs root: the whole root moved (or copied,
+    or mounted elsewhere on another host), refit, evaluate and export go on from there."""
+    import shutil
+
+    run_tiny_grid_study(tmp_path, monkeypatch, hidden=(4, 6))
+    first = tmp_path / "studies" / "runs"
+    moved = tmp_path / "moved" / "runs"
+    moved.parent.mkdir()
+    shutil.move(first, moved)
+    runs = ["--runs", str(moved)]
+    assert main(["refit", "--study", STUDY, *runs, "--budget", "quick", "--no-progress"]) == 0
+    assert main(["evaluate", "--study", STUDY, *runs, "--samples", "10", "--no-progress"]) == 0
+    assert main(["export", "--study", STUDY, *runs, "--format", "onnx"]) == 0
+    assert list((moved / STUDY / "exports").glob("*.onnx"))
+    storage = optuna.storages.RDBStorage(f"sqlite:///{moved}/studies.db")
+    recorded = []
+    for frozen in storage.get_all_studies():
+        recorded.append(frozen.user_attrs)
+        for trial in storage.get_all_trials(frozen._study_id):
+            recorded += [trial.user_attrs, trial.system_attrs]
+    text = json.dumps(recorded, default=str)
+    assert str(tmp_path) not in text  # neither the first place nor the second
+    assert f'"{STUDY}/checkpoints/trial-' in text

@@ -15,13 +15,13 @@ import dataclasses
 import functools
 import logging
 import time
-from pathlib import Path
 from typing import Any
 
 import optuna
 
 from hpo_nowcast.data.windows import PreparedData
 from hpo_nowcast.errors import ConfigError
+from hpo_nowcast.paths import located
 from hpo_nowcast.study.grid_once import is_done, params_key, point_of, rung_key, visited
 from hpo_nowcast.study.ladder import (
     CONTINUES,
@@ -163,4 +163,4 @@ def drop_unneeded_states(study: optuna.Study, state: LadderState) -> None:
     for trial in study.get_trials(deepcopy=False):
         path = trial.user_attrs.get(STATE)
         if path and trial.number not in needed and is_done(trial):
-            Path(path).unlink(missing_ok=True)  # another process may have deleted it first
+            located(path).unlink(missing_ok=True)  # another process may have deleted it first

@@ -27,6 +27,7 @@ from hpo_nowcast.paths import (
     REPORT,
     ReportPaths,
     RunPaths,
+    located,
     record,
     record_calibrated,
     recorded,
@@ -105,10 +106,10 @@ def model_source(
     record_ = refit_record(study)
     if record_ is not None and record_.of_trial(trial.number):
         run = record_.choose(trial.number, seed)
-        return Path(run.checkpoint), describe(record_, run)
+        return located(run.checkpoint), describe(record_, run)
     if seed is not None:
         raise NowcastError(f"trial {trial.number} has no refit models (run hpo-nowcast refit)")
-    path = Path(trial.user_attrs.get("checkpoint", ""))
+    path = located(trial.user_attrs.get("checkpoint", ""))
     if not path.is_file():
         raise NowcastError(
             f"study '{study.study_name}': no checkpoint file for trial {trial.number} (a study "

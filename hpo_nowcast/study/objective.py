@@ -26,6 +26,7 @@ from hpo_nowcast.models.training_state import (
     training_identity,
 )
 from hpo_nowcast.onboard.latency import CostModel, architecture, measure_latency, nowcast_work
+from hpo_nowcast.paths import located, portable
 from hpo_nowcast.study.definitions import apply_params
 from hpo_nowcast.study.front import COST_MODEL, OVER_LIMIT
 from hpo_nowcast.study.grid_once import claim_grid_point, claim_slot
@@ -130,7 +131,7 @@ def objective(
         trial.report(result.best_val_loss, step=result.epochs)  # the value if it ends PRUNED
         if not final:
             state = save_training_state(plan.paths.training_state(trial.number), result.state)
-            trial.set_user_attr(STATE, str(state))
+            trial.set_user_attr(STATE, portable(state))
             raise optuna.TrialPruned(f"rung {rung}: {result.epochs} epochs in all")
     path = plan.paths.checkpoint(trial.number)
     save_checkpoint(
@@ -140,7 +141,7 @@ def objective(
         data=data.describe(),
         extra={"study": plan.name, "trial": trial.number, "params": params},
     )
-    trial.set_user_attr("checkpoint", str(path))
+    trial.set_user_attr("checkpoint", portable(path))
     if saving is not None:
         saving[0].unlink(missing_ok=True)
     if latency_ms is not None:
@@ -191,7 +192,7 @@ def _rung_start(
         _logger.info("trial %d continues its point's progress %s", trial.number, progress)
         paused = load_training_state(progress, identity=identity)
     elif before is not None:
-        paused = load_training_state(before.user_attrs[STATE], identity=identity)
+        paused = load_training_state(located(before.user_attrs[STATE]), identity=identity)
     if before is None:
         return config, paused, final, (0.0, 0.0)
     seconds = before.user_attrs.get(POINT_SECONDS)

@@ -40,7 +40,7 @@ from hpo_nowcast.models.checkpoint import load_checkpoint, save_checkpoint
 from hpo_nowcast.models.train_run import nrmse_table
 from hpo_nowcast.models.training import train
 from hpo_nowcast.models.training_state import load_training_state, training_identity
-from hpo_nowcast.paths import StudyPaths, study_paths, write_atomically
+from hpo_nowcast.paths import StudyPaths, located, portable, study_paths, write_atomically
 from hpo_nowcast.study.definitions import BUDGETS, REFIT_BUDGET, Budget
 from hpo_nowcast.study.refit_progress import EpochBoard, EpochReport, ReportEpochs
 
@@ -165,7 +165,7 @@ class RefitResult:
 def refit_record(study: optuna.Study) -> RefitRecord | None:
     """The study's refit record, or None before any refit."""
     path = study.user_attrs.get(REFIT_ATTRIBUTE)
-    return RefitRecord.load(Path(path)) if path and Path(path).is_file() else None
+    return RefitRecord.load(located(path)) if path and located(path).is_file() else None
 
 
 def best_trials(study: optuna.Study, top: int) -> list[optuna.trial.FrozenTrial]:
@@ -183,7 +183,7 @@ def best_trials(study: optuna.Study, top: int) -> list[optuna.trial.FrozenTrial]
 
 def trial_config(trial: optuna.trial.FrozenTrial) -> RunConfig:
     """The run config a trial trained with, read from its checkpoint."""
-    path = Path(trial.user_attrs.get("checkpoint", ""))
+    path = located(trial.user_attrs.get("checkpoint", ""))
     if not path.is_file():
         raise NowcastError(
             f"trial {trial.number}: no checkpoint file (a study keeps only its keep_best best "
@@ -223,7 +223,7 @@ def refit_study(
             f"{path}: refit at budget '{record.budget}', not '{budget.name}'; delete it and "
             "the refit's *-progress.safetensors beside it to start over"
         )
-    study.set_user_attr(REFIT_ATTRIBUTE, str(path))
+    study.set_user_attr(REFIT_ATTRIBUTE, portable(path))
     chosen = trials or best_trials(study, top)
     configs = {t.number: budget.apply(trial_config(t)) for t in chosen}
     tasks = []
@@ -338,7 +338,7 @@ def _refit_one(
     seed = config.training.seed
     if trained_as(trial, config):  # the trial's own training is this very run
         _logger.info("refit trial %d seed %d: the trial's own model", trial.number, seed)
-        model = load_checkpoint(Path(trial.user_attrs["checkpoint"])).model
+        model = load_checkpoint(located(trial.user_attrs["checkpoint"])).model
         val_loss, epochs = float(trial.values[0]), int(trial.user_attrs.get("epochs", 0))
         seconds = float(trial.user_attrs.get("train_seconds", 0.0))
     else:
@@ -378,7 +378,7 @@ def _refit_one(
     run = RefitRun(
         trial=trial.number,
         seed=seed,
-        checkpoint=str(checkpoint),
+        checkpoint=portable(checkpoint),
         val_loss=val_loss,
         epochs=epochs,
         seconds=round(seconds, 1),
@@ -397,7 +397,7 @@ def trained_as(trial: optuna.trial.FrozenTrial, config: RunConfig) -> bool:
     """Whether the trial's checkpoint was trained exactly as ``config`` would train it (same
     data, model, budget and seed; threads and accelerator aside): a ladder's finalist trains
     to the paper's early stopping, so its refit with the study's seed is the trial itself."""
-    path = Path(trial.user_attrs.get("checkpoint", ""))
+    path = located(trial.user_attrs.get("checkpoint", ""))
     if not path.is_file() or not trial.values:
         return False
 

@@ -14,13 +14,13 @@ import signal
 import threading
 import time
 import warnings
-from pathlib import Path
 
 import optuna
 import torch
 
 from hpo_nowcast.data.windows import PreparedData
 from hpo_nowcast.errors import interrupt_on_stop_signals
+from hpo_nowcast.paths import located
 from hpo_nowcast.study.front import loss, pareto_front
 from hpo_nowcast.study.grid_once import SKIPPED
 from hpo_nowcast.study.ladder import RUNG
@@ -221,5 +221,5 @@ def keep_best_checkpoints(study: optuna.Study, keep: int) -> None:
     done.sort(key=loss)
     for trial in done[keep:] if not kept else [t for t in done if t.number not in kept]:
         path = trial.user_attrs.get("checkpoint")
-        if path and Path(path).exists():
-            Path(path).unlink()
+        if path and located(path).exists():
+            located(path).unlink()
