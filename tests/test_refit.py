@@ -64,8 +64,9 @@ def test_refit_trains_each_seed_once_and_resumes_after_a_kill(tmp_path, monkeypa
         "best",  # the plain model of the grid has no guard: no gain column
     ]
     assert table.loc["mean"].notna().all()
-    path = load(tmp_path).user_attrs[REFIT_ATTRIBUTE]
-    assert json.loads(open(path).read())["budget"] == "quick"
+    path = load(tmp_path).user_attrs[REFIT_ATTRIBUTE]  # relative to the runs root
+    assert path == f"{STUDY}/refit/refit.json"
+    assert json.loads((tmp_path / "studies" / "runs" / path).read_text())["budget"] == "quick"
     for run in result.record.runs:  # each refit model trained at the refit budget, its seed
         checkpoint = load_checkpoint(run.checkpoint)
         assert checkpoint.config.training.seed == run.seed

@@ -129,13 +129,18 @@ class RefitRecord:
         return frame
 
     def save(self, path: Path) -> None:
-        write_atomically(path, json.dumps(asdict(self), indent=1) + "\n")  # never half a record
+        """Written whole (never half a record), its models' paths relative to the runs root
+        where they lie under it (:func:`hpo_nowcast.paths.portable`)."""
+        raw = asdict(self)
+        for run in raw["runs"]:
+            run["checkpoint"] = portable(run["checkpoint"])
+        write_atomically(path, json.dumps(raw, indent=1) + "\n")
 
     @classmethod
     def load(cls, path: Path) -> RefitRecord:
         raw = json.loads(path.read_text())
-        raw["runs"] = [RefitRun(**run) for run in raw["runs"]]
-        return cls(**raw)
+        runs = [{**run, "checkpoint": str(located(run["checkpoint"]))} for run in raw["runs"]]
+        return cls(**{**raw, "runs": [RefitRun(**run) for run in runs]})
 
 
 def _best_of(row: pd.Series) -> str:
@@ -378,7 +383,7 @@ def _refit_one(
     run = RefitRun(
         trial=trial.number,
         seed=seed,
-        checkpoint=portable(checkpoint),
+        checkpoint=str(checkpoint),
         val_loss=val_loss,
         epochs=epochs,
         seconds=round(seconds, 1),
