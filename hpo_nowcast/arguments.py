@@ -278,7 +278,7 @@ def _model_commands(command, p: SimpleNamespace) -> None:
         command(
             "refit",
             "retrain a study's best configurations at the full budget",
-            p.paths,
+            p.paths_store,
             p.trains,
             p.a_study,
         ),
@@ -352,7 +352,7 @@ def _experiment_commands(command, p: SimpleNamespace) -> None:
         ),
     )
     _add(
-        command("score", "score a saved model on other records, with the baselines", p.paths),
+        command("score", "score a saved model on other records, with the baselines", p.paths_store),
         ("--model", "a .safetensors checkpoint"),
         ("--study", "or a study: its final (refit) model"),
         ("--config", "YAML whose data section names the other records", {"required": True}),
@@ -366,7 +366,10 @@ def _deployment_commands(command, p: SimpleNamespace) -> None:
 
     _add(
         command(
-            "export", "export a study's final model, loadable without the study", p.paths, p.a_study
+            "export",
+            "export a study's final model, loadable without the study",
+            p.paths_store,
+            p.a_study,
         ),
         (
             "--trial",

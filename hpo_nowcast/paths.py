@@ -46,6 +46,8 @@ if TYPE_CHECKING:
 
 #: The environment variable that moves the runs root.
 RUNS_VARIABLE = "HPO_NOWCAST_RUNS"
+#: The environment variable that names the artifact store, as --artifacts does.
+STORE_VARIABLE = "HPO_NOWCAST_ARTIFACTS"
 #: The runs root where neither ``--runs`` nor the variable says otherwise.
 DEFAULT_RUNS = Path("studies", "runs")
 STORAGE_FILE = "studies.db"
@@ -62,7 +64,8 @@ ARTIFACT_STORE = "artifact_store"  # by evaluate (and study --artifacts)
 PRECEDENCE = (
     f"Paths: an explicit --storage or --artifacts wins, then --runs, then ${RUNS_VARIABLE}, "
     f"then ./{DEFAULT_RUNS.as_posix()} under the working directory. The runs root holds the "
-    f"storage ({STORAGE_FILE}), the artifact store ({ARTIFACTS}/) and one folder per study."
+    f"storage ({STORAGE_FILE}), the artifact store ({ARTIFACTS}/) and one folder per study; "
+    f"${STORE_VARIABLE} stands for --artifacts."
 )
 
 
@@ -167,27 +170,33 @@ class RunPaths:
         artifacts: str | Path | None = None,
     ) -> RunPaths:
         """The paths as the command line gives them, with the precedence of the module doc."""
+        artifacts = artifacts or os.environ.get(STORE_VARIABLE)
         store = Path(artifacts).expanduser().absolute() if artifacts else None
         return cls(runs_root(runs), storage or None, store)
 
     @staticmethod
     @contextlib.contextmanager
     def one_command():
-        """A command's length, for :meth:`for_this_command`: ``$HPO_NOWCAST_RUNS`` is restored
-        after it (a command called in-process, as the tests do, leaves no trace)."""
-        before = os.environ.get(RUNS_VARIABLE)
+        """A command's length, for :meth:`for_this_command`: ``$HPO_NOWCAST_RUNS`` and
+        ``$HPO_NOWCAST_ARTIFACTS`` are restored after it (a command called in-process, as the
+        tests do, leaves no trace)."""
+        before = {name: os.environ.get(name) for name in (RUNS_VARIABLE, STORE_VARIABLE)}
         try:
             yield
         finally:
-            if before is None:
-                os.environ.pop(RUNS_VARIABLE, None)
-            else:
-                os.environ[RUNS_VARIABLE] = before
+            for name, value in before.items():
+                if value is None:
+                    os.environ.pop(name, None)
+                else:
+                    os.environ[name] = value
 
     def for_this_command(self) -> RunPaths:
-        """These paths, with their runs root made this process's (``$HPO_NOWCAST_RUNS``, which
-        the workers it spawns inherit): what the storage's relative paths resolve against."""
+        """These paths, with their runs root and artifact store made this process's
+        (``$HPO_NOWCAST_RUNS``, ``$HPO_NOWCAST_ARTIFACTS``, which the workers it spawns
+        inherit): what the storage's relative paths resolve against, and where a trial's
+        checkpoint is fetched from when this host has no copy."""
         os.environ[RUNS_VARIABLE] = str(self.root)
+        os.environ[STORE_VARIABLE] = str(self.artifact_store)
         return self
 
     @property
@@ -276,8 +285,13 @@ def located(value: str | Path, root: str | Path | None = None) -> Path:
 
 
 def record(study: optuna.Study, key: str, path: Path, root: Path | None = None) -> None:
-    """Record, as a study user attribute, where a command wrote something (:func:`portable`)."""
+    """Record, as a study user attribute, where a command wrote something (:func:`portable`).
+    The artifact store is recorded only under the runs root: one outside it (shared by the
+    hosts of a study, each mounting it where it likes) is given to every command
+    (``--artifacts`` or ``$HPO_NOWCAST_ARTIFACTS``), not kept as one host's path."""
     value = portable(path, root)
+    if key == ARTIFACT_STORE and Path(value).is_absolute():
+        return
     if study.user_attrs.get(key) != value:
         study.set_user_attr(key, value)
 

@@ -10,7 +10,6 @@ band of each method, with the tuned linear map as a line.
 from __future__ import annotations
 
 import math
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -98,7 +97,7 @@ def comparison_table(
                     "rank test vs random (p)": "" if math.isnan(p) else f"{p:.3f}",
                     "seed noise (std)": ""
                     if not noise or space not in noise
-                    else f"{noise[space]:.5f}",
+                    else f"{noise[space]:.3g}",
                     "CPU s in all": round(sum(sum(h.cpu_seconds) for h in group)),
                 }
             )
@@ -180,11 +179,9 @@ def plot_comparison(histories: list[RunHistory], budgets: dict[str, float], path
         seconds = np.linspace(0.0, max(end, budgets.get(space, end)), 400)
         for method in dict.fromkeys(h.method for h in here):
             curves = np.array([_best_at(h, seconds) for h in here if h.method == method])
-            with np.errstate(all="ignore"), warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)  # before a seed's first trial
-                quartiles = np.nanpercentile(
-                    np.where(np.isinf(curves), np.nan, curves), [25, 50, 75], axis=0
-                )
+            with np.errstate(all="ignore"):  # a seed with no trial yet counts as worst (inf)
+                quartiles = np.percentile(curves, [25, 50, 75], axis=0)
+            quartiles[~np.isfinite(quartiles)] = np.nan  # drawn once half the seeds have one
             color = COLORS.get(method, "tab:gray")
             axis.plot(seconds, quartiles[1], color=color, label=f"{method} ({len(curves)} seeds)")
             axis.fill_between(seconds, quartiles[0], quartiles[2], color=color, alpha=0.15)

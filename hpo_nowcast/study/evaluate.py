@@ -33,6 +33,7 @@ from hpo_nowcast.paths import (
     recorded,
     study_paths,
 )
+from hpo_nowcast.study.storage import trial_checkpoint
 
 
 @dataclass(frozen=True)
@@ -109,7 +110,7 @@ def model_source(
         return located(run.checkpoint), describe(record_, run)
     if seed is not None:
         raise NowcastError(f"trial {trial.number} has no refit models (run hpo-nowcast refit)")
-    path = located(trial.user_attrs.get("checkpoint", ""))
+    path = trial_checkpoint(trial)
     if not path.is_file():
         raise NowcastError(
             f"study '{study.study_name}': no checkpoint file for trial {trial.number} (a study "

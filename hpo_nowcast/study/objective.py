@@ -32,6 +32,7 @@ from hpo_nowcast.study.front import COST_MODEL, OVER_LIMIT
 from hpo_nowcast.study.grid_once import claim_grid_point, claim_slot
 from hpo_nowcast.study.ladder import CONTINUES, POINT, RUNG, STATE
 from hpo_nowcast.study.plan import StudyPlan, window_shape
+from hpo_nowcast.study.storage import upload_checkpoint
 
 _logger = logging.getLogger(__name__)
 
@@ -142,6 +143,8 @@ def objective(
         extra={"study": plan.name, "trial": trial.number, "params": params},
     )
     trial.set_user_attr("checkpoint", portable(path))
+    if plan.artifacts is not None:  # for the hosts that did not train it
+        upload_checkpoint(trial, path, plan.artifacts)
     if saving is not None:
         saving[0].unlink(missing_ok=True)
     if latency_ms is not None:

@@ -80,6 +80,7 @@ class StudyPlan:
     space: Path | None = None  # the study definition's file, where it came from one
     max_latency_ms: float | None = None  # two objectives: prune a trial over it before training
     cost_model_file: Path | None = None  # this machine's latency cost model (paths.RunPaths)
+    artifacts: Path | None = None  # the artifact store each trial's checkpoint is uploaded to
 
     @property
     def paths(self) -> StudyPaths:
@@ -196,6 +197,7 @@ def plan_study(
         space,
         max_latency_ms=max_latency_ms,
         cost_model_file=paths.cost_model,
+        artifacts=paths.artifact_store,
     )
 
 

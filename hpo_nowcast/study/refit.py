@@ -43,6 +43,7 @@ from hpo_nowcast.models.training_state import load_training_state, training_iden
 from hpo_nowcast.paths import StudyPaths, located, portable, study_paths, write_atomically
 from hpo_nowcast.study.definitions import BUDGETS, REFIT_BUDGET, Budget
 from hpo_nowcast.study.refit_progress import EpochBoard, EpochReport, ReportEpochs
+from hpo_nowcast.study.storage import trial_checkpoint
 
 _logger = logging.getLogger(__name__)
 
@@ -188,7 +189,7 @@ def best_trials(study: optuna.Study, top: int) -> list[optuna.trial.FrozenTrial]
 
 def trial_config(trial: optuna.trial.FrozenTrial) -> RunConfig:
     """The run config a trial trained with, read from its checkpoint."""
-    path = located(trial.user_attrs.get("checkpoint", ""))
+    path = trial_checkpoint(trial)
     if not path.is_file():
         raise NowcastError(
             f"trial {trial.number}: no checkpoint file (a study keeps only its keep_best best "
@@ -343,7 +344,7 @@ def _refit_one(
     seed = config.training.seed
     if trained_as(trial, config):  # the trial's own training is this very run
         _logger.info("refit trial %d seed %d: the trial's own model", trial.number, seed)
-        model = load_checkpoint(located(trial.user_attrs["checkpoint"])).model
+        model = load_checkpoint(trial_checkpoint(trial)).model
         val_loss, epochs = float(trial.values[0]), int(trial.user_attrs.get("epochs", 0))
         seconds = float(trial.user_attrs.get("train_seconds", 0.0))
     else:
@@ -402,7 +403,7 @@ def trained_as(trial: optuna.trial.FrozenTrial, config: RunConfig) -> bool:
     """Whether the trial's checkpoint was trained exactly as ``config`` would train it (same
     data, model, budget and seed; threads and accelerator aside): a ladder's finalist trains
     to the paper's early stopping, so its refit with the study's seed is the trial itself."""
-    path = located(trial.user_attrs.get("checkpoint", ""))
+    path = trial_checkpoint(trial)
     if not path.is_file() or not trial.values:
         return False
 

@@ -12,15 +12,19 @@ retried (Optuna's journal file storage has no heartbeat). A server URL
 from __future__ import annotations
 
 import functools
+import logging
 import time
 from pathlib import Path
 from typing import Any
 
 import optuna
 import sqlalchemy
+from optuna.artifacts.exceptions import ArtifactNotFound
 
 from hpo_nowcast.errors import ConfigError
-from hpo_nowcast.paths import RunPaths
+from hpo_nowcast.paths import RunPaths, located, replace_atomically
+
+_logger = logging.getLogger(__name__)
 
 HEARTBEAT_SECONDS = 30
 
@@ -122,3 +126,63 @@ def attach_to_trial(
         )
     finally:
         del storage.check_trial_is_updatable  # the class's check again
+
+
+#: A trial's user attr: the artifact id of its checkpoint in the study's artifact store.
+CHECKPOINT_ARTIFACT = "checkpoint_artifact"
+
+
+def upload_checkpoint(trial: optuna.Trial, path: Path, store: Path) -> str:
+    """Upload a running trial's checkpoint to the artifact store ``store`` (a folder every
+    host of a study may share) and record its id on the trial."""
+    store.mkdir(parents=True, exist_ok=True)
+    artifact = optuna.artifacts.upload_artifact(
+        artifact_store=optuna.artifacts.FileSystemArtifactStore(store),
+        file_path=str(path),
+        study_or_trial=trial,
+    )
+    trial.set_user_attr(CHECKPOINT_ARTIFACT, artifact)
+    return artifact
+
+
+def trial_checkpoint(trial: optuna.trial.FrozenTrial) -> Path:
+    """A trial's checkpoint file on this host: where the trial wrote it, if it is here (the
+    host that trained it, or a shared runs root); else its copy in the artifact store,
+    fetched once into ``<runs root>/cache/``. Where neither exists, the recorded path (the
+    caller says it is missing)."""
+    local = located(trial.user_attrs.get("checkpoint", ""))
+    artifact = trial.user_attrs.get(CHECKPOINT_ARTIFACT)
+    if not artifact and "checkpoint" in trial.user_attrs:
+        _logger.info(
+            "trial %d: its checkpoint is a file only (trained before checkpoints went to the "
+            "artifact store): %s",
+            trial.number,
+            local,
+        )
+    if local.is_file() or not artifact:
+        return local
+    paths = RunPaths.resolve()  # this command's runs root and store (for_this_command)
+    cached = paths.root / "cache" / f"{artifact}.safetensors"
+    if cached.is_file():
+        return cached
+    store = optuna.artifacts.FileSystemArtifactStore(paths.artifact_store)
+
+    def download(temporary: Path) -> None:
+        optuna.artifacts.download_artifact(
+            artifact_store=store, artifact_id=artifact, file_path=str(temporary)
+        )
+
+    try:
+        return replace_atomically(cached, download)
+    except (FileNotFoundError, ArtifactNotFound):
+        return local
+
+
+def drop_checkpoint_artifact(trial: optuna.trial.FrozenTrial, store: Path | None) -> None:
+    """Remove a trial's checkpoint from the artifact store (its checkpoint is not kept)."""
+    artifact = trial.user_attrs.get(CHECKPOINT_ARTIFACT)
+    if artifact and store is not None and store.is_dir():
+        try:
+            optuna.artifacts.FileSystemArtifactStore(store).remove(artifact)
+        except (FileNotFoundError, ArtifactNotFound):
+            pass  # another process removed it first

@@ -14,6 +14,7 @@ import signal
 import threading
 import time
 import warnings
+from pathlib import Path
 
 import optuna
 import torch
@@ -26,7 +27,7 @@ from hpo_nowcast.study.grid_once import SKIPPED
 from hpo_nowcast.study.ladder import RUNG
 from hpo_nowcast.study.objective import TrialDiverged, run_trial
 from hpo_nowcast.study.plan import StudyPlan, connect_study
-from hpo_nowcast.study.storage import open_storage
+from hpo_nowcast.study.storage import drop_checkpoint_artifact, open_storage
 
 _logger = logging.getLogger(__name__)
 
@@ -182,7 +183,7 @@ def optimize(
             _logger.info("trial %d skipped: %s", trial.number, trial.user_attrs[SKIPPED])
         else:
             ran += 1
-            keep_best_checkpoints(study, plan.definition.keep_best)
+            keep_best_checkpoints(study, plan.definition.keep_best, store=plan.artifacts)
             best = min((loss(t) for t in pareto_front(study)), default=None)
             rung = trial.user_attrs.get(RUNG)
             _logger.info(
@@ -213,7 +214,7 @@ def any_waiting(study: optuna.Study) -> bool:
     return bool(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.WAITING,)))
 
 
-def keep_best_checkpoints(study: optuna.Study, keep: int) -> None:
+def keep_best_checkpoints(study: optuna.Study, keep: int, store: Path | None = None) -> None:
     """Delete the checkpoints of all but the ``keep`` best finished trials; with two
     objectives, of all but the trials on the Pareto front."""
     done = [t for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))]
@@ -223,3 +224,4 @@ def keep_best_checkpoints(study: optuna.Study, keep: int) -> None:
         path = trial.user_attrs.get("checkpoint")
         if path and located(path).exists():
             located(path).unlink()
+        drop_checkpoint_artifact(trial, store)

@@ -1,0 +1,87 @@
+"""Three hosts that share only the PostgreSQL URL and one artifact folder run one study; a
+fourth, given only those two, refits, evaluates and exports its best trial."""
+
+import json
+import os
+import subprocess
+import sys
+import uuid
+
+import optuna
+import pytest
+from helpers import postgres_or_skip, write_records_config, write_runs
+
+from hpo_nowcast.study.grid_once import counts_for_total
+from hpo_nowcast.study.storage import CHECKPOINT_ARTIFACT
+
+SPACE = (
+    "sampler: tpe\nn_startup_trials: 4\npruner: none\n"
+    "space:\n  hidden_units: {low: 4, high: 12}\n  dropout: {low: 0.1, high: 0.5}\n"
+)
+
+
+def host(folder):
+    """A host: its own working folder, runs root and copy of the records."""
+    folder.mkdir()
+    write_runs(folder / "records")
+    write_records_config(
+        folder / "run.yaml", folder="records", training="{batch_size: 64, threads: 1}"
+    )
+    (folder / "tiny.yaml").write_text(SPACE)
+    return {**os.environ, "HPO_NOWCAST_RUNS": str(folder / "runs")}
+
+
+def command(folder, env, *arguments):
+    return subprocess.Popen(
+        [sys.executable, "-m", "hpo_nowcast.cli", *arguments],
+        cwd=folder,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+@pytest.mark.slow
+def test_three_hosts_run_one_study_and_a_fourth_refits_evaluates_and_exports(tmp_path):
+    url, store = postgres_or_skip(), tmp_path / "shared-artifacts"
+    name = f"hosts-{uuid.uuid4().hex[:8]}"
+    shared = ["--storage", url, "--artifacts", str(store)]
+    folders = [tmp_path / f"host{i}" for i in range(4)]
+    envs = [host(folder) for folder in folders]
+    study = ["study", "--config", "run.yaml", "--space", "tiny.yaml", "--study-name", name]
+    study += [*shared, "--n-trials", "12", "--jobs", "1", "--no-progress"]
+    running = [command(folders[i], envs[i], *study) for i in range(3)]  # at the same moment
+    for process in running:
+        out, _ = process.communicate(timeout=600)
+        assert process.returncode == 0, out
+    storage = optuna.storages.RDBStorage(url)
+    trials = optuna.load_study(study_name=name, storage=storage).get_trials(deepcopy=False)
+    counted = [t for t in trials if counts_for_total(t)]
+    assert len(counted) == 12
+    points = [json.dumps(t.params, sort_keys=True) for t in counted]
+    assert len(set(points)) == 12  # no two hosts proposed the same point
+    complete = [t for t in counted if t.state.name == "COMPLETE"]
+    assert complete and all(CHECKPOINT_ARTIFACT in t.user_attrs for t in complete)
+    # A fourth host, given only the URL and the artifact folder.
+    fourth, env = folders[3], envs[3]
+    for arguments in (
+        ["refit", "--study", name, *shared, "--seeds", "1", "--budget", "quick", "--no-progress"],
+        ["evaluate", "--study", name, *shared, "--samples", "20", "--no-progress"],
+        ["export", "--study", name, *shared, "--format", "onnx"],
+    ):
+        process = command(fourth, env, *arguments)
+        out, _ = process.communicate(timeout=600)
+        assert process.returncode == 0, out
+    assert list((fourth / "runs" / "cache").glob("*.safetensors"))  # fetched from the store
+    (exported,) = (fourth / "runs" / name / "exports").glob("*.onnx")
+    from hpo_nowcast.onboard.runtime import load_model
+
+    assert load_model(exported) is not None
+    recorded = []
+    for frozen in storage.get_all_studies():
+        if frozen.study_name == name:
+            recorded.append(frozen.user_attrs)
+            for trial in storage.get_all_trials(frozen._study_id):
+                recorded += [trial.user_attrs, trial.system_attrs]
+    assert str(tmp_path) not in json.dumps(recorded, default=str)  # no host's path, no store's
