@@ -11,7 +11,8 @@ means, to set beside it.
 
 Writes ``objective-noise-runs.csv`` (one row per training, appended as each ends: kill it
 and run it again, it trains only what is not there yet), ``objective-noise.csv`` (per
-configuration) and ``objective-noise.md`` (the two spreads per space).
+configuration), ``objective-noise-spaces.csv`` and ``objective-noise.md`` (the two spreads
+per space).
 """
 
 from __future__ import annotations
@@ -102,6 +103,12 @@ def summarize(runs: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
     return per_config, pd.DataFrame(rows)
 
 
+def four_digits(table: pd.DataFrame) -> pd.DataFrame:
+    """Floats to 4 significant digits, as the docs show them."""
+    floats = table.select_dtypes("float").columns
+    return table.assign(**{c: table[c].map(lambda v: float(f"{v:.4g}")) for c in floats})
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=5)
@@ -114,7 +121,6 @@ def main() -> None:
     runs_file = args.out / "objective-noise-runs.csv"
     runs = pd.read_csv(runs_file) if runs_file.exists() else pd.DataFrame()
     done = set() if runs.empty else set(zip(runs["config"], runs["seed"], strict=True))
-    data = prepare_data(plan.study(config, "random", "paper", seed=0).config.data)
     todo = [
         (space, params, seed)
         for space, configurations in CONFIGURATIONS.items()
@@ -122,6 +128,7 @@ def main() -> None:
         for seed in range(args.seeds)
         if (label(params), seed) not in done
     ]
+    data = prepare_data(plan.study(config, "random", "paper", seed=0).config.data) if todo else None
     with tempfile.TemporaryDirectory() as root:
         for index, (space, params, seed) in enumerate(todo, start=1):
             row = train_one(plan, config, space, params, seed, data, Path(root))
@@ -133,7 +140,9 @@ def main() -> None:
                 flush=True,
             )
     per_config, per_space = summarize(runs)
+    per_config, per_space = (four_digits(t) for t in (per_config, per_space))
     per_config.to_csv(args.out / "objective-noise.csv", index=False)
+    per_space.to_csv(args.out / "objective-noise-spaces.csv", index=False)
     text = (
         "Per configuration (5 training seeds, quick budget, one thread):\n\n"
         + markdown_table(per_config, ".4g", index=False)

@@ -220,7 +220,7 @@ def main() -> None:
     table = pd.DataFrame(rows)
     one = table[table["processes"] == 1].set_index("storage")["trials_per_s"]
     table["of_linear"] = table["trials_per_s"] / (table["storage"].map(one) * table["processes"])
-    table.to_csv(args.out / "storage-overhead.csv", index=False)
+    table.to_csv(args.out / "storage-overhead.csv", index=False, float_format="%.4g")
     plot(table, args.out / "storage-overhead.png")
     print(table.to_string(index=False))
 
