@@ -6,9 +6,9 @@ committed runs (``<out>/studies/*.json``) alone: no storage is needed.
     python benchmarks/compare_analysis.py fidelity [--threads 2]
 
 - ``importance``: fANOVA and PED-ANOVA importances per space, over every sampled trial of the
-  space's runs (random, TPE and GP search the same distributions; the grid's categorical
-  points are reported apart), and per method: ``importance-<space>.csv`` and ``.png``,
-  ``importance-by-method.csv``.
+  space's runs (random, TPE and GP search the same distributions) and over the grid's
+  (categorical points, apart), and per method: ``importance-<space>-sampled.csv`` and
+  ``.png``, ``importance-<space>-grid.csv`` and ``.png``, ``importance-by-method.csv``.
 - ``stopping``: each sampled run replayed through ``study --stop-below-noise`` with the
   space's measured seed noise (:mod:`hpo_nowcast.study.stopping`): where it would have
   stopped, the trials it saves against the 24-trial default, and the loss it gives up:
@@ -59,20 +59,25 @@ def importance(folder: Path, out: Path) -> None:
     by_method = []
     for space in sorted({h.space for h in runs}):
         here = [h for h in runs if h.space == space]
-        sampled = [t for h in here if h.method in COMPARED for t in h.frozen_trials()]
-        table = importance_table(sampled)
-        table.to_csv(out / f"importance-{space}.csv", index=False)
-        plot_importances(
-            table, out / f"importance-{space}.png", title=f"{space} space, every sampled run"
-        )
-        print(f"{space} space, {len(sampled)} sampled trials:\n{table.to_string(index=False)}")
+        for label, methods in (("sampled", COMPARED), ("grid", ("grid",))):
+            trials = [t for h in here if h.method in methods for t in h.frozen_trials()]
+            table = importance_table(trials)
+            if table.empty:
+                print(f"{space} space, {label} trials: too few to say")
+                continue
+            table.to_csv(out / f"importance-{space}-{label}.csv", index=False, float_format="%.4g")
+            title = f"{space} space, {'every sampled run' if label == 'sampled' else 'the grid'}"
+            plot_importances(table, out / f"importance-{space}-{label}.png", title=title)
+            print(f"{space} space, {label} trials:\n{table.to_string(index=False)}")
         for method in ("grid", *COMPARED):
             trials = [t for h in here if h.method == method for t in h.frozen_trials()]
             found = importance_table(trials)
             if len(found):
                 by_method.append(found.assign(space=space, method=method))
     if by_method:
-        pd.concat(by_method).to_csv(out / "importance-by-method.csv", index=False)
+        pd.concat(by_method).to_csv(
+            out / "importance-by-method.csv", index=False, float_format="%.4g"
+        )
 
 
 def stopping(folder: Path, out: Path, noise_file: Path) -> None:
@@ -124,7 +129,7 @@ def stopping(folder: Path, out: Path, noise_file: Path) -> None:
     print(summary.to_string(index=False))
 
 
-def fidelity(folder: Path, out: Path, threads: int) -> None:
+def fidelity(folder: Path, out: Path, threads: int, budget_name: str | None = None) -> None:
     import torch
 
     from hpo_nowcast.config import RunConfig
@@ -139,7 +144,7 @@ def fidelity(folder: Path, out: Path, threads: int) -> None:
     file = out / "fidelity.csv"
     done = pd.read_csv(file) if file.exists() else pd.DataFrame()
     seen = set() if done.empty else set(zip(done["space"], done["method"], strict=True))
-    plan, budget = ComparisonPlan(), BUDGETS[REFIT_BUDGET]
+    plan, budget = ComparisonPlan(), BUDGETS[budget_name or REFIT_BUDGET]
     scored: dict[str, object] = {}
     for space in sorted({h.space for h in runs}):
         for method in ("grid", *COMPARED):
@@ -197,6 +202,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="default: the comparison's folder")
     parser.add_argument("--noise", type=Path, default=RESULTS / "objective-noise.csv")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--budget", default=None, help="fidelity's (default: refit's)")
     args = parser.parse_args()
     logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
     warnings.filterwarnings("ignore")
@@ -207,7 +213,7 @@ def main() -> None:
     elif args.what == "stopping":
         stopping(args.comparison, out, args.noise)
     else:
-        fidelity(args.comparison, out, args.threads)
+        fidelity(args.comparison, out, args.threads, args.budget)
 
 
 if __name__ == "__main__":

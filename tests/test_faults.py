@@ -52,7 +52,7 @@ from hpo_nowcast.study.evaluate import EvaluationOptions, evaluate_study, load_s
 from hpo_nowcast.study.plan import StudyPlan
 from hpo_nowcast.study.refit import RefitRecord
 from hpo_nowcast.study.run import run_study
-from hpo_nowcast.study.storage import default_storage_url, open_storage
+from hpo_nowcast.study.storage import CHECKPOINT_ARTIFACT, default_storage_url, open_storage
 
 SPAWN = multiprocessing.get_context("spawn")
 
@@ -401,12 +401,16 @@ def assert_consistent(paths, name, result):
     model = load_checkpoint(calibrated_model(study, trial.number))
     assert model.calibration == evaluation.calibration.to_dict()
     assert "examples.png" in result.report.read_text()
-    metas = get_all_artifact_meta(trial, storage=storage)
+    checkpoints = {t.user_attrs.get(CHECKPOINT_ARTIFACT) for t in study.trials}  # the study's
+    metas = [
+        m for m in get_all_artifact_meta(trial, storage=storage) if m.artifact_id not in checkpoints
+    ]
     assert sorted(m.filename for m in metas) == sorted(p.name for p in evaluation.files)
     by_name = {p.name: p for p in evaluation.files}
     for meta in metas:
         assert (result.store / meta.artifact_id).read_bytes() == by_name[meta.filename].read_bytes()
-    assert sorted(p.name for p in result.store.iterdir()) == sorted(m.artifact_id for m in metas)
+    stored = {p.name for p in result.store.iterdir()} - checkpoints
+    assert sorted(stored) == sorted(m.artifact_id for m in metas)  # no half-written one left
     assert not list(paths.root.rglob("*.tmp"))
 
 
