@@ -1,5 +1,6 @@
-"""Three hosts that share only the PostgreSQL URL and one artifact folder run one study; a
-fourth, given only those two, refits, evaluates and exports its best trial."""
+"""Three hosts that share only the PostgreSQL URL and one artifact folder run one study;
+three more, given only those two, refit, evaluate and export its best trial, each taking what
+the one before wrote from the artifact store."""
 
 import json
 import os
@@ -63,18 +64,21 @@ def test_three_hosts_run_one_study_and_a_fourth_refits_evaluates_and_exports(tmp
     assert len(set(points)) == 12  # no two hosts proposed the same point
     complete = [t for t in counted if t.state.name == "COMPLETE"]
     assert complete and all(CHECKPOINT_ARTIFACT in t.user_attrs for t in complete)
-    # A fourth host, given only the URL and the artifact folder.
-    fourth, env = folders[3], envs[3]
-    for arguments in (
-        ["refit", "--study", name, *shared, "--seeds", "1", "--budget", "quick", "--no-progress"],
-        ["evaluate", "--study", name, *shared, "--samples", "20", "--no-progress"],
-        ["export", "--study", name, *shared, "--format", "onnx"],
+    # Three more hosts, each given only the URL and the artifact folder: the fourth refits,
+    # the fifth evaluates its refit model, the sixth exports the model the fifth calibrated.
+    extra = [tmp_path / f"host{i}" for i in range(4, 6)]
+    folders, envs = folders + extra, envs + [host(folder) for folder in extra]
+    for index, arguments in (
+        (3, ["refit", "--study", name, *shared, "--seeds", "1", "--budget", "quick"]),
+        (4, ["evaluate", "--study", name, *shared, "--samples", "20", "--no-progress"]),
+        (5, ["export", "--study", name, *shared, "--format", "onnx"]),
     ):
-        process = command(fourth, env, *arguments)
+        process = command(folders[index], envs[index], *arguments)
         out, _ = process.communicate(timeout=600)
         assert process.returncode == 0, out
-    assert list((fourth / "runs" / "cache").glob("*.safetensors"))  # fetched from the store
-    (exported,) = (fourth / "runs" / name / "exports").glob("*.onnx")
+    assert list((folders[3] / "runs" / "cache").glob("*.safetensors"))  # fetched from the store
+    assert "refit model of trial" in out and "has not been evaluated" not in out  # calibrated
+    (exported,) = (folders[5] / "runs" / name / "exports").glob("*.onnx")
     from hpo_nowcast.onboard.runtime import load_model
 
     assert load_model(exported) is not None
@@ -85,3 +89,27 @@ def test_three_hosts_run_one_study_and_a_fourth_refits_evaluates_and_exports(tmp
             for trial in storage.get_all_trials(frozen._study_id):
                 recorded += [trial.user_attrs, trial.system_attrs]
     assert str(tmp_path) not in json.dumps(recorded, default=str)  # no host's path, no store's
+
+
+def test_a_file_one_host_shares_is_fetched_into_place_by_another(tmp_path, monkeypatch):
+    """Training states, refit records and models, calibrated models: shared under their path
+    relative to the runs root, fetched into the same place under another host's runs root."""
+    from hpo_nowcast.paths import RUNS_VARIABLE, STORE_VARIABLE
+    from hpo_nowcast.study.storage import fetch, share
+
+    monkeypatch.setenv(STORE_VARIABLE, str(tmp_path / "store"))
+    first, second = tmp_path / "a" / "runs", tmp_path / "b" / "runs"
+    monkeypatch.setenv(RUNS_VARIABLE, str(first))
+    state = first / "study" / "rungs" / "trial-3.safetensors"
+    state.parent.mkdir(parents=True)
+    state.write_bytes(b"a training state")
+    share(state)
+    outside = tmp_path / "elsewhere.bin"
+    outside.write_bytes(b"not the runs root's")
+    share(outside)  # a file outside the runs root is not shared
+    monkeypatch.setenv(RUNS_VARIABLE, str(second))  # the other host
+    there = second / "study" / "rungs" / "trial-3.safetensors"
+    assert fetch(there) == there and there.read_bytes() == b"a training state"
+    missing = second / "study" / "rungs" / "trial-4.safetensors"
+    assert fetch(missing) == missing and not missing.exists()  # nobody shared it
+    assert len(list((tmp_path / "store").iterdir())) == 1

@@ -28,12 +28,13 @@ from hpo_nowcast.paths import (
     ReportPaths,
     RunPaths,
     located,
+    portable,
     record,
     record_calibrated,
     recorded,
     study_paths,
 )
-from hpo_nowcast.study.storage import trial_checkpoint
+from hpo_nowcast.study.storage import fetch, share, trial_checkpoint
 
 
 @dataclass(frozen=True)
@@ -107,7 +108,7 @@ def model_source(
     record_ = refit_record(study)
     if record_ is not None and record_.of_trial(trial.number):
         run = record_.choose(trial.number, seed)
-        return located(run.checkpoint), describe(record_, run)
+        return fetch(located(run.checkpoint)), describe(record_, run)
     if seed is not None:
         raise NowcastError(f"trial {trial.number} has no refit models (run hpo-nowcast refit)")
     path = trial_checkpoint(trial)
@@ -211,7 +212,7 @@ def _evaluate_trial(
         "mc_samples": options.samples,
         "study": study.study_name,
         "trial": trial.number,
-        "source": str(source),  # export takes this calibration only for this model
+        "source": portable(source),  # export takes this calibration only for this model
     }
     calibrated = save_checkpoint(
         report_paths.calibrated(trial.number),
@@ -221,6 +222,7 @@ def _evaluate_trial(
         extra=extra,
     )
     record_calibrated(study, trial.number, calibrated)  # where export takes it from
+    share(calibrated)  # for export on any host
     return evaluation, calibrated
 
 

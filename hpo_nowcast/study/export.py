@@ -14,9 +14,10 @@ from hpo_nowcast.models.checkpoint import load_checkpoint
 from hpo_nowcast.onboard.export import export_model
 from hpo_nowcast.onboard.formats import FORMATS, format_of
 from hpo_nowcast.onboard.runtime import load_model
-from hpo_nowcast.paths import calibrated_model, study_paths
+from hpo_nowcast.paths import calibrated_model, portable, study_paths
 from hpo_nowcast.study.evaluate import final_trial, model_source
 from hpo_nowcast.study.front import CLEARLY_OVER, pareto_front, within_budget
+from hpo_nowcast.study.storage import fetch
 
 
 @dataclass(frozen=True)
@@ -63,10 +64,11 @@ def export_study_model(
         raise NowcastError(f"{out}: exists; choose another --out or pass --overwrite")
     announce(f"exporting trial {chosen.number}: {taken}")
     source = calibrated_model(study, chosen.number)  # where evaluate recorded it
+    source = None if source is None else fetch(source)  # evaluated on another host
     if not (
         source is not None
         and source.is_file()
-        and load_checkpoint(source).extra.get("source") == str(source_path)
+        and load_checkpoint(source).extra.get("source") in (str(source_path), portable(source_path))
     ):
         source = source_path
         announce(

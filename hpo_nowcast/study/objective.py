@@ -32,7 +32,7 @@ from hpo_nowcast.study.front import COST_MODEL, OVER_LIMIT
 from hpo_nowcast.study.grid_once import claim_grid_point, claim_slot
 from hpo_nowcast.study.ladder import CONTINUES, POINT, RUNG, STATE
 from hpo_nowcast.study.plan import StudyPlan, window_shape
-from hpo_nowcast.study.storage import upload_checkpoint
+from hpo_nowcast.study.storage import fetch, share, upload_checkpoint
 
 _logger = logging.getLogger(__name__)
 
@@ -108,6 +108,8 @@ def objective(
         raise
     except (KeyboardInterrupt, SystemExit):  # Lightning turns Ctrl-C into sys.exit(1)
         trial.set_user_attr("interrupted", True)  # run again on resume, not counted as done
+        if saving is not None:
+            share(saving[0])  # a finalist's progress: any host may continue it
         raise KeyboardInterrupt from None
     trial.set_user_attr("epochs", result.epochs)
     if rung is None:
@@ -132,6 +134,7 @@ def objective(
         trial.report(result.best_val_loss, step=result.epochs)  # the value if it ends PRUNED
         if not final:
             state = save_training_state(plan.paths.training_state(trial.number), result.state)
+            share(state)  # the next rung may run on another host
             trial.set_user_attr(STATE, portable(state))
             raise optuna.TrialPruned(f"rung {rung}: {result.epochs} epochs in all")
     path = plan.paths.checkpoint(trial.number)
@@ -191,11 +194,12 @@ def _rung_start(
         number = trial.user_attrs[CONTINUES]
         before = next(t for t in trial.study.get_trials(deepcopy=False) if t.number == number)
     paused = None
-    if final and progress.exists():  # an earlier try of this finalist (any rung) was stopped
+    if final and fetch(progress).exists():  # an earlier try of this finalist was stopped
         _logger.info("trial %d continues its point's progress %s", trial.number, progress)
         paused = load_training_state(progress, identity=identity)
     elif before is not None:
-        paused = load_training_state(located(before.user_attrs[STATE]), identity=identity)
+        continued = fetch(located(before.user_attrs[STATE]))  # written here or on another host
+        paused = load_training_state(continued, identity=identity)
     if before is None:
         return config, paused, final, (0.0, 0.0)
     seconds = before.user_attrs.get(POINT_SECONDS)

@@ -43,7 +43,7 @@ from hpo_nowcast.models.training_state import load_training_state, training_iden
 from hpo_nowcast.paths import StudyPaths, located, portable, study_paths, write_atomically
 from hpo_nowcast.study.definitions import BUDGETS, REFIT_BUDGET, Budget
 from hpo_nowcast.study.refit_progress import EpochBoard, EpochReport, ReportEpochs
-from hpo_nowcast.study.storage import trial_checkpoint
+from hpo_nowcast.study.storage import fetch, share, trial_checkpoint
 
 _logger = logging.getLogger(__name__)
 
@@ -136,6 +136,7 @@ class RefitRecord:
         for run in raw["runs"]:
             run["checkpoint"] = portable(run["checkpoint"])
         write_atomically(path, json.dumps(raw, indent=1) + "\n")
+        share(path)
 
     @classmethod
     def load(cls, path: Path) -> RefitRecord:
@@ -169,9 +170,11 @@ class RefitResult:
 
 
 def refit_record(study: optuna.Study) -> RefitRecord | None:
-    """The study's refit record, or None before any refit."""
+    """The study's refit record (fetched from the artifact store where another host wrote
+    it), or None before any refit."""
     path = study.user_attrs.get(REFIT_ATTRIBUTE)
-    return RefitRecord.load(located(path)) if path and located(path).is_file() else None
+    record = fetch(located(path)) if path else None
+    return RefitRecord.load(record) if record is not None and record.is_file() else None
 
 
 def best_trials(study: optuna.Study, top: int) -> list[optuna.trial.FrozenTrial]:
@@ -350,18 +353,23 @@ def _refit_one(
     else:
         progress = paths.refit_progress(trial.number, seed)  # a paper-budget refit takes hours
         identity = training_identity(config, data)  # a state of another training: refused
+        fetch(progress)  # another host's try of this seed, stopped
         paused = load_training_state(progress, identity=identity) if progress.exists() else None
         callbacks = []
         if report is not None:
             callbacks = [ReportEpochs(report, trial.number, seed, config.training, paused)]
-        result = train(
-            config,
-            data,
-            progress=False,
-            callbacks=callbacks,
-            paused=paused,
-            save_progress=(progress, REFIT_SAVE_EVERY),
-        )
+        try:
+            result = train(
+                config,
+                data,
+                progress=False,
+                callbacks=callbacks,
+                paused=paused,
+                save_progress=(progress, REFIT_SAVE_EVERY),
+            )
+        except BaseException:  # stopped: any host may continue from its last save
+            share(progress)
+            raise
         model, val_loss, epochs = result.model, result.best_val_loss, result.epochs
         seconds = result.state.seconds  # over the calls that continued it
     table = nrmse_table(model, data, parts=("test",), linear_ridge=config.baselines.linear_ridge)
@@ -380,6 +388,7 @@ def _refit_one(
             "linear_baseline": table.attrs["linear"],
         },
     )
+    share(checkpoint)  # for evaluate and export on any host
     paths.refit_progress(trial.number, seed).unlink(missing_ok=True)  # saved: not needed
     run = RefitRun(
         trial=trial.number,

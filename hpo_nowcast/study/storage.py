@@ -12,7 +12,10 @@ retried (Optuna's journal file storage has no heartbeat). A server URL
 from __future__ import annotations
 
 import functools
+import hashlib
 import logging
+import os
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -22,7 +25,7 @@ import sqlalchemy
 from optuna.artifacts.exceptions import ArtifactNotFound
 
 from hpo_nowcast.errors import ConfigError
-from hpo_nowcast.paths import RunPaths, located, replace_atomically
+from hpo_nowcast.paths import STORE_VARIABLE, RunPaths, located, portable, replace_atomically
 
 _logger = logging.getLogger(__name__)
 
@@ -186,3 +189,43 @@ def drop_checkpoint_artifact(trial: optuna.trial.FrozenTrial, store: Path | None
             optuna.artifacts.FileSystemArtifactStore(store).remove(artifact)
         except (FileNotFoundError, ArtifactNotFound):
             pass  # another process removed it first
+
+
+def share(path: Path) -> None:
+    """Upload a file of the runs root (a refit record or model, a calibrated model, a
+    training state) to this command's artifact store, under an id its path relative to the
+    runs root names, so that :func:`fetch` on another host finds it. Nothing is shared where
+    no command set the store (``RunPaths.for_this_command``) or the file lies outside the
+    runs root."""
+    store, artifact = _shared(path)
+    if store is None or not Path(path).is_file():
+        return
+    store.mkdir(parents=True, exist_ok=True)
+    with Path(path).open("rb") as content:
+        optuna.artifacts.FileSystemArtifactStore(store).write(artifact, content)
+
+
+def fetch(path: Path) -> Path:
+    """``path``, fetched into place from the artifact store where this host lacks it (another
+    host wrote and shared it); as it is where neither has it."""
+    path = Path(path)
+    store, artifact = _shared(path)
+    if path.is_file() or store is None or not (store / artifact).is_file():
+        return path
+    source = optuna.artifacts.FileSystemArtifactStore(store)
+
+    def download(temporary: Path) -> None:
+        with source.open_reader(artifact) as reader, temporary.open("wb") as writer:
+            shutil.copyfileobj(reader, writer)
+
+    _logger.info("%s: fetched from the artifact store %s", path, store)
+    return replace_atomically(path, download)
+
+
+def _shared(path: Path) -> tuple[Path | None, str]:
+    """The store files of the runs root go to (None: none set), and ``path``'s id there."""
+    store = os.environ.get(STORE_VARIABLE)
+    relative = portable(path)
+    if not store or Path(relative).is_absolute():
+        return None, ""
+    return Path(store), "runs-" + hashlib.sha256(relative.encode()).hexdigest()[:40]
