@@ -95,7 +95,7 @@ def test_a_file_one_host_shares_is_fetched_into_place_by_another(tmp_path, monke
     """Training states, refit records and models, calibrated models: shared under their path
     relative to the runs root, fetched into the same place under another host's runs root."""
     from hpo_nowcast.paths import RUNS_VARIABLE, STORE_VARIABLE
-    from hpo_nowcast.study.storage import fetch, share
+    from hpo_nowcast.study.storage import fetch, share, unshare
 
     monkeypatch.setenv(STORE_VARIABLE, str(tmp_path / "store"))
     first, second = tmp_path / "a" / "runs", tmp_path / "b" / "runs"
@@ -113,3 +113,5 @@ def test_a_file_one_host_shares_is_fetched_into_place_by_another(tmp_path, monke
     missing = second / "study" / "rungs" / "trial-4.safetensors"
     assert fetch(missing) == missing and not missing.exists()  # nobody shared it
     assert len(list((tmp_path / "store").iterdir())) == 1
+    unshare(there)  # no longer needed: its copy leaves the store
+    assert not list((tmp_path / "store").iterdir())

@@ -34,6 +34,7 @@ from hpo_nowcast.study.ladder import (
     ladder_state,
 )
 from hpo_nowcast.study.plan import StudyPlan
+from hpo_nowcast.study.storage import unshare
 from hpo_nowcast.study.workers import run_trials
 
 _logger = logging.getLogger(__name__)
@@ -164,3 +165,4 @@ def drop_unneeded_states(study: optuna.Study, state: LadderState) -> None:
         path = trial.user_attrs.get(STATE)
         if path and trial.number not in needed and is_done(trial):
             located(path).unlink(missing_ok=True)  # another process may have deleted it first
+            unshare(located(path))

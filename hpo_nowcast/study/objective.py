@@ -32,7 +32,7 @@ from hpo_nowcast.study.front import COST_MODEL, OVER_LIMIT
 from hpo_nowcast.study.grid_once import claim_grid_point, claim_slot
 from hpo_nowcast.study.ladder import CONTINUES, POINT, RUNG, STATE
 from hpo_nowcast.study.plan import StudyPlan, window_shape
-from hpo_nowcast.study.storage import fetch, share, upload_checkpoint
+from hpo_nowcast.study.storage import fetch, share, unshare, upload_checkpoint
 
 _logger = logging.getLogger(__name__)
 
@@ -150,6 +150,7 @@ def objective(
         upload_checkpoint(trial, path, plan.artifacts)
     if saving is not None:
         saving[0].unlink(missing_ok=True)
+        unshare(saving[0])
     if latency_ms is not None:
         # What the proxy stands for, measured with the runtime export would use.
         trial.set_user_attr("latency", measure_latency(result.model).to_attrs())

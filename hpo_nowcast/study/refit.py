@@ -43,7 +43,7 @@ from hpo_nowcast.models.training_state import load_training_state, training_iden
 from hpo_nowcast.paths import StudyPaths, located, portable, study_paths, write_atomically
 from hpo_nowcast.study.definitions import BUDGETS, REFIT_BUDGET, Budget
 from hpo_nowcast.study.refit_progress import EpochBoard, EpochReport, ReportEpochs
-from hpo_nowcast.study.storage import fetch, share, trial_checkpoint
+from hpo_nowcast.study.storage import fetch, share, trial_checkpoint, unshare
 
 _logger = logging.getLogger(__name__)
 
@@ -390,6 +390,7 @@ def _refit_one(
     )
     share(checkpoint)  # for evaluate and export on any host
     paths.refit_progress(trial.number, seed).unlink(missing_ok=True)  # saved: not needed
+    unshare(paths.refit_progress(trial.number, seed))
     run = RefitRun(
         trial=trial.number,
         seed=seed,

@@ -229,3 +229,10 @@ def _shared(path: Path) -> tuple[Path | None, str]:
     if not store or Path(relative).is_absolute():
         return None, ""
     return Path(store), "runs-" + hashlib.sha256(relative.encode()).hexdigest()[:40]
+
+
+def unshare(path: Path) -> None:
+    """Remove a file's copy from the artifact store (the file itself is no longer needed)."""
+    store, artifact = _shared(path)
+    if store is not None:
+        (store / artifact).unlink(missing_ok=True)
