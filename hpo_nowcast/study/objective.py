@@ -108,8 +108,7 @@ def objective(
         raise
     except (KeyboardInterrupt, SystemExit):  # Lightning turns Ctrl-C into sys.exit(1)
         trial.set_user_attr("interrupted", True)  # run again on resume, not counted as done
-        if saving is not None:
-            share(saving[0])  # a finalist's progress: any host may continue it
+        _progress_done(saving, kept=True)
         raise KeyboardInterrupt from None
     trial.set_user_attr("epochs", result.epochs)
     if rung is None:
@@ -148,14 +147,24 @@ def objective(
     trial.set_user_attr("checkpoint", portable(path))
     if plan.artifacts is not None:  # for the hosts that did not train it
         upload_checkpoint(trial, path, plan.artifacts)
-    if saving is not None:
-        saving[0].unlink(missing_ok=True)
-        unshare(saving[0])
+    _progress_done(saving, kept=False)
     if latency_ms is not None:
         # What the proxy stands for, measured with the runtime export would use.
         trial.set_user_attr("latency", measure_latency(result.model).to_attrs())
         return result.best_val_loss, latency_ms
     return result.best_val_loss
+
+
+def _progress_done(saving: tuple | None, kept: bool) -> None:
+    """A finalist's saved progress once its training ended: shared, that any host may continue
+    it (``kept``: it was stopped), or deleted with its shared copy (it completed)."""
+    if saving is None:
+        return
+    if kept:
+        share(saving[0])
+    else:
+        saving[0].unlink(missing_ok=True)
+        unshare(saving[0])
 
 
 def _latency_before_training(
