@@ -8,6 +8,7 @@ import pytest
 from helpers import run_tiny_grid_study
 
 from hpo_nowcast.models.checkpoint import load_checkpoint
+from hpo_nowcast.paths import portable
 from hpo_nowcast.study import refit as refit_module
 from hpo_nowcast.study.refit import REFIT_ATTRIBUTE, refit_record, refit_study
 
@@ -141,7 +142,8 @@ def test_evaluate_and_export_take_the_refit_model(tmp_path, monkeypatch):
         f"refit model of trial {chosen.trial}, seed {chosen.seed}"
     )
     calibrated = load_checkpoint(evaluation.calibrated[chosen.trial])
-    assert calibrated.extra["source"] == chosen.checkpoint and calibrated.calibration
+    # the model it calibrated, by its path in the runs root (any host's export reads it so)
+    assert calibrated.extra["source"] == portable(chosen.checkpoint) and calibrated.calibration
     exported = export_study_model(
         study, paths, out=tmp_path / "m.safetensors", announce=lambda line: None
     )

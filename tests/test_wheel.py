@@ -143,7 +143,8 @@ def test_the_wheel_runs_study_evaluate_and_export_from_an_empty_folder(tmp_path)
     assert (report / "report.md").is_file()
     (trial,) = (runs / "gru-tpe-quick-hybrid-tiny" / "checkpoints").glob("trial-*.safetensors")
     calibrated = load_checkpoint(work / "gru.safetensors")
-    assert calibrated.calibration and calibrated.extra["source"] == str(trial)
+    assert calibrated.calibration  # of the trial's model, by its path in the runs root:
+    assert calibrated.extra["source"] == str(trial.relative_to(runs))
     evaluated = report / trial.stem / "model.safetensors"  # trial-N
     assert calibrated.extra["provenance"]["source"] == str(evaluated)
     # Nothing anywhere else: not in the venv (nor the installed package), not in the inputs,
