@@ -18,7 +18,7 @@ from pathlib import Path
 import optuna
 import pandas as pd
 
-#: The evaluators, by the column they fill; both seeded, so a table is reproducible.
+#: The evaluators, by the column they fill (fANOVA's forest is seeded: a table is reproducible).
 EVALUATORS = ("fanova", "ped_anova")
 MIN_TRIALS = 4  # complete trials below which no importance is worth reading
 

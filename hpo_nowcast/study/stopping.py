@@ -46,9 +46,6 @@ class Noise:
     def at(self, best: float) -> float:
         return self.value * abs(best) if self.relative else self.value
 
-    def __str__(self) -> str:
-        return f"{self.value:.3%} of the best value" if self.relative else f"{self.value:g}"
-
 
 def regret_bound(trials: list[optuna.trial.FrozenTrial]) -> float:
     """How much better than the best complete trial the space may still be (NaN where the
