@@ -19,6 +19,7 @@ if [[ "${1:-}" == "--collect" ]]; then
   CLONE="$(realpath -m "${2:-$HERE/../bench}")"
   mkdir -p "$HERE/$OUT"
   cp -r "$CLONE/$OUT/studies" "$HERE/$OUT/"
+  [[ -f "$CLONE/$OUT/adopted.csv" ]] && cp "$CLONE/$OUT/adopted.csv" "$HERE/$OUT/"
   [[ -f "$CLONE/benchmarks/results/objective-noise-runs.csv" ]] &&
     cp "$CLONE/benchmarks/results/objective-noise-runs.csv" "$HERE/benchmarks/results/"
   cd "$HERE"
@@ -35,16 +36,30 @@ COMMIT="${2:-9b3f98b}"
 git -C "$CLONE" checkout -q "$COMMIT"
 mkdir -p "$CLONE/$OUT"
 [[ -d "$HERE/$OUT/studies" ]] && cp -rn "$HERE/$OUT/studies" "$CLONE/$OUT/"
+[[ -f "$HERE/$OUT/adopted.csv" ]] && cp -n "$HERE/$OUT/adopted.csv" "$CLONE/$OUT/"
 [[ -f "$HERE/benchmarks/results/objective-noise-runs.csv" ]] &&
   cp -n "$HERE/benchmarks/results/objective-noise-runs.csv" "$CLONE/benchmarks/results/"
 cd "$CLONE"
 export PYTHONPATH="$CLONE"
-run() {
-  "$PY" -m hpo_nowcast.cli compare --spaces "$1" --runs "$CLONE-runs/$1" --out "$OUT" \
-    --no-progress > "$CLONE-runs/$1.log" 2>&1
+run() {  # SPACE LOG METHOD...: that space's runs of those methods, with a storage of their own
+  local space="$1" log="$2"
+  shift 2
+  "$PY" -m hpo_nowcast.cli compare --spaces "$space" --methods "$@" --runs "$CLONE-runs/$log" \
+    --out "$OUT" --no-progress > "$CLONE-runs/$log.log" 2>&1
 }
 mkdir -p "$CLONE-runs"
-("$PY" benchmarks/objective_noise.py > "$CLONE-runs/noise.log" 2>&1; run paper) &
-run default &
+# Runs made on a machine of another CPU: kept where their trials reproduce here to the bit.
+"$PY" "$HERE/benchmarks/adopt_parts.py" "$OUT/studies" | tee "$CLONE-runs/adopt.log"
+# Two processes of one thread each, the default space first (the headline's), split so that
+# the two lanes' CPU seconds come out about even.
+(
+  "$PY" benchmarks/objective_noise.py > "$CLONE-runs/noise.log" 2>&1
+  run default default-a random tpe
+  run paper paper-a random tpe tpe-startup4
+) &
+(
+  run default default-b tpe-startup4 gp
+  run paper paper-b gp
+) &
 wait
 echo "done: bash benchmarks/compare_equal_cpu.sh --collect $CLONE"
