@@ -13,6 +13,8 @@ from hpo_nowcast.data import seakeeping as sk
 
 CONFIG = sk.SurrogateConfig()
 RATE_TOL = 1e-9  # deg/s: float round-off on the rate-limited rudder step
+#: The default (the paper's) condition's 8 runs, pinned before conditions existed.
+PAPER_DIGEST = "e9885100a4a3e7a0"
 
 
 @pytest.fixture(scope="module")
@@ -142,3 +144,21 @@ def test_statistics_table(table) -> None:
     assert np.isnan(table.loc["roll", "wet_fraction"])
     assert 0.0 < table.loc["ip3", "wet_fraction"] < 0.5
     assert np.isnan(table.loc["wave", "rate_limited_fraction"])
+
+
+def surrogate_digest(runs: list[np.ndarray]) -> str:
+    """sha256 of the runs at 6 decimals (a micrometre, a micro-degree): the last bits of
+    numpy's vector kernels differ between CPUs (AVX-512 or AVX2), the data do not."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for run in runs:
+        digest.update((np.round(run, 6) + 0.0).tobytes())  # + 0.0: no negative zeros
+    return digest.hexdigest()[:16]
+
+
+def test_the_paper_condition_generates_the_same_runs_as_ever() -> None:
+    """Every committed result was measured on these runs: the generator, the conditions and
+    the random streams of directions and noise must leave the default's draws alone."""
+    runs = [sk.simulate_run(CONFIG, i) for i in range(CONFIG.n_runs)]
+    assert surrogate_digest(runs) == PAPER_DIGEST
