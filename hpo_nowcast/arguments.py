@@ -112,18 +112,26 @@ def build_parser() -> argparse.ArgumentParser:
     def command(name: str, text: str, *parents, epilog: str = PRECEDENCE):
         return commands.add_parser(name, help=text, parents=list(parents), epilog=epilog)
 
-    data = commands.add_parser("data", help="the embedded sea-state-7 data set")
+    from hpo_nowcast.data.conditions import packaged_conditions
+
+    data = commands.add_parser("data", help="the embedded surrogate's sea conditions")
     data_commands = data.add_subparsers(dest="data_command", required=True)
+    condition = (
+        "--condition",
+        f"sea condition: {', '.join(sorted(packaged_conditions()))}, or a YAML file (paper)",
+        {"metavar": "NAME|FILE"},
+    )
     generate = data_commands.add_parser("generate", help="write the surrogate's runs as CSV")
     _add(
         generate,
         ("--out", "folder for run1.csv .. run8.csv", {"required": True}),
+        condition,
         ("--seed", "random phases (5415)", {"type": int, "default": 5415}),
         ("--rate-hz", "down-sample (causally) to this rate (129.2 Hz)", {"type": float}),
         ("--overwrite", "replace existing files", {"action": "store_true"}),
     )
     stats = data_commands.add_parser("stats", help="print the surrogate's statistics")
-    stats.add_argument("--seed", type=int, default=5415)
+    _add(stats, condition, ("--seed", "random phases (5415)", {"type": int, "default": 5415}))
 
     _training_commands(command, p)
     _model_commands(command, p)

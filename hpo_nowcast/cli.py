@@ -53,7 +53,7 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
     """Write the embedded surrogate's runs as CSV records, in the format users bring."""
     from hpo_nowcast.data.records import surrogate_records, write_records
 
-    runs = surrogate_records(args.seed, args.rate_hz)
+    runs = surrogate_records(args.seed, args.rate_hz, condition=args.condition)
     written = write_records(runs, Path(args.out), args.overwrite)
     for run, path in zip(runs, written, strict=True):
         print(f"wrote {path} ({len(run.values)} samples at {run.rate_hz:.4g} Hz)")
@@ -62,9 +62,9 @@ def cmd_data_generate(args: argparse.Namespace) -> int:
 
 def cmd_data_stats(args: argparse.Namespace) -> int:
     """Print the statistics of the embedded surrogate's runs."""
-    from hpo_nowcast.data.seakeeping import describe
+    from hpo_nowcast.data.conditions import describe
 
-    line, table = describe(args.seed)
+    line, table = describe(args.seed, args.condition)
     print(line)
     print(markdown_table(table, ".3f", missing=""))  # NaN: not applicable
     return 0

@@ -118,6 +118,7 @@ class DataConfig:
     source: Literal["embedded", "records"] = "embedded"
     records: RecordsConfig | None = None
     surrogate_seed: int = 5415  # the embedded surrogate's random phases
+    condition: str | None = None  # the embedded sea: a packaged condition or a file; the paper's
     variables: tuple[str, ...] | None = None  # variables to keep; default: all in the records
     inputs: tuple[str, ...] | None = None  # default: all variables
     targets: tuple[str, ...] | None = None  # default: all variables
@@ -135,6 +136,10 @@ class DataConfig:
             raise ConfigError("data.records: required when data.source is 'records'")
         if self.source == "embedded" and self.records is not None:
             raise ConfigError("data.records: only with data.source: records")
+        if self.condition == "paper":  # the default, named: the same config as unnamed
+            object.__setattr__(self, "condition", None)
+        if self.source == "records" and self.condition is not None:
+            raise ConfigError("data.condition: only with data.source: embedded")
         if self.rate_hz <= 0:
             raise ConfigError("data.rate_hz: must be positive")
         for name in ("train_stride", "validation_stride"):
@@ -247,12 +252,18 @@ class RunConfig:
         return dataclasses.replace(self, **{section: new})
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-ready form (tuples become lists); :func:`config_from_dict` reverses it."""
-        return _plain(dataclasses.asdict(self))
+        """Plain JSON-ready form (tuples become lists); :func:`config_from_dict` reverses it.
+        The paper's condition (``data.condition`` unset) is left out, so that every config,
+        checkpoint and study fingerprint from before conditions existed reads the same."""
+        plain = _plain(dataclasses.asdict(self))
+        if plain["data"]["condition"] is None:
+            del plain["data"]["condition"]
+        return plain
 
 
 def load_config(path: str | Path) -> RunConfig:
-    """Read a YAML run configuration; relative record paths resolve against its folder."""
+    """Read a YAML run configuration; relative record paths, and a sea condition's file (a
+    name ending in .yaml), resolve against its folder."""
     path = Path(path)
     try:
         raw = yaml.safe_load(path.read_text())
@@ -261,22 +272,35 @@ def load_config(path: str | Path) -> RunConfig:
     except yaml.YAMLError as error:
         raise ConfigError(f"{path}: not valid YAML ({error})") from None
     config = config_from_dict(raw or {}, source=str(path))
-    records = config.data.records
-    if records is None:
-        return config
-    base = path.parent
-    resolved = dataclasses.replace(
-        records,
-        files=tuple(str(base / f) for f in records.files),
-        folder=None if records.folder is None else str(base / records.folder),
-    )
-    return dataclasses.replace(config, data=dataclasses.replace(config.data, records=resolved))
+    base, data = path.parent, config.data
+    condition = data.condition
+    if condition is not None and condition.endswith((".yaml", ".yml")):
+        data = dataclasses.replace(data, condition=str(base / condition))  # a file beside it
+    if data.records is not None:
+        records = data.records
+        data = dataclasses.replace(
+            data,
+            records=dataclasses.replace(
+                records,
+                files=tuple(str(base / f) for f in records.files),
+                folder=None if records.folder is None else str(base / records.folder),
+            ),
+        )
+    return dataclasses.replace(config, data=data)
 
 
 def config_from_dict(raw: dict[str, Any], source: str = "config") -> RunConfig:
     """Validate a nested mapping into a :class:`RunConfig`; errors name ``source`` and the key."""
     try:
         return _build(RunConfig, raw, "")
+    except ConfigError as error:
+        raise ConfigError(f"{source}: {error}") from None
+
+
+def build_typed(cls: type, raw: Any, source: str) -> Any:
+    """Validate a mapping into dataclass ``cls`` (as a run config is); errors name ``source``."""
+    try:
+        return _build(cls, raw, "")
     except ConfigError as error:
         raise ConfigError(f"{source}: {error}") from None
 

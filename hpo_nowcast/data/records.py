@@ -79,7 +79,7 @@ def resample(record: Record, rate_hz: float) -> Record:
 def load_records(data: DataConfig) -> list[Record]:
     """All runs of a data config at the model's rate, restricted to the variables it uses."""
     if data.source == "embedded":
-        raw = surrogate_records(data.surrogate_seed)
+        raw = surrogate_records(data.surrogate_seed, condition=data.condition)
         available = raw[0].variables
     else:
         assert data.records is not None
@@ -509,11 +509,15 @@ def _one_line(error: Exception) -> str:
     return " ".join(str(error).split())
 
 
-def surrogate_records(seed: int = 5415, rate_hz: float | None = None) -> list[Record]:
-    """The embedded surrogate's 8 runs as records (at ``rate_hz``, causally resampled)."""
+def surrogate_records(
+    seed: int = 5415, rate_hz: float | None = None, condition: str | None = None
+) -> list[Record]:
+    """The embedded surrogate's 8 runs as records (at ``rate_hz``, causally resampled), in the
+    sea ``condition`` (a packaged name or a file; None: the paper's)."""
     from hpo_nowcast.data import seakeeping
+    from hpo_nowcast.data.conditions import condition_surrogate
 
-    runs = seakeeping.generate(seakeeping.SurrogateConfig(seed=seed))
+    runs = seakeeping.generate(condition_surrogate(condition, seed))
     records = [
         Record(f"run{i + 1}", seakeeping.GENERATOR_RATE_HZ, seakeeping.VARIABLES, values)
         for i, values in enumerate(runs)

@@ -64,6 +64,12 @@ Parameters: the dataclasses below hold every one, each with its source in its co
 (H: the 5415M particulars, /work/shared/data/5415M.md; P: the seed paper; A: assumed or tuned
 here); :func:`parameter_table` lists them, and the docs' table is generated from it.
 Each run draws its own frequencies and phases from SeedSequence([seed, run_index]).
+
+Other seas (``hpo_nowcast.data.conditions``): a short-crested sea gives each component a
+direction of its own from a cos-2s spreading function (drawn from [seed, run_index, 1]); the
+loads, the probes' phases and the encounter frequency follow it. Sensor noise (white plus a
+slow drift, from [seed, run_index, 2]) is added to what is recorded, so it reaches the inputs
+and the scored targets alike. Neither stream touches the long-crested draws.
 """
 
 from __future__ import annotations
@@ -80,6 +86,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from hpo_nowcast.errors import ConfigError
 
 if TYPE_CHECKING:
     import pandas
@@ -118,13 +126,15 @@ _CHUNK = 8192  # rows of E per chunk: keeps the complex work array near 26 MB
 
 @dataclass(frozen=True)
 class SeaState:
-    """Long-crested JONSWAP sea and the lateral wave probe (P unless noted)."""
+    """JONSWAP sea and the lateral wave probe (P unless noted): long-crested, or short-crested
+    where ``spreading_s`` is set (every component then comes from a direction of its own)."""
 
     hs_m: float = 7.0  # significant wave height (P, sea state 7)
     tp_s: float = 9.2  # peak period (P)
     gamma: float = 3.3  # JONSWAP peak enhancement (P/A: standard value)
     heading_deg: float = 300.0  # relative direction, 0 following, 180 head (P)
     n_components: int = 200  # jittered frequency components (A)
+    spreading_s: float | None = None  # cos-2s spreading exponent; None: long-crested (P)
     omega_min: float = 0.30  # rad/s, below it the spectrum is < 1e-6 of its peak (A)
     omega_max: float = 3.00  # rad/s, 4.4 omega_p: tail beyond holds < 0.1 % of m0 (A)
     probe_x_m: float = 0.0  # wave probe abeam of the CG (A; P: lateral, outside the wake)
@@ -241,6 +251,23 @@ class Autopilot:
 
 
 @dataclass(frozen=True)
+class SensorNoise:
+    """What one channel's sensor adds to the true signal, in the channel's unit, per sample
+    at the generator's rate (the down-sampling to the model's rate averages the white part)."""
+
+    variable: str
+    white: float = 0.0  # standard deviation of independent noise per sample
+    drift: float = 0.0  # standard deviation of a slow Ornstein-Uhlenbeck offset
+    drift_time_s: float = 120.0  # the drift's correlation time
+
+    def __post_init__(self) -> None:
+        if self.variable not in VARIABLES:
+            raise ConfigError(f"noise: unknown channel {self.variable!r} (channels: {VARIABLES})")
+        if self.white < 0 or self.drift < 0 or self.drift_time_s <= 0:
+            raise ConfigError(f"noise.{self.variable}: white, drift >= 0 and drift_time_s > 0")
+
+
+@dataclass(frozen=True)
 class SurrogateConfig:
     """Everything that defines the generated data; its hash names the cache file."""
 
@@ -251,6 +278,7 @@ class SurrogateConfig:
     total_duration_s: float = 3323.0  # P, all runs together
     rate_hz: float = GENERATOR_RATE_HZ  # P
     seed: int = 5415  # A
+    noise: tuple[SensorNoise, ...] = ()  # sensors' noise per channel; none in the paper's (A)
 
     @property
     def samples_per_run(self) -> int:
@@ -263,19 +291,26 @@ def natural_roll_period_s(hull: Hull) -> float:
     return 2.0 * math.pi * math.sqrt(hull.roll_inertia / hull.roll_stiffness)
 
 
-def encounter_frequency(omega: np.ndarray, speed_m_s: float, heading_deg: float) -> np.ndarray:
+def encounter_frequency(
+    omega: np.ndarray, speed_m_s: float, heading_deg: float | np.ndarray
+) -> np.ndarray:
     """Signed deep-water encounter frequency omega - k U cos(mu), rad/s.
 
     Args:
         omega: Absolute wave frequencies in rad/s.
         speed_m_s: Ship speed.
-        heading_deg: Relative wave direction, 0 following, 180 head seas.
+        heading_deg: Relative wave direction, 0 following, 180 head seas: one for all, or
+            one per frequency (a short-crested sea's components).
 
     Returns:
         Encounter frequencies, negative for waves the ship overtakes.
     """
     omega = np.asarray(omega, dtype=float)
-    return omega - omega**2 / GRAVITY * speed_m_s * math.cos(math.radians(heading_deg))
+    if np.ndim(heading_deg) == 0:
+        cos_mu = math.cos(math.radians(float(heading_deg)))
+    else:
+        cos_mu = np.cos(np.radians(heading_deg))
+    return omega - omega**2 / GRAVITY * speed_m_s * cos_mu
 
 
 def _jonswap(omega: np.ndarray, sea: SeaState) -> np.ndarray:
@@ -306,19 +341,64 @@ def _slope_avg(x: np.ndarray) -> np.ndarray:
     )
 
 
-def _wave_loads(config: SurrogateConfig, rng: np.random.Generator, t: np.ndarray) -> np.ndarray:
-    """Wave probe, 6 wave loads, 2 probe elevations, orbital sway velocity: (n_steps, 10)."""
-    sea, hull = config.sea, config.hull
+@dataclass(frozen=True)
+class WaveComponents:
+    """The sea of one run: each component's frequency (rad/s), amplitude (m), phase (rad) and
+    relative direction (deg; one for all in a long-crested sea)."""
+
+    omega: np.ndarray
+    amplitude: np.ndarray
+    phase: np.ndarray
+    heading_deg: float | np.ndarray
+
+
+def spreading_offsets(s: float, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` directions (rad, about the mean) drawn from the cos-2s spreading function
+    D(theta) ~ cos^(2s)(theta / 2), |theta| < pi: one per equal-probability stratum, jittered
+    inside it, in random order (so every run covers the spread, and no frequency band gets
+    one side of it). Its mean cosine is s / (s + 1)."""
+    width = min(math.pi, 12.0 * math.sqrt(2.0 / s))  # beyond it the density is < 1e-30
+    theta = np.linspace(-width, width, 8193)
+    log_density = 2.0 * s * np.log(np.maximum(np.cos(theta / 2.0), 1e-300))
+    density = np.exp(log_density - log_density.max())
+    cdf = np.concatenate([[0.0], np.cumsum((density[1:] + density[:-1]) / 2.0)])
+    quantiles = (rng.permutation(n) + rng.uniform(0.0, 1.0, n)) / n
+    return np.interp(quantiles * cdf[-1], cdf, theta)
+
+
+def wave_components(config: SurrogateConfig, run_index: int) -> WaveComponents:
+    """The components of run ``run_index``: frequencies and phases from
+    SeedSequence([seed, run_index]), and in a short-crested sea the directions from a stream of
+    their own, [seed, run_index, 1], so that a long-crested run's draws never move."""
+    sea = config.sea
+    rng = np.random.default_rng(np.random.SeedSequence([config.seed, run_index]))
     edges = np.linspace(sea.omega_min, sea.omega_max, sea.n_components + 1)
     d_omega = np.diff(edges)
     omega = edges[:-1] + rng.uniform(0.0, 1.0, sea.n_components) * d_omega
     phase = rng.uniform(0.0, 2.0 * math.pi, sea.n_components)
     amp = np.sqrt(2.0 * _jonswap(omega, sea) * d_omega)
     amp *= sea.hs_m / (4.0 * math.sqrt(0.5 * np.sum(amp**2)))  # exact Hs for this sample
+    heading: float | np.ndarray = sea.heading_deg
+    if sea.spreading_s is not None:
+        directions = np.random.default_rng(np.random.SeedSequence([config.seed, run_index, 1]))
+        offsets = spreading_offsets(sea.spreading_s, sea.n_components, directions)
+        heading = sea.heading_deg + np.degrees(offsets)
+    return WaveComponents(omega, amp, phase, heading)
+
+
+def _wave_loads(config: SurrogateConfig, waves: WaveComponents, t: np.ndarray) -> np.ndarray:
+    """Wave probe, 6 wave loads, 2 probe elevations, orbital sway velocity: (n_steps, 10).
+    In a short-crested sea each component's loads, phases at the probes and encounter
+    frequency follow its own direction."""
+    sea, hull = config.sea, config.hull
+    omega, amp, phase = waves.omega, waves.amplitude, waves.phase
     k = omega**2 / GRAVITY
-    mu = math.radians(sea.heading_deg)
-    cmu, smu = math.cos(mu), math.sin(mu)
-    omega_e = encounter_frequency(omega, hull.speed_m_s, sea.heading_deg)
+    if np.ndim(waves.heading_deg) == 0:
+        mu = math.radians(float(waves.heading_deg))
+        cmu, smu = math.cos(mu), math.sin(mu)
+    else:
+        cmu, smu = np.cos(np.radians(waves.heading_deg)), np.sin(np.radians(waves.heading_deg))
+    omega_e = encounter_frequency(omega, hull.speed_m_s, waves.heading_deg)
     x = k * hull.lpp_m * cmu / 2.0
     rgv = hull.rho * GRAVITY * hull.volume_m3
     draft, m = hull.draft_m, hull.mass_kg
@@ -376,10 +456,9 @@ def simulate_run(config: SurrogateConfig, run_index: int) -> np.ndarray:
     makes the pure-Python loop fast enough; split into helpers it would pass a dozen of them.
     """
     hull, ap = config.hull, config.autopilot
-    rng = np.random.default_rng(np.random.SeedSequence([config.seed, run_index]))
     n, dt = config.samples_per_run, 1.0 / config.rate_hz
     t = np.arange(n) * dt
-    loads = _wave_loads(config, rng, t)
+    loads = _wave_loads(config, wave_components(config, run_index), t)
     m, u0, lpp, g = hull.mass_kg, hull.speed_m_s, hull.lpp_m, GRAVITY
     d = hull.clarke()
     # per-unit-inertia coefficients keep the hot loop to one multiply per term
@@ -454,7 +533,31 @@ def simulate_run(config: SurrogateConfig, run_index: int) -> np.ndarray:
     for col, (px, py, pz), ch in ((8, hull.ip3_xyz_m, 7), (9, hull.ip5_xyz_m, 8)):
         zp = pz + out[:, 3] + py * out[:, 4] * deg - px * out[:, 5] * deg
         out[:, col] = np.maximum(0.0, loads[:, ch] - zp)
-    return out
+    return add_sensor_noise(out, config, run_index) if config.noise else out
+
+
+def add_sensor_noise(true: np.ndarray, config: SurrogateConfig, run_index: int) -> np.ndarray:
+    """What the sensors record: the true signals plus each channel's white noise and slow
+    drift, drawn from a stream of their own ([seed, run_index, 2]). An immersion probe reads
+    zero while it is dry and never below zero."""
+    from scipy.signal import lfilter
+
+    rng = np.random.default_rng(np.random.SeedSequence([config.seed, run_index, 2]))
+    recorded = true.copy()
+    for sensor in config.noise:
+        j = VARIABLES.index(sensor.variable)
+        noise = sensor.white * rng.standard_normal(len(true))
+        if sensor.drift > 0:
+            a = math.exp(-1.0 / (config.rate_hz * sensor.drift_time_s))
+            shocks = sensor.drift * math.sqrt(1 - a * a) * rng.standard_normal(len(true))
+            shocks[0] = sensor.drift * rng.standard_normal()  # start in the stationary state
+            noise += lfilter([1.0], [1.0, -a], shocks)
+        if sensor.variable in ("ip3", "ip5"):
+            wet = true[:, j] > 0
+            recorded[:, j] = np.where(wet, np.maximum(true[:, j] + noise, 0.0), 0.0)
+        else:
+            recorded[:, j] += noise
+    return recorded
 
 
 def _default_cache_dir() -> Path:
@@ -464,9 +567,12 @@ def _default_cache_dir() -> Path:
 
 def config_hash(config: SurrogateConfig) -> str:
     """sha256 of the config (as JSON) and SURROGATE_VERSION, hex."""
-    blob = json.dumps(
-        {"config": dataclasses.asdict(config), "version": SURROGATE_VERSION}, sort_keys=True
-    )
+    fields = dataclasses.asdict(config)
+    if not fields["noise"]:
+        del fields["noise"]  # fields added at their defaults keep the cache's name
+    if fields["sea"]["spreading_s"] is None:
+        del fields["sea"]["spreading_s"]
+    blob = json.dumps({"config": fields, "version": SURROGATE_VERSION}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -551,22 +657,6 @@ def statistics_table(runs: list[np.ndarray], rate_hz: float) -> pandas.DataFrame
             row["saturated_fraction"] = float(np.mean(rows_sat))
         rows.append(row)
     return pd.DataFrame(rows).set_index("variable")
-
-
-def describe(seed: int = 5415) -> tuple[str, pandas.DataFrame]:
-    """The surrogate's runs of ``seed`` in one line, and their statistics table."""
-    import time
-
-    config = SurrogateConfig(seed=seed)
-    started = time.perf_counter()
-    runs = generate(config)
-    seconds = time.perf_counter() - started
-    total = sum(len(r) for r in runs) / config.rate_hz
-    line = (
-        f"{len(runs)} runs, {total:.1f} s in all at {config.rate_hz:g} Hz (loaded or generated "
-        f"in {seconds:.1f} s); natural roll period {natural_roll_period_s(config.hull):.2f} s"
-    )
-    return line, statistics_table(runs, config.rate_hz)
 
 
 def parameter_table() -> pandas.DataFrame:

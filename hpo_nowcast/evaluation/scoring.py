@@ -38,8 +38,8 @@ class ScoreResult:
 def score_model(model_path: str | Path, records: DataConfig) -> ScoreResult:
     """Score the checkpoint at ``model_path`` on every window of the runs ``records`` names.
 
-    Only where the runs come from is taken from ``records`` (its source, records or
-    surrogate seed); the rate, windows and variables are the model's.
+    Only where the runs come from is taken from ``records`` (its source, records, or
+    surrogate seed and sea condition); the rate, windows and variables are the model's.
     """
     checkpoint = load_checkpoint(model_path)
     own = checkpoint.config.data
@@ -49,6 +49,7 @@ def score_model(model_path: str | Path, records: DataConfig) -> ScoreResult:
         source=records.source,
         records=records.records,
         surrogate_seed=records.surrogate_seed,
+        condition=records.condition,
         variables=tuple(described["variables"]),
         inputs=tuple(described["inputs"]),
         targets=tuple(described["targets"]),
