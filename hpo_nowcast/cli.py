@@ -304,6 +304,8 @@ def cmd_score(args: argparse.Namespace) -> int:
     )
     print(markdown_table(result.table, ".4f"))
     print(f"linear: the linear map fitted on the model's own training data, {result.linear}")
+    if "linear (these records)" in result.table:
+        print("linear (these records): each run by a linear map fitted on the others")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         result.table.to_csv(args.out, float_format="%.6g")

@@ -118,7 +118,8 @@ class DataConfig:
     source: Literal["embedded", "records"] = "embedded"
     records: RecordsConfig | None = None
     surrogate_seed: int = 5415  # the embedded surrogate's random phases
-    condition: str | None = None  # the embedded sea: a packaged condition or a file; the paper's
+    # the embedded sea: a packaged condition or a file (the paper's), or several, their runs pooled
+    condition: str | tuple[str, ...] | None = None
     variables: tuple[str, ...] | None = None  # variables to keep; default: all in the records
     inputs: tuple[str, ...] | None = None  # default: all variables
     targets: tuple[str, ...] | None = None  # default: all variables
@@ -136,8 +137,12 @@ class DataConfig:
             raise ConfigError("data.records: required when data.source is 'records'")
         if self.source == "embedded" and self.records is not None:
             raise ConfigError("data.records: only with data.source: records")
+        if isinstance(self.condition, tuple) and len(self.condition) == 1:
+            object.__setattr__(self, "condition", self.condition[0])
         if self.condition == "paper":  # the default, named: the same config as unnamed
             object.__setattr__(self, "condition", None)
+        if isinstance(self.condition, tuple) and len(set(self.condition)) < len(self.condition):
+            raise ConfigError("data.condition: a condition is listed twice")
         if self.source == "records" and self.condition is not None:
             raise ConfigError("data.condition: only with data.source: embedded")
         if self.rate_hz <= 0:
@@ -273,9 +278,10 @@ def load_config(path: str | Path) -> RunConfig:
         raise ConfigError(f"{path}: not valid YAML ({error})") from None
     config = config_from_dict(raw or {}, source=str(path))
     base, data = path.parent, config.data
-    condition = data.condition
-    if condition is not None and condition.endswith((".yaml", ".yml")):
-        data = dataclasses.replace(data, condition=str(base / condition))  # a file beside it
+    if data.condition is not None:  # a condition's file resolves beside the config
+        named = (data.condition,) if isinstance(data.condition, str) else data.condition
+        named = tuple(str(base / c) if c.endswith((".yaml", ".yml")) else c for c in named)
+        data = dataclasses.replace(data, condition=named[0] if len(named) == 1 else named)
     if data.records is not None:
         records = data.records
         data = dataclasses.replace(

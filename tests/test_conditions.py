@@ -157,10 +157,9 @@ def test_a_run_config_names_its_condition_and_the_paper_s_hashes_as_before(tmp_p
 
 
 @pytest.mark.slow
-def test_data_generate_writes_a_condition_that_reads_back(tmp_path, monkeypatch, capsys):
+def test_data_generate_writes_a_condition_that_reads_back(tmp_path, capsys):
     from hpo_nowcast.cli import main
 
-    monkeypatch.setenv("HPO_NOWCAST_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "head"
     rate = str(EMBEDDED_RATE_HZ)
     assert (
@@ -176,3 +175,17 @@ def test_data_generate_writes_a_condition_that_reads_back(tmp_path, monkeypatch,
     np.testing.assert_allclose(embedded[0].values, records[0].values, rtol=1e-6, atol=1e-6)
     assert main(["data", "stats", "--condition", "short-crested"]) == 0
     assert "cos-2s s=15" in capsys.readouterr().out
+
+
+def test_several_conditions_pool_their_runs():
+    mixed = config_from_dict({"data": {"condition": ["paper", "head-seas"]}})
+    assert mixed.data.condition == ("paper", "head-seas")
+    assert config_from_dict(mixed.to_dict()) == mixed
+    assert config_from_dict({"data": {"condition": ["paper"]}}) == RunConfig()
+    with pytest.raises(ConfigError, match="listed twice"):
+        config_from_dict({"data": {"condition": ["head-seas", "head-seas"]}})
+    records = load_records(mixed.data)
+    names = [r.name for r in records]
+    assert names[:2] == ["paper-run1", "paper-run2"] and names[-1] == "head-seas-run8"
+    sway = [r.values[:, r.variables.index("sway")].std() for r in records]
+    assert min(sway[:8]) > 0.1 and max(sway[8:]) < 1e-6  # head seas do not sway the ship

@@ -39,6 +39,23 @@ def test_a_model_is_scored_on_every_window_of_other_records(tmp_path, capsys):
     assert "--model PATH or --study NAME" in capsys.readouterr().err
 
 
+def test_with_three_runs_or_more_a_linear_map_of_the_records_themselves_is_scored(tmp_path):
+    """The best a user could do with these records alone: each run predicted by a linear map
+    fitted on the others (its ridge tuned on one of them), never on itself."""
+    out = trained_model(tmp_path)
+    write_runs(tmp_path / "other", n_runs=3, samples=600, seed=7)
+    records = load_config(write_records_config(tmp_path / "other.yaml", folder="other")).data
+    result = score_model(out / "model.safetensors", records)
+    assert list(result.table.columns) == [
+        "model",
+        "linear",
+        "persistence",
+        "linear (these records)",
+    ]
+    here = result.table["linear (these records)"]
+    assert here.notna().all() and not np.allclose(here, result.table["linear"])
+
+
 def test_other_records_must_carry_the_models_variables(tmp_path):
     out = trained_model(tmp_path)
     other = tmp_path / "two"

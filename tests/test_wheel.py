@@ -15,6 +15,7 @@ import subprocess
 import sys
 import sysconfig
 import time
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -85,6 +86,9 @@ def files(folder: Path) -> dict[str, tuple[int, int]]:
 @pytest.mark.slow
 def test_the_wheel_runs_study_evaluate_and_export_from_an_empty_folder(tmp_path):
     wheel = build_wheel(tmp_path / "dist")
+    with zipfile.ZipFile(wheel) as archive:  # the package data loaded by name
+        shipped = set(archive.namelist())
+    assert {"hpo_nowcast/studies/paper-grid.yaml", "hpo_nowcast/conditions/paper.yaml"} <= shipped
     venv = fresh_venv(tmp_path, wheel)
     inputs, work, home, temporary = (tmp_path / n for n in ("inputs", "work", "home", "tmp"))
     for folder in (inputs, work, home, temporary):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import codecs
 import csv
+import dataclasses
 import io
 import logging
 import re
@@ -79,7 +80,7 @@ def resample(record: Record, rate_hz: float) -> Record:
 def load_records(data: DataConfig) -> list[Record]:
     """All runs of a data config at the model's rate, restricted to the variables it uses."""
     if data.source == "embedded":
-        raw = surrogate_records(data.surrogate_seed, condition=data.condition)
+        raw = pooled_surrogate_records(data.surrogate_seed, data.condition)
         available = raw[0].variables
     else:
         assert data.records is not None
@@ -523,6 +524,21 @@ def surrogate_records(
         for i, values in enumerate(runs)
     ]
     return records if rate_hz is None else [resample(r, rate_hz) for r in records]
+
+
+def pooled_surrogate_records(seed: int, condition: str | tuple[str, ...] | None) -> list[Record]:
+    """The runs of one sea condition (run1 .. run8), or of several pooled (named
+    ``<condition>-run1`` ..., a file's condition by its file's stem)."""
+    if condition is None or isinstance(condition, str):
+        return surrogate_records(seed, condition=condition)
+    pooled = []
+    for named in condition:
+        stem = Path(named).stem
+        pooled += [
+            dataclasses.replace(record, name=f"{stem}-{record.name}")
+            for record in surrogate_records(seed, condition=named)
+        ]
+    return pooled
 
 
 def write_records(records: list[Record], folder: Path, overwrite: bool = False) -> list[Path]:

@@ -3,7 +3,8 @@
 Every window of every run of the other records is scored (there is no split: none of them
 was trained on), scaled with the model's own scaler, next to the two baselines fitted as the
 model was: the linear map tuned on the model's own training and validation windows, and
-persistence.
+persistence; and, with 3 runs or more, the best a user could do with a linear map and these
+records alone: each run predicted by a map fitted on the others (leave one run out).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from hpo_nowcast.data.records import load_records
 from hpo_nowcast.data.windows import Segment, WindowSet, prepare_data
 from hpo_nowcast.errors import RecordError
 from hpo_nowcast.metrics import nrmse
-from hpo_nowcast.models.baselines import linear_baseline, persistence
+from hpo_nowcast.models.baselines import LinearBaseline, linear_baseline, persistence
 from hpo_nowcast.models.checkpoint import load_checkpoint
 from hpo_nowcast.models.training import predict
 
@@ -29,7 +30,7 @@ from hpo_nowcast.models.training import predict
 class ScoreResult:
     """Test NRMSE per target variable on the other records (the last row: the mean)."""
 
-    table: pd.DataFrame  # columns: model, linear, persistence
+    table: pd.DataFrame  # columns: model, linear, persistence, linear (these records)
     windows: int
     runs: tuple[str, ...]
     linear: str  # the linear map's ridge(s)
@@ -64,14 +65,14 @@ def score_model(model_path: str | Path, records: DataConfig) -> ScoreResult:
             )
     runs = [run.select(scaler.variables) for run in runs]
     inputs, targets = tuple(described["inputs"]), tuple(described["targets"])
-    windows = WindowSet(
-        [Segment(run.name, 0, run.values) for run in runs],
-        scaler,
-        inputs,
-        targets,
-        int(described["encoder_steps"]),
-        int(described["decoder_steps"]),
-    )
+    steps = (int(described["encoder_steps"]), int(described["decoder_steps"]))
+
+    def windows_of(chosen: list) -> WindowSet:
+        return WindowSet(
+            [Segment(r.name, 0, r.values) for r in chosen], scaler, inputs, targets, *steps
+        )
+
+    windows = windows_of(runs)
     if not len(windows):
         raise RecordError("the records are shorter than one window of the model")
     trained_on = prepare_data(own)  # the model's own data, for the baselines fitted as it was
@@ -83,6 +84,7 @@ def score_model(model_path: str | Path, records: DataConfig) -> ScoreResult:
         "model": predict(checkpoint.model, windows),
         "linear": linear.predict(x),
         "persistence": persistence(x, inputs, targets, decoder_steps=windows.decoder_steps),
+        "linear (these records)": _linear_of_these_records(runs, windows_of, linear.ridge),
     }
     table = pd.DataFrame(
         {
@@ -92,4 +94,21 @@ def score_model(model_path: str | Path, records: DataConfig) -> ScoreResult:
         index=list(targets),
     )
     table.loc["mean"] = table.mean(axis=0)
+    if guesses["linear (these records)"] is None:
+        table = table.drop(columns="linear (these records)")
     return ScoreResult(table, len(windows), tuple(r.name for r in runs), linear.describe())
+
+
+def _linear_of_these_records(runs: list, windows_of, ridge: float | str) -> np.ndarray | None:
+    """The best a user could do with a linear map and these records alone: every run's
+    windows predicted by a map fitted on the other runs, its ridge tuned (as the model's was)
+    on one of them, the next. None with fewer than 3 runs."""
+    if len(runs) < 3:
+        return None
+    guesses = []
+    for i, run in enumerate(runs):
+        validation = runs[(i + 1) % len(runs)]
+        train = [r for r in runs if r is not run and r is not validation]
+        fold = LinearBaseline(ridge).fit(windows_of(train), windows_of([validation]))
+        guesses.append(fold.predict(windows_of([run]).tensors()[0]))
+    return np.concatenate(guesses)
