@@ -39,7 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from hpo_nowcast.errors import NowcastError
+from hpo_nowcast.errors import ConfigError, NowcastError
 
 if TYPE_CHECKING:
     import optuna
@@ -67,6 +67,29 @@ PRECEDENCE = (
     f"storage ({STORAGE_FILE}), the artifact store ({ARTIFACTS}/) and one folder per study; "
     f"${STORE_VARIABLE} stands for --artifacts."
 )
+
+
+def packaged_files(folder: str) -> dict[str, Path]:
+    """The YAML files the package ships in ``hpo_nowcast/<folder>/``, by name (the stem)."""
+    import importlib.resources
+
+    entries = importlib.resources.files("hpo_nowcast").joinpath(folder).iterdir()
+    return {e.name.removesuffix(".yaml"): Path(str(e)) for e in entries if e.name.endswith(".yaml")}
+
+
+def packaged_or_file(name: str | Path, folder: str, what: str) -> Path:
+    """A packaged file of ``folder`` by name, else the file at that path; a missing one is a
+    ConfigError that lists the packaged names (``what``: what the file holds)."""
+    packaged = packaged_files(folder)
+    if str(name) in packaged:
+        return packaged[str(name)]
+    path = Path(name)
+    if not path.is_file():
+        raise ConfigError(
+            f"{path}: no such {what} (the packaged ones, given by name: "
+            f"{', '.join(sorted(packaged))})"
+        )
+    return path
 
 
 def runs_root(runs: str | Path | None = None) -> Path:

@@ -12,7 +12,6 @@ are those the package has always generated.
 from __future__ import annotations
 
 import dataclasses
-import importlib.resources
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -30,6 +29,7 @@ from hpo_nowcast.data.seakeeping import (
     statistics_table,
 )
 from hpo_nowcast.errors import ConfigError
+from hpo_nowcast.paths import packaged_files, packaged_or_file
 
 if TYPE_CHECKING:
     import pandas
@@ -130,22 +130,12 @@ class SeaCondition:
 
 def packaged_conditions() -> dict[str, Path]:
     """The shipped conditions by name."""
-    folder = importlib.resources.files("hpo_nowcast") / "conditions"
-    return {Path(p.name).stem: Path(str(p)) for p in folder.iterdir() if p.name.endswith(".yaml")}
+    return packaged_files("conditions")
 
 
 def condition_file(condition: str | Path) -> Path:
     """A condition's file: a packaged one by name, else a path."""
-    packaged = packaged_conditions()
-    if str(condition) in packaged:
-        return packaged[str(condition)]
-    path = Path(condition)
-    if not path.is_file():
-        raise ConfigError(
-            f"{path}: no such sea condition (the packaged ones, given by name: "
-            f"{', '.join(sorted(packaged))})"
-        )
-    return path
+    return packaged_or_file(condition, "conditions", "sea condition")
 
 
 def load_condition(condition: str | Path | None = None) -> SeaCondition:

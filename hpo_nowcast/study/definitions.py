@@ -9,7 +9,6 @@ changed between 4.x and 5.x.
 from __future__ import annotations
 
 import dataclasses
-import importlib.resources
 import itertools
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +19,7 @@ import yaml
 
 from hpo_nowcast.config import RunConfig
 from hpo_nowcast.errors import ConfigError
+from hpo_nowcast.paths import packaged_files, packaged_or_file
 
 #: Search dimensions a study may tune, and the config section each belongs to.
 PARAMETERS = {
@@ -190,26 +190,12 @@ class StudyDefinition:
 
 def packaged_definitions() -> dict[str, Path]:
     """The study definitions that ship with the package, by name (the file's stem)."""
-    folder = importlib.resources.files("hpo_nowcast").joinpath("studies")  # package data
-    return {
-        entry.name.removesuffix(".yaml"): Path(str(entry))
-        for entry in folder.iterdir()
-        if entry.name.endswith(".yaml")
-    }
+    return packaged_files("studies")
 
 
 def definition_file(space: str | Path) -> Path:
     """A study definition's file: a packaged one by name (``wide-space``), else a path."""
-    packaged = packaged_definitions()
-    if str(space) in packaged:
-        return packaged[str(space)]
-    path = Path(space)
-    if not path.is_file():
-        raise ConfigError(
-            f"{path}: no such study file (the packaged definitions, given by name: "
-            f"{', '.join(sorted(packaged))})"
-        )
-    return path
+    return packaged_or_file(space, "studies", "study file")
 
 
 def load_study_definition(space: str | Path) -> StudyDefinition:
