@@ -1,0 +1,59 @@
+#!/usr/bin/env bash
+# Issue 33's long runs, after benchmarks/predictability.py (which trains nothing):
+#   1. the main job on the paper's condition (study, refit, evaluate, export), its final model
+#      scored on every other condition, next to the tuned map fitted on the paper's condition
+#      and a linear map of each condition's own records (score's "linear (these records)");
+#   2. the main job on one mixed training set (the paper's condition, head seas, beam seas),
+#      scored on bow-quartering seas, which it never saw;
+#   3. the replay through a switch of condition (benchmarks/condition_switch.py);
+#   4. the main job on the short-crested and on the noisy condition, each final model scored
+#      on a fresh sea of its own condition (seed 1), per variable against the tuned map.
+# Every step resumes (studies, refits and evaluations do; a finished score is skipped), so run
+# it again after a stop. Scores go to benchmarks/results/sea-conditions/.
+#
+#   bash benchmarks/sea_conditions.sh [RUNS]      (RUNS default ../sea-runs)
+set -euo pipefail
+HERE="$(cd "$(dirname "$0")/.." && pwd)"
+PY="$HERE/.venv/bin/python"
+RUNS="$(realpath -m "${1:-$HERE/../sea-runs}")"
+OUT="$HERE/benchmarks/results/sea-conditions"
+mkdir -p "$RUNS/configs" "$OUT"
+cli() { "$PY" -m hpo_nowcast.cli "$@" --runs "$RUNS"; }
+config() {  # NAME SEED CONDITION...: a run config of those conditions' embedded runs
+  local name="$1" seed="$2"
+  shift 2
+  local list
+  list="$(printf '%s, ' "$@")"
+  printf 'data: {surrogate_seed: %s, condition: [%s]}\n' "$seed" "${list%, }" \
+    > "$RUNS/configs/$name.yaml"
+  echo "$RUNS/configs/$name.yaml"
+}
+main_job() {  # [CONFIG]: the main job's study and its final model (refit, 3 seeds)
+  local study=gru-tpe-quick-hybrid${1:+-$(basename "$1" .yaml)}
+  cli study --cell gru ${1:+--config "$1"} --no-progress > /dev/null
+  cli refit --study "$study" --seeds 3 --jobs 2 > /dev/null
+  echo "$study"
+}
+score() {  # STUDY CONFIG NAME
+  [[ -f "$OUT/$3.csv" ]] || cli score --study "$1" --config "$2" --out "$OUT/$3.csv"
+}
+
+# 1. the paper's condition, then every other one
+paper=$(main_job)
+for condition in paper short-crested head-seas beam-seas bow-quartering sea-state-5 noisy-sensors; do
+  score "$paper" "$(config "fresh-$condition" 1 "$condition")" "domain-shift-$condition"
+done
+# 3. the switch, through the calibrated model
+cli evaluate --study "$paper" > /dev/null
+[[ -f "$RUNS/paper.safetensors" ]] || cli export --study "$paper" --format ckpt --out "$RUNS/paper.safetensors"
+[[ -f "$OUT/switch.json" ]] || "$PY" "$HERE/benchmarks/condition_switch.py" --model "$RUNS/paper.safetensors" --out "$OUT"
+# 2. one mixed training set
+mixed=$(main_job "$(config mixed-seas 5415 paper head-seas beam-seas)")
+score "$mixed" "$RUNS/configs/fresh-bow-quartering.yaml" "mixed-on-bow-quartering"
+score "$mixed" "$RUNS/configs/fresh-paper.yaml" "mixed-on-paper"
+# 4. where a linear map should no longer be nearly exact
+for condition in short-crested noisy-sensors; do
+  own=$(main_job "$(config "$condition" 5415 "$condition")")
+  score "$own" "$RUNS/configs/fresh-$condition.yaml" "own-$condition"
+done
+"$PY" "$HERE/benchmarks/sea_conditions_report.py" "$OUT"
