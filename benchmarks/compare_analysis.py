@@ -9,10 +9,11 @@ committed runs (``<out>/studies/*.json``) alone: no storage is needed.
   space's runs (random, TPE and GP search the same distributions) and over the grid's
   (categorical points, apart), and per method: ``importance-<space>-sampled.csv`` and
   ``.png``, ``importance-<space>-grid.csv`` and ``.png``, ``importance-by-method.csv``.
-- ``stopping``: each sampled run replayed through ``study --stop-below-noise`` with the
-  space's measured seed noise (:mod:`hpo_nowcast.study.stopping`): where it would have
-  stopped, the trials it saves against the 24-trial default, and the loss it gives up:
-  ``stopping.csv`` and ``stopping-summary.csv``.
+- ``stopping``: each sampled run replayed through ``study --stop-below-noise``
+  (:mod:`hpo_nowcast.study.stopping`) at four noise levels: the space's measured seed noise
+  (the median over its configurations), its largest configuration's, and 1 % and 3 % of the
+  best value; where it would have stopped, the trials it saves against the 24-trial default,
+  and the loss it gives up: ``stopping.csv`` and ``stopping-summary.csv``.
 - ``fidelity``: each method's best configuration (over its seeds, at the budget) trained once
   at refit's full budget (``paper-stride2``, seed 0), its validation loss and test NRMSE, and
   the rank correlation of the quick objective with the full-budget loss over them:
@@ -33,8 +34,9 @@ import pandas as pd
 
 from hpo_nowcast.paths import RunPaths
 from hpo_nowcast.study.compare import COMPARED, RunHistory, grid_budget, load_part
-from hpo_nowcast.study.compare_report import budgeted, read_noise
+from hpo_nowcast.study.compare_report import budgeted
 from hpo_nowcast.study.importance import importance_table, plot_importances
+from hpo_nowcast.study.stopping import Noise
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -80,41 +82,62 @@ def importance(folder: Path, out: Path) -> None:
         )
 
 
+def noise_levels(noise_file: Path) -> dict[str, dict[str, Noise]]:
+    """Per space, the noise levels the stopping rule is replayed at: the measured seed noise
+    (the median over the configurations; the rule's default), the largest configuration's,
+    and 1 % and 3 % of the best value."""
+    from hpo_nowcast.study.stopping import Noise
+
+    table = pd.read_csv(noise_file)
+    return {
+        space: {
+            "median seed std": Noise(float(group["std"].median())),
+            "largest seed std": Noise(float(group["std"].max())),
+            "1 % of the best": Noise(0.01, relative=True),
+            "3 % of the best": Noise(0.03, relative=True),
+        }
+        for space, group in table.groupby("space")
+    }
+
+
 def stopping(folder: Path, out: Path, noise_file: Path) -> None:
-    from hpo_nowcast.study.stopping import Noise, StopBelowNoise, replay
+    from hpo_nowcast.study.stopping import StopBelowNoise, replay
 
     runs, _ = histories(folder)
-    noise = read_noise(noise_file)
+    levels = noise_levels(noise_file)
     rows = []
     for h in runs:
-        if h.method not in COMPARED or h.space not in noise:
+        if h.method not in COMPARED or h.space not in levels:
             continue
-        rule = StopBelowNoise(Noise(noise[h.space]))
         trials = h.frozen_trials()
-        stop = replay(rule, trials)
-        at_stop = h.best_so_far()[(stop or len(trials)) - 1]
-        fixed = h.best_so_far()[min(DEFAULT_TRIALS, len(trials)) - 1]
-        rows.append(
-            {
-                "space": h.space,
-                "method": h.method,
-                "seed": h.seed,
-                "noise": noise[h.space],
-                "trials_in_run": len(trials),
-                "stopped_after": stop,
-                "best_at_stop": at_stop,
-                "best_at_24": fixed,
-                "best_at_budget": h.best(),
-                "trials_saved_vs_24": None if stop is None else max(0, DEFAULT_TRIALS - stop),
-                "loss_given_up_vs_24": None if stop is None else at_stop - fixed,
-                "loss_given_up_vs_24_relative": None if stop is None else (at_stop - fixed) / fixed,
-            }
-        )
-        print(rows[-1], flush=True)
+        for level, noise in levels[h.space].items():
+            stop = replay(StopBelowNoise(noise), trials)
+            at_stop = h.best_so_far()[(stop or len(trials)) - 1]
+            fixed = h.best_so_far()[min(DEFAULT_TRIALS, len(trials)) - 1]
+            rows.append(
+                {
+                    "space": h.space,
+                    "method": h.method,
+                    "seed": h.seed,
+                    "noise_level": level,
+                    "noise": noise.value,
+                    "trials_in_run": len(trials),
+                    "stopped_after": stop,
+                    "best_at_stop": at_stop,
+                    "best_at_24": fixed,
+                    "best_at_budget": h.best(),
+                    "trials_saved_vs_24": None if stop is None else max(0, DEFAULT_TRIALS - stop),
+                    "loss_given_up_vs_24": None if stop is None else at_stop - fixed,
+                    "loss_given_up_vs_24_relative": None
+                    if stop is None
+                    else (at_stop - fixed) / fixed,
+                }
+            )
+            print(rows[-1], flush=True)
     table = pd.DataFrame(rows)
     table.to_csv(out / "stopping.csv", index=False)
     summary = (
-        table.groupby(["space", "method"], sort=False)
+        table.groupby(["space", "noise_level", "method"], sort=False)
         .agg(
             runs=("seed", "size"),
             stopped=("stopped_after", lambda s: int(s.notna().sum())),

@@ -15,7 +15,8 @@ long after the end of the crossfade the mean coverage comes back within 95 +- 2 
 there for at least 60 s.
 
     python benchmarks/condition_switch.py --model MODEL.safetensors [--before paper]
-        [--after beam-seas] [--seed 1] [--run 1] [--samples N] [--out benchmarks/results/sea-conditions]
+        [--after beam-seas] [--seed 1] [--run 1] [--samples N]
+        [--out benchmarks/results/sea-conditions]
 
 Writes ``switch-coverage.csv`` (per verification time: each target's and the mean rolling
 coverage, adaptive and static), ``switch.md`` (the recovery times) and ``switch.png``.
