@@ -31,7 +31,7 @@ config() {  # NAME SEED CONDITION...: a run config of those conditions' embedded
 main_job() {  # [CONFIG]: the main job's study and its final model (refit, 3 seeds)
   local study=gru-tpe-quick-hybrid${1:+-$(basename "$1" .yaml)}
   cli study --cell gru ${1:+--config "$1"} --no-progress > /dev/null
-  cli refit --study "$study" --seeds 3 --jobs 2 > /dev/null
+  cli refit --study "$study" --seeds 3 --jobs 2 --no-progress > /dev/null
   echo "$study"
 }
 score() {  # STUDY CONFIG NAME
@@ -44,7 +44,7 @@ for condition in paper short-crested head-seas beam-seas bow-quartering sea-stat
   score "$paper" "$(config "fresh-$condition" 1 "$condition")" "domain-shift-$condition"
 done
 # 3. the switch, through the calibrated model
-cli evaluate --study "$paper" > /dev/null
+cli evaluate --study "$paper" --no-progress > /dev/null
 [[ -f "$RUNS/paper.safetensors" ]] || cli export --study "$paper" --format ckpt --out "$RUNS/paper.safetensors"
 [[ -f "$OUT/switch.json" ]] || "$PY" "$HERE/benchmarks/condition_switch.py" --model "$RUNS/paper.safetensors" --out "$OUT"
 # 2. one mixed training set
