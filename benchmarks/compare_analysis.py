@@ -3,7 +3,7 @@ committed runs (``<out>/studies/*.json``) alone: no storage is needed.
 
     python benchmarks/compare_analysis.py importance [--out DIR]
     python benchmarks/compare_analysis.py stopping [--noise benchmarks/results/objective-noise.csv]
-    python benchmarks/compare_analysis.py fidelity [--threads 2]
+    python benchmarks/compare_analysis.py fidelity [--threads 2] [--spaces default paper]
 
 - ``importance``: fANOVA and PED-ANOVA importances per space, over every sampled trial of the
   space's runs (random, TPE and GP search the same distributions) and over the grid's
@@ -18,7 +18,7 @@ committed runs (``<out>/studies/*.json``) alone: no storage is needed.
   at refit's full budget (``paper-stride2``, seed 0), its validation loss and test NRMSE, and
   the rank correlation of the quick objective with the full-budget loss over them:
   ``fidelity.csv`` (appended per configuration: kill it and run it again, it trains only
-  what is not there) and ``fidelity-summary.csv``.
+  what is not there; ``--spaces`` splits the spaces over processes) and ``fidelity-summary.csv``.
 """
 
 from __future__ import annotations
@@ -152,7 +152,9 @@ def stopping(folder: Path, out: Path, noise_file: Path) -> None:
     print(summary.to_string(index=False))
 
 
-def fidelity(folder: Path, out: Path, threads: int, budget_name: str | None = None) -> None:
+def fidelity(
+    folder: Path, out: Path, threads: int, budget_name: str | None = None, spaces: tuple = ()
+) -> None:
     import torch
 
     from hpo_nowcast.config import RunConfig
@@ -169,7 +171,7 @@ def fidelity(folder: Path, out: Path, threads: int, budget_name: str | None = No
     seen = set() if done.empty else set(zip(done["space"], done["method"], strict=True))
     plan, budget = ComparisonPlan(), BUDGETS[budget_name or REFIT_BUDGET]
     scored: dict[str, object] = {}
-    for space in sorted({h.space for h in runs}):
+    for space in sorted({h.space for h in runs if not spaces or h.space in spaces}):
         for method in ("grid", *COMPARED):
             here = [h for h in runs if h.space == space and h.method == method]
             if not here or (space, method) in seen:
@@ -198,6 +200,8 @@ def fidelity(folder: Path, out: Path, threads: int, budget_name: str | None = No
                 "test_nrmse_mean": float(table.iloc[-1, 0]),
                 "test_nrmse_linear_mean": float(table[("test", "linear")].iloc[-1]),
             }
+            # read again before appending: two processes may fill two spaces side by side
+            done = pd.read_csv(file) if file.exists() else pd.DataFrame()
             done = pd.concat([done, pd.DataFrame([row])], ignore_index=True)
             done.to_csv(file, index=False)
             print(row, flush=True)
@@ -226,6 +230,9 @@ def main() -> None:
     parser.add_argument("--noise", type=Path, default=RESULTS / "objective-noise.csv")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--budget", default=None, help="fidelity's (default: refit's)")
+    parser.add_argument(
+        "--spaces", nargs="+", default=(), help="fidelity's spaces (default: every space)"
+    )
     args = parser.parse_args()
     logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
     warnings.filterwarnings("ignore")
@@ -236,7 +243,7 @@ def main() -> None:
     elif args.what == "stopping":
         stopping(args.comparison, out, args.noise)
     else:
-        fidelity(args.comparison, out, args.threads, args.budget)
+        fidelity(args.comparison, out, args.threads, args.budget, tuple(args.spaces))
 
 
 if __name__ == "__main__":
