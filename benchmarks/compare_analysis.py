@@ -3,7 +3,7 @@ committed runs (``<out>/studies/*.json``) alone: no storage is needed.
 
     python benchmarks/compare_analysis.py importance [--out DIR]
     python benchmarks/compare_analysis.py stopping [--noise benchmarks/results/objective-noise.csv]
-    python benchmarks/compare_analysis.py fidelity [--threads 2] [--spaces default paper]
+    python benchmarks/compare_analysis.py fidelity [--threads 2] [--spaces S..] [--methods M..]
 
 - ``importance``: fANOVA and PED-ANOVA importances per space, over every sampled trial of the
   space's runs (random, TPE and GP search the same distributions) and over the grid's
@@ -18,7 +18,8 @@ committed runs (``<out>/studies/*.json``) alone: no storage is needed.
   at refit's full budget (``paper-stride2``, seed 0), its validation loss and test NRMSE, and
   the rank correlation of the quick objective with the full-budget loss over them:
   ``fidelity.csv`` (appended per configuration: kill it and run it again, it trains only
-  what is not there; ``--spaces`` splits the spaces over processes) and ``fidelity-summary.csv``.
+  what is not there; ``--spaces`` and ``--methods`` split the work over processes) and
+  ``fidelity-summary.csv``.
 """
 
 from __future__ import annotations
@@ -153,7 +154,12 @@ def stopping(folder: Path, out: Path, noise_file: Path) -> None:
 
 
 def fidelity(
-    folder: Path, out: Path, threads: int, budget_name: str | None = None, spaces: tuple = ()
+    folder: Path,
+    out: Path,
+    threads: int,
+    budget_name: str | None = None,
+    spaces: tuple = (),
+    methods: tuple = (),
 ) -> None:
     import torch
 
@@ -174,7 +180,7 @@ def fidelity(
     for space in sorted({h.space for h in runs if not spaces or h.space in spaces}):
         for method in ("grid", *COMPARED):
             here = [h for h in runs if h.space == space and h.method == method]
-            if not here or (space, method) in seen:
+            if not here or (space, method) in seen or (methods and method not in methods):
                 continue
             best = min(here, key=lambda h: h.best())
             params = best.best_params()
@@ -233,6 +239,9 @@ def main() -> None:
     parser.add_argument(
         "--spaces", nargs="+", default=(), help="fidelity's spaces (default: every space)"
     )
+    parser.add_argument(
+        "--methods", nargs="+", default=(), help="fidelity's methods (default: every method)"
+    )
     args = parser.parse_args()
     logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
     warnings.filterwarnings("ignore")
@@ -243,7 +252,14 @@ def main() -> None:
     elif args.what == "stopping":
         stopping(args.comparison, out, args.noise)
     else:
-        fidelity(args.comparison, out, args.threads, args.budget, tuple(args.spaces))
+        fidelity(
+            args.comparison,
+            out,
+            args.threads,
+            budget_name=args.budget,
+            spaces=tuple(args.spaces),
+            methods=tuple(args.methods),
+        )
 
 
 if __name__ == "__main__":
