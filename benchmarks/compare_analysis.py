@@ -3,6 +3,7 @@ committed runs (``<out>/studies/*.json``) alone: no storage is needed.
 
     python benchmarks/compare_analysis.py importance [--out DIR]
     python benchmarks/compare_analysis.py stopping [--noise benchmarks/results/objective-noise.csv]
+    python benchmarks/compare_analysis.py accounting
     python benchmarks/compare_analysis.py fidelity [--threads 2] [--spaces S..] [--methods M..]
 
 - ``importance``: fANOVA and PED-ANOVA importances per space, over every sampled trial of the
@@ -14,6 +15,10 @@ committed runs (``<out>/studies/*.json``) alone: no storage is needed.
   (the median over its configurations), its largest configuration's, and 1 % and 3 % of the
   best value; where it would have stopped, the trials it saves against the 24-trial default,
   and the loss it gives up: ``stopping.csv`` and ``stopping-summary.csv``.
+- ``accounting``: how steady the currency is. At a seed every sampled method starts with
+  the same random trials (the same parameters, the same training seed, the same values): the
+  same work. Per run, those shared trials' CPU seconds against the seed's median run:
+  ``cpu-accounting.csv`` and ``cpu-accounting-summary.csv``.
 - ``fidelity``: each method's best configuration (over its seeds, at the budget) trained once
   at refit's full budget (``paper-stride2``, seed 0), its validation loss and test NRMSE, and
   the rank correlation of the quick objective with the full-budget loss over them:
@@ -153,6 +158,52 @@ def stopping(folder: Path, out: Path, noise_file: Path) -> None:
     print(summary.to_string(index=False))
 
 
+def accounting(folder: Path, out: Path) -> None:
+    runs, _ = histories(folder)
+    rows = []
+    for (space, seed), group in pd.DataFrame(
+        [{"space": h.space, "seed": h.seed, "run": h} for h in runs if h.method in COMPARED]
+    ).groupby(["space", "seed"]):  # (the "trials" are the same at a seed: the sampler's seed)
+        here = list(group["run"])
+        shared = 0  # the leading trials every run of this seed shares: the same parameters
+        while all(len(h.values) > shared for h in here) and all(
+            h.params[shared] == here[0].params[shared] for h in here
+        ):
+            shared += 1
+        # the same work gives the same value to the last bit on one CPU, not across CPUs
+        values = [[h.values[i] for h in here] for i in range(shared)]
+        spread = max((max(v) - min(v)) / min(v) for v in values) if shared else None
+        seconds = {h.method: sum(h.cpu_seconds[:shared]) for h in here}
+        median = float(pd.Series(seconds).median())
+        rows += [
+            {
+                "space": space,
+                "seed": seed,
+                "method": method,
+                "shared_trials": shared,
+                "cpu_seconds_of_shared_trials": round(value, 1),
+                "relative_to_seed_median": round(value / median, 3) if median else None,
+                "value_spread_relative": spread,
+            }
+            for method, value in seconds.items()
+        ]
+    table = pd.DataFrame(rows)
+    table.to_csv(out / "cpu-accounting.csv", index=False)
+    summary = (
+        table.groupby("space")
+        .agg(
+            runs=("seed", "size"),
+            cpu_relative_min=("relative_to_seed_median", "min"),
+            cpu_relative_median=("relative_to_seed_median", "median"),
+            cpu_relative_max=("relative_to_seed_median", "max"),
+            value_spread_relative_max=("value_spread_relative", "max"),
+        )
+        .reset_index()
+    )
+    summary.to_csv(out / "cpu-accounting-summary.csv", index=False)
+    print(table.to_string(index=False), summary.to_string(index=False), sep="\n\n")
+
+
 def fidelity(
     folder: Path,
     out: Path,
@@ -184,6 +235,21 @@ def fidelity(
                 continue
             best = min(here, key=lambda h: h.best())
             params = best.best_params()
+            key = json.dumps(params, sort_keys=True)
+            done = pd.read_csv(file) if file.exists() else pd.DataFrame()
+            same = pd.DataFrame() if done.empty else done[done["params"] == key]
+            same = same[same["space"] == space] if len(same) else same
+            if len(same):  # the same configuration, seed and budget train the same model
+                row = same.iloc[0].to_dict() | {
+                    "method": method,
+                    "from_seed": best.seed,
+                    "quick_objective": best.best(),
+                    "seconds": 0.0,
+                }
+                done = pd.concat([done, pd.DataFrame([row])], ignore_index=True)
+                done.to_csv(file, index=False)
+                print(f"{space} {method}: {same.iloc[0]['method']}'s configuration, taken from it")
+                continue
             study = plan.study(RunConfig(), method, space, seed=0)
             config = budget.apply(apply_params(study.config, params))
             config = config.replace("training", seed=0, threads=threads)
@@ -197,7 +263,7 @@ def fidelity(
             row = {
                 "space": space,
                 "method": method,
-                "params": json.dumps(params, sort_keys=True),
+                "params": key,
                 "from_seed": best.seed,
                 "quick_objective": best.best(),
                 "full_val_loss": result.best_val_loss,
@@ -230,7 +296,7 @@ def fidelity(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("what", choices=("importance", "stopping", "fidelity"))
+    parser.add_argument("what", choices=("importance", "stopping", "accounting", "fidelity"))
     parser.add_argument("--comparison", type=Path, default=COMPARISON)
     parser.add_argument("--out", type=Path, default=None, help="default: the comparison's folder")
     parser.add_argument("--noise", type=Path, default=RESULTS / "objective-noise.csv")
@@ -251,6 +317,8 @@ def main() -> None:
         importance(args.comparison, out)
     elif args.what == "stopping":
         stopping(args.comparison, out, args.noise)
+    elif args.what == "accounting":
+        accounting(args.comparison, out)
     else:
         fidelity(
             args.comparison,
