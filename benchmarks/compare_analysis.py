@@ -277,10 +277,22 @@ def fidelity(
             done = pd.concat([done, pd.DataFrame([row])], ignore_index=True)
             done.to_csv(file, index=False)
             print(row, flush=True)
+    fidelity_summary(done, out)
+
+
+def configuration(params: dict) -> str:
+    text = f"{params['num_layers']}x{params['hidden_units']} d{params['dropout']:.2g}"
+    return text + (f" lr{params['learning_rate']:.2g}" if "learning_rate" in params else "")
+
+
+def fidelity_summary(done: pd.DataFrame, out: Path) -> None:
+    """The rank correlation over the distinct configurations (methods that ended on the same
+    one count once), and the table for docs/studies.md."""
     from scipy.stats import spearmanr
 
+    distinct = done.drop_duplicates(["space", "params"])
     rows = []
-    for space, group in [*done.groupby("space"), ("both", done)]:
+    for space, group in [*distinct.groupby("space"), ("both", distinct)]:
         rho = spearmanr(group["quick_objective"], group["full_val_loss"])
         rows.append(
             {
@@ -292,6 +304,23 @@ def fidelity(
         )
     pd.DataFrame(rows).to_csv(out / "fidelity-summary.csv", index=False)
     print(pd.DataFrame(rows).to_string(index=False))
+    table = pd.DataFrame(
+        {
+            "space": done["space"],
+            "method": done["method"],
+            "best configuration (over its seeds)": [
+                configuration(json.loads(p)) for p in done["params"]
+            ],
+            "quick objective": done["quick_objective"].map("{:.5f}".format),
+            "full-budget val loss": done["full_val_loss"].map("{:.5f}".format),
+            "epochs": done["epochs"],
+            "test NRMSE (mean)": done["test_nrmse_mean"].map("{:.4f}".format),
+            "/ tuned map's": (done["test_nrmse_mean"] / done["test_nrmse_linear_mean"]).map(
+                "{:.3f}".format
+            ),
+        }
+    )
+    table.to_csv(out / "fidelity-table.csv", index=False)
 
 
 def main() -> None:
