@@ -18,8 +18,9 @@ there for at least 60 s.
         [--after beam-seas] [--seed 1] [--run 1] [--samples N]
         [--out benchmarks/results/sea-conditions]
 
-Writes ``switch-coverage.csv`` (per verification time: each target's and the mean rolling
-coverage, adaptive and static), ``switch.md`` (the recovery times) and ``switch.png``.
+Writes ``switch-coverage.csv`` (about once a second of verification time: each target's and
+the mean rolling coverage, adaptive and static), ``switch.json`` (the recovery times and the
+mean coverage before and after) and ``switch.png``.
 """
 
 from __future__ import annotations
@@ -73,7 +74,8 @@ def rolling_coverage(
         inside[target] = (frame[f"{target}_lower"].to_numpy() <= truth) & (
             truth <= frame[f"{target}_upper"].to_numpy()
         )
-    verified = pd.DataFrame(inside, index=pd.to_timedelta(frame["time_s"].to_numpy(), unit="s"))
+    # on the record's own sample times, so that both bands' curves share one index
+    verified = pd.DataFrame(inside, index=pd.to_timedelta(times[index], unit="s"))
     verified = verified.sort_index().astype(float)
     rolled = verified.rolling(f"{int(WINDOW_S)}s").mean()
     rolled = rolled.groupby(level=0).last()
@@ -146,7 +148,8 @@ def main() -> None:
         }
     table = pd.concat(curves, axis=1)
     table.index.name = "time_s"
-    table.to_csv(args.out / "switch-coverage.csv", float_format="%.4f")
+    step = max(1, int(round(rate)))  # the file keeps one row a second; the figure has all
+    table.iloc[::step].to_csv(args.out / "switch-coverage.csv", float_format="%.4f")
     summary = {
         "record": f"{args.before} -> {args.after}, seed {args.seed}, run {args.run}, "
         f"crossfade {args.crossfade_s:g} s from {switch[0]:.0f} s",
