@@ -160,11 +160,12 @@ def stopping(folder: Path, out: Path, noise_file: Path) -> None:
 
 def accounting(folder: Path, out: Path) -> None:
     runs, _ = histories(folder)
+    by_seed: dict[tuple[str, int], list[RunHistory]] = {}
+    for h in runs:
+        if h.method in COMPARED:
+            by_seed.setdefault((h.space, h.seed), []).append(h)
     rows = []
-    for (space, seed), group in pd.DataFrame(
-        [{"space": h.space, "seed": h.seed, "run": h} for h in runs if h.method in COMPARED]
-    ).groupby(["space", "seed"]):  # (the "trials" are the same at a seed: the sampler's seed)
-        here = list(group["run"])
+    for (space, seed), here in sorted(by_seed.items()):
         shared = 0  # the leading trials every run of this seed shares: the same parameters
         while all(len(h.values) > shared for h in here) and all(
             h.params[shared] == here[0].params[shared] for h in here
