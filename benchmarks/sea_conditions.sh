@@ -8,6 +8,7 @@
 #   3. the replay through a switch of condition (benchmarks/condition_switch.py);
 #   4. the main job on the short-crested and on the noisy condition, each final model scored
 #      on a fresh sea of its own condition (seed 1), per variable against the tuned map.
+# It runs them in the order 1, 3, 4, 2 (the mixed set is the longest, about 75 min on 2 cores).
 # Every step resumes (studies, refits and evaluations do; a finished score is skipped), so run
 # it again after a stop. Scores go to benchmarks/results/sea-conditions/.
 #
@@ -38,22 +39,35 @@ score() {  # STUDY CONFIG NAME
   [[ -f "$OUT/$3.csv" ]] || cli score --study "$1" --config "$2" --out "$OUT/$3.csv"
 }
 
-# 1. the paper's condition, then every other one
-paper=$(main_job)
-for condition in paper short-crested head-seas beam-seas bow-quartering sea-state-5 noisy-sensors; do
-  score "$paper" "$(config "fresh-$condition" 1 "$condition")" "domain-shift-$condition"
+# 1. the paper's condition, then every other one, and 3. the switch, through the calibrated
+# model; skipped once all of their results are committed (a fresh machine has no storages)
+conditions=(paper short-crested head-seas beam-seas bow-quartering sea-state-5 noisy-sensors)
+for condition in "${conditions[@]}"; do config "fresh-$condition" 1 "$condition" > /dev/null; done
+step1_done=true
+for condition in "${conditions[@]}"; do
+  [[ -f "$OUT/domain-shift-$condition.csv" ]] || step1_done=false
 done
-# 3. the switch, through the calibrated model
-cli evaluate --study "$paper" --no-progress > /dev/null
-[[ -f "$RUNS/paper.safetensors" ]] || cli export --study "$paper" --format ckpt --out "$RUNS/paper.safetensors"
-[[ -f "$OUT/switch.json" ]] || "$PY" "$HERE/benchmarks/condition_switch.py" --model "$RUNS/paper.safetensors" --out "$OUT"
-# 2. one mixed training set
-mixed=$(main_job "$(config mixed-seas 5415 paper head-seas beam-seas)")
-score "$mixed" "$RUNS/configs/fresh-bow-quartering.yaml" "mixed-on-bow-quartering"
-score "$mixed" "$RUNS/configs/fresh-paper.yaml" "mixed-on-paper"
+[[ -f "$OUT/switch.json" ]] || step1_done=false
+if ! $step1_done; then
+  paper=$(main_job)
+  for condition in "${conditions[@]}"; do
+    score "$paper" "$RUNS/configs/fresh-$condition.yaml" "domain-shift-$condition"
+  done
+  cli evaluate --study "$paper" --no-progress > /dev/null
+  [[ -f "$RUNS/paper.safetensors" ]] || cli export --study "$paper" --format ckpt --out "$RUNS/paper.safetensors"
+  [[ -f "$OUT/switch.json" ]] || "$PY" "$HERE/benchmarks/condition_switch.py" --model "$RUNS/paper.safetensors" --out "$OUT"
+fi
 # 4. where a linear map should no longer be nearly exact
 for condition in short-crested noisy-sensors; do
-  own=$(main_job "$(config "$condition" 5415 "$condition")")
-  score "$own" "$RUNS/configs/fresh-$condition.yaml" "own-$condition"
+  if [[ ! -f "$OUT/own-$condition.csv" ]]; then
+    own=$(main_job "$(config "$condition" 5415 "$condition")")
+    score "$own" "$RUNS/configs/fresh-$condition.yaml" "own-$condition"
+  fi
 done
+# 2. one mixed training set
+if [[ ! -f "$OUT/mixed-on-bow-quartering.csv" || ! -f "$OUT/mixed-on-paper.csv" ]]; then
+  mixed=$(main_job "$(config mixed-seas 5415 paper head-seas beam-seas)")
+  score "$mixed" "$RUNS/configs/fresh-bow-quartering.yaml" "mixed-on-bow-quartering"
+  score "$mixed" "$RUNS/configs/fresh-paper.yaml" "mixed-on-paper"
+fi
 "$PY" "$HERE/benchmarks/sea_conditions_report.py" "$OUT"
