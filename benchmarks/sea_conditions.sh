@@ -8,6 +8,7 @@
 #   3. the replay through a switch of condition (benchmarks/condition_switch.py);
 #   4. the main job on the short-crested and on the noisy condition, each final model scored
 #      on a fresh sea of its own condition (seed 1), per variable against the tuned map.
+# Jobs 2 and 4 also score each refit seed alone (NAME-seed<S>.csv), for the seeds' range.
 # It runs them in the order 1, 3, 4, 2 (the mixed set is the longest, about 75 min on 2 cores).
 # Every step resumes (studies, refits and evaluations do; a finished score is skipped), so run
 # it again after a stop. Scores go to benchmarks/results/sea-conditions/.
@@ -38,6 +39,16 @@ main_job() {  # [CONFIG]: the main job's study and its final model (refit, 3 see
 score() {  # STUDY CONFIG NAME
   [[ -f "$OUT/$3.csv" ]] || cli score --study "$1" --config "$2" --out "$OUT/$3.csv"
 }
+score_seeds() {  # STUDY CONFIG NAME: each of the refit's 3 seeds exported and scored alone
+  mkdir -p "$RUNS/models"
+  local seed model
+  for seed in 0 1 2; do
+    [[ -f "$OUT/$3-seed$seed.csv" ]] && continue
+    model="$RUNS/models/$1-seed$seed.safetensors"
+    [[ -f "$model" ]] || cli export --study "$1" --seed "$seed" --format ckpt --out "$model" > /dev/null
+    cli score --model "$model" --config "$2" --out "$OUT/$3-seed$seed.csv"
+  done
+}
 
 # 1. the paper's condition, then every other one, and 3. the switch, through the calibrated
 # model; skipped once all of their results are committed (a fresh machine has no storages)
@@ -63,6 +74,7 @@ for condition in short-crested noisy-sensors; do
     own=$(main_job "$(config "$condition" 5415 "$condition")")
     score "$own" "$RUNS/configs/fresh-$condition.yaml" "own-$condition"
   fi
+  score_seeds "gru-tpe-quick-hybrid-$condition" "$RUNS/configs/fresh-$condition.yaml" "own-$condition"
 done
 # 2. one mixed training set
 if [[ ! -f "$OUT/mixed-on-bow-quartering.csv" || ! -f "$OUT/mixed-on-paper.csv" ]]; then
@@ -70,4 +82,6 @@ if [[ ! -f "$OUT/mixed-on-bow-quartering.csv" || ! -f "$OUT/mixed-on-paper.csv" 
   score "$mixed" "$RUNS/configs/fresh-bow-quartering.yaml" "mixed-on-bow-quartering"
   score "$mixed" "$RUNS/configs/fresh-paper.yaml" "mixed-on-paper"
 fi
+score_seeds gru-tpe-quick-hybrid-mixed-seas "$RUNS/configs/fresh-bow-quartering.yaml" \
+  mixed-on-bow-quartering
 "$PY" "$HERE/benchmarks/sea_conditions_report.py" "$OUT"

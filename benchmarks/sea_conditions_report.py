@@ -43,16 +43,73 @@ def domain_shift(folder: Path) -> pd.DataFrame:
 
 def per_variable(table: pd.DataFrame) -> tuple[pd.DataFrame, str]:
     variables = table.drop(index="mean")
-    out = variables.assign(**{"model / map": variables["model"] / variables["linear"]})
+    out = variables.assign(
+        **{
+            "model / map": variables["model"] / variables["linear"],
+            "model / persistence": variables["model"] / variables["persistence"],
+        }
+    )
     wins = int((variables["model"] < variables["linear"]).sum())
+    clear_wins = int((out["model / map"] < 0.99).sum())
+    behind_persistence = out.index[out["model / persistence"] > 1].tolist()
     moving = int(variables["model"].notna().sum())
     mean = table.loc["mean"]
     verdict = (
         f"mean {mean['model']:.4f} against the tuned map's {mean['linear']:.4f} "
-        f"({'beats' if mean['model'] < mean['linear'] else 'does not beat'} it), "
-        f"better on {wins} of {moving} variables"
+        f"({mean['model'] / mean['linear']:.2f} times: "
+        f"{'beats' if mean['model'] < mean['linear'] else 'does not beat'} it), "
+        f"better on {wins} of {moving} variables, by more than 1 % on {clear_wins}"
+    )
+    if behind_persistence:
+        verdict += f"; worse than persistence on {', '.join(behind_persistence)}"
+    return out, verdict
+
+
+def over_seeds(folder: Path, name: str) -> tuple[pd.DataFrame, str] | None:
+    """Every refit seed of a job scored on its own (``NAME-seed<S>.csv``): per variable, the
+    model against the tuned map, the mean over the seeds and their range."""
+    paths = sorted(folder.glob(f"{name}-seed[0-9]*.csv"))
+    if not paths:
+        return None
+    ratios = pd.DataFrame(
+        {path.stem.removeprefix(f"{name}-"): _ratio(read(path)) for path in paths}
+    )
+    out = pd.DataFrame(
+        {"mean": ratios.mean(axis=1), "min": ratios.min(axis=1), "max": ratios.max(axis=1)}
+    )
+    out = pd.concat([ratios, out], axis=1)
+    out.index.name = "model / tuned map"
+    out = out.rename(index={"mean": "mean of the variables"})
+    mean_row = out.loc["mean of the variables"]
+    verdict = (
+        f"over the {len(paths)} refit seeds, the mean NRMSE is {mean_row['mean']:.2f} times the "
+        f"tuned map's ({mean_row['min']:.2f} to {mean_row['max']:.2f})"
     )
     return out, verdict
+
+
+def summary(final: pd.DataFrame, ratios: pd.DataFrame) -> pd.DataFrame:
+    """The docs' table of one job: the final model, the tuned map and persistence per
+    variable, and the model against the map over the refit seeds (mean, range)."""
+    final = final.rename(index={"mean": "mean of the variables"})
+    out = pd.DataFrame(
+        {
+            "final model": final["model"].map("{:.4g}".format),
+            "tuned map": final["linear"].map("{:.4g}".format),
+            "persistence": final["persistence"].map("{:.4g}".format),
+            "model / map, seed mean (range)": [
+                f"{row['mean']:.3f} ({row['min']:.3f} to {row['max']:.3f})"
+                for _, row in ratios.loc[final.index].iterrows()
+            ],
+        },
+        index=final.index,
+    )
+    out.index.name = "variable"
+    return out.replace("nan", "-")
+
+
+def _ratio(table: pd.DataFrame) -> pd.Series:
+    return table["model"] / table["linear"]
 
 
 def main() -> None:
@@ -79,6 +136,14 @@ def main() -> None:
         if path.exists():
             table, verdict = per_variable(read(path))
             parts += [f"{title}: {verdict}.", markdown_table(table, ".4f", missing="-")]
+        seeds = over_seeds(folder, name)
+        if seeds is not None and path.exists():
+            ratios, seeds_verdict = seeds
+            parts += [
+                f"Each seed scored alone: {seeds_verdict}.",
+                markdown_table(ratios, ".3f", missing="-"),
+            ]
+            summary(read(path), ratios).to_csv(folder / f"{name}-summary.csv")
     text = "\n\n".join(parts) + "\n"
     (folder / "sea-conditions.md").write_text(text)
     print(text)
