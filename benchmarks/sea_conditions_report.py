@@ -65,6 +65,33 @@ def per_variable(table: pd.DataFrame) -> tuple[pd.DataFrame, str]:
     return out, verdict
 
 
+def mixed_training(folder: Path) -> pd.DataFrame:
+    """The mixed-trained model next to the paper-trained one, on the sea neither trained on
+    and on the paper's: mean test NRMSE, 3 significant digits."""
+    pairs = (
+        ("the paper's sea", "bow-quartering", "domain-shift-bow-quartering"),
+        ("paper + head + beam", "bow-quartering", "mixed-on-bow-quartering"),
+        ("the paper's sea", "the paper's sea", "domain-shift-paper"),
+        ("paper + head + beam", "the paper's sea", "mixed-on-paper"),
+    )
+    rows = []
+    for trained, scored, name in pairs:
+        if not (folder / f"{name}.csv").exists():
+            return pd.DataFrame()
+        mean = read(folder / f"{name}.csv").loc["mean"]
+        rows.append(
+            {
+                "trained on": trained,
+                "scored on": scored,
+                "final model": f"{mean['model']:.3g}",
+                "its tuned map": f"{mean['linear']:.3g}",
+                "persistence": f"{mean['persistence']:.3g}",
+                "a map of that sea's records": f"{mean[HERE]:.3g}",
+            }
+        )
+    return pd.DataFrame(rows)
+
+
 def over_seeds(folder: Path, name: str) -> tuple[pd.DataFrame, str] | None:
     """Every refit seed of a job scored on its own (``NAME-seed<S>.csv``): per variable, the
     model against the tuned map, the mean over the seeds and their range."""
@@ -81,8 +108,10 @@ def over_seeds(folder: Path, name: str) -> tuple[pd.DataFrame, str] | None:
     out.index.name = "model / tuned map"
     out = out.rename(index={"mean": "mean of the variables"})
     mean_row = out.loc["mean of the variables"]
+    means = pd.Series([read(path).loc["mean", "model"] for path in paths])
     verdict = (
-        f"over the {len(paths)} refit seeds, the mean NRMSE is {mean_row['mean']:.2f} times the "
+        f"over the {len(paths)} refit seeds, the mean NRMSE is {means.mean():.4g} "
+        f"({means.min():.4g} to {means.max():.4g}), {mean_row['mean']:.2f} times the "
         f"tuned map's ({mean_row['min']:.2f} to {mean_row['max']:.2f})"
     )
     return out, verdict
@@ -123,6 +152,10 @@ def main() -> None:
             "NRMSE, mean over the variables:",
             markdown_table(shift, ".4f"),
         ]
+    mixed = mixed_training(folder)
+    if not mixed.empty:
+        mixed.to_csv(folder / "mixed-training.csv", index=False)
+        parts += ["Mixed training, mean test NRMSE:", markdown_table(mixed, index=False)]
     for name, title in (
         (
             "mixed-on-bow-quartering",
