@@ -5,8 +5,10 @@
 Writes ``domain-shift.csv`` and ``sea-conditions.md``: the paper-trained final model's mean
 test NRMSE on every condition next to the tuned linear map fitted on the paper's condition, a
 linear map of that condition's own records and persistence; the mixed-trained model on the
-sea it never saw; and, per variable, the final models trained on the short-crested and the
-noisy conditions against the tuned map, with how many variables each wins.
+sea it never saw and on the paper's (``mixed-training.csv``); and, per variable, the final
+models trained on the short-crested and the noisy conditions against the tuned map, with how
+many variables each wins and, where each refit seed was scored alone (``NAME-seed<S>.csv``),
+the seeds' mean and range (``NAME-summary.csv``).
 """
 
 from __future__ import annotations
