@@ -9,7 +9,7 @@
 #   4. the main job on the short-crested and on the noisy condition, each final model scored
 #      on a fresh sea of its own condition (seed 1), per variable against the tuned map.
 # Jobs 2 and 4 also score each refit seed alone (NAME-seed<S>.csv), for the seeds' range.
-# It runs them in the order 1, 3, 4, 2 (the mixed set is the longest, about 75 min on 2 cores).
+# It runs them in the order 1, 3, 4, 2 (the mixed set is the longest, about 50 min on 2 cores).
 # Every step resumes (studies, refits and evaluations do; a finished score is skipped), so run
 # it again after a stop. Scores go to benchmarks/results/sea-conditions/.
 #

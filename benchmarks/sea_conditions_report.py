@@ -101,7 +101,7 @@ def over_seeds(folder: Path, name: str) -> tuple[pd.DataFrame, str] | None:
     if not paths:
         return None
     ratios = pd.DataFrame(
-        {path.stem.removeprefix(f"{name}-"): _ratio(read(path)) for path in paths}
+        {path.stem.removeprefix(f"{name}-"): _model_over_map(read(path)) for path in paths}
     )
     out = pd.DataFrame(
         {"mean": ratios.mean(axis=1), "min": ratios.min(axis=1), "max": ratios.max(axis=1)}
@@ -139,7 +139,7 @@ def summary(final: pd.DataFrame, ratios: pd.DataFrame) -> pd.DataFrame:
     return out.replace("nan", "-")
 
 
-def _ratio(table: pd.DataFrame) -> pd.Series:
+def _model_over_map(table: pd.DataFrame) -> pd.Series:
     return table["model"] / table["linear"]
 
 
@@ -168,17 +168,19 @@ def main() -> None:
         ("own-noisy-sensors", "Trained and scored (fresh seed) on the noisy condition"),
     ):
         path = folder / f"{name}.csv"
-        if path.exists():
-            table, verdict = per_variable(read(path))
-            parts += [f"{title}: {verdict}.", markdown_table(table, ".4f", missing="-")]
+        if not path.exists():
+            continue
+        final = read(path)
+        table, verdict = per_variable(final)
+        parts += [f"{title}: {verdict}.", markdown_table(table, ".4f", missing="-")]
         seeds = over_seeds(folder, name)
-        if seeds is not None and path.exists():
+        if seeds is not None:
             ratios, seeds_verdict = seeds
             parts += [
                 f"Each seed scored alone: {seeds_verdict}.",
                 markdown_table(ratios, ".3f", missing="-"),
             ]
-            summary(read(path), ratios).to_csv(folder / f"{name}-summary.csv")
+            summary(final, ratios).to_csv(folder / f"{name}-summary.csv")
     text = "\n\n".join(parts) + "\n"
     (folder / "sea-conditions.md").write_text(text)
     print(text)
