@@ -108,6 +108,34 @@ class SplitConfig:
 
 
 @dataclass(frozen=True)
+class SensorNoiseConfig:
+    """The noise a ship's sensors put on the inputs, which the model must not over-trust.
+
+    Each input channel's noise standard deviation is ``relative`` times the channel's standard
+    deviation over the training part, unless ``channels`` gives it in the channel's physical
+    unit. The hybrid's robust map is fitted for inputs with this noise, and switched in where a
+    window leaves what training showed (models/safety.py). The default, 1 % of each channel's
+    spread, is about what a ship's motion sensors, wave radar and probes add at the model's
+    rate (the ``noisy-sensors`` condition: 0.6 to 1.5 %). ``relative: 0`` with no channels turns
+    the model off: no robust map and no switch (the on-board checks still run).
+    """
+
+    relative: float = 0.01
+    channels: dict[str, float] = field(default_factory=dict)  # channel -> std, physical unit
+
+    def __post_init__(self) -> None:
+        if self.relative < 0:
+            raise ConfigError("data.sensor_noise.relative: must be non-negative")
+        for name, std in self.channels.items():
+            if std < 0:
+                raise ConfigError(f"data.sensor_noise.channels.{name}: must be non-negative")
+
+    @property
+    def off(self) -> bool:
+        return self.relative == 0 and not any(self.channels.values())
+
+
+@dataclass(frozen=True)
 class DataConfig:
     """The records, the variables, the model's sampling rate and the window lengths.
 
@@ -131,6 +159,7 @@ class DataConfig:
     train_stride: int = 1  # step between consecutive training windows
     validation_stride: int = 1  # step between validation windows (the test set: always 1)
     split: SplitConfig = field(default_factory=SplitConfig)
+    sensor_noise: SensorNoiseConfig = field(default_factory=SensorNoiseConfig)
 
     def __post_init__(self) -> None:
         if self.source == "records" and self.records is None:
@@ -258,11 +287,14 @@ class RunConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready form (tuples become lists); :func:`config_from_dict` reverses it.
-        The paper's condition (``data.condition`` unset) is left out, so that every config,
-        checkpoint and study fingerprint from before conditions existed reads the same."""
+        The paper's condition (``data.condition`` unset) and the default sensor noise are left
+        out, so that every config, checkpoint and study fingerprint from before they existed
+        reads the same."""
         plain = _plain(dataclasses.asdict(self))
         if plain["data"]["condition"] is None:
             del plain["data"]["condition"]
+        if self.data.sensor_noise == SensorNoiseConfig():
+            del plain["data"]["sensor_noise"]
         return plain
 
 

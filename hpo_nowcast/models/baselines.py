@@ -125,12 +125,14 @@ class _RidgePath:
         slope = self.eigenvectors @ (self._inverse(ridge)[:, None] * self.projected)
         return np.vstack([slope, self.y_mean - self.x_mean @ slope])
 
-    def validation_mse(self, features: np.ndarray, targets: np.ndarray) -> np.ndarray:
-        """(ridges of RIDGE_PATH, K): MSE per target variable of ``targets`` (N, T', K)."""
+    def validation_mse(
+        self, features: np.ndarray, targets: np.ndarray, ridges: tuple[float, ...] = RIDGE_PATH
+    ) -> np.ndarray:
+        """(ridges, K): MSE per target variable of ``targets`` (N, T', K) at each ridge."""
         rotated = (features - self.x_mean) @ self.eigenvectors
         count = targets.shape[2]
-        errors = np.empty((len(RIDGE_PATH), count))
-        for i, ridge in enumerate(RIDGE_PATH):
+        errors = np.empty((len(ridges), count))
+        for i, ridge in enumerate(ridges):
             predicted = rotated @ (self._inverse(ridge)[:, None] * self.projected) + self.y_mean
             residual = predicted.reshape(targets.shape) - targets
             errors[i] = np.mean(residual**2, axis=(0, 1))

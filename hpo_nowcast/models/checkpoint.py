@@ -70,6 +70,7 @@ def _linear_ridges(model: Seq2Seq) -> dict[str, Any]:
     return {
         **({} if ridges is None else {"skip_ridges": list(ridges)}),
         **({} if guard is None else {"guard": guard}),  # training.fit_residual_gain's report
+        **({} if model.safety is None else {"safety": model.safety.spec}),  # models/safety.py
     }
 
 
@@ -98,6 +99,10 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     extra = metadata.get("extra", {})
     if "guard" in extra:
         model.guard = extra["guard"]  # so that saving the model again keeps its report
+    try:
+        model.set_safety(extra.get("safety"))
+    except (KeyError, TypeError, ValueError, RuntimeError) as error:
+        raise CheckpointError(f"{path}: inconsistent safety ({error})") from None
     return Checkpoint(model, config, data, extra)
 
 

@@ -71,3 +71,24 @@ def read_metadata(
             f"reads version {version}"
         )
     return metadata
+
+
+def encode_array(values: Any) -> dict[str, Any]:
+    """A float64 array as JSON, exactly: its shape and its bytes in base64 (the safety's
+    novelty whitening reaches 1e8 and must round-trip to the bit)."""
+    import base64
+
+    import numpy as np
+
+    array = np.ascontiguousarray(values, dtype="<f8")
+    return {"shape": list(array.shape), "float64": base64.b64encode(array.tobytes()).decode()}
+
+
+def decode_array(encoded: dict[str, Any]) -> Any:
+    """The array :func:`encode_array` wrote (numpy float64)."""
+    import base64
+
+    import numpy as np
+
+    raw = base64.b64decode(encoded["float64"])
+    return np.frombuffer(raw, dtype="<f8").reshape(encoded["shape"]).copy()

@@ -38,6 +38,7 @@ import torch
 from torch import nn
 
 from hpo_nowcast.config import ModelConfig
+from hpo_nowcast.models.safety import Safety
 
 CELL_TYPES: dict[str, type[nn.RNNBase]] = {"rnn": nn.RNN, "gru": nn.GRU, "lstm": nn.LSTM}
 
@@ -89,6 +90,9 @@ class Seq2Seq(nn.Module):
             # validation windows once training ends (training.fit_residual_gain), so the
             # hybrid is never worse there than its own linear part. 1 until fitted.
             self.register_buffer("residual_gain", torch.ones(output_size))
+        # The robust map, novelty switch and persistence hand-off (models/safety.py), fitted
+        # after training; None until then, and for models saved before it existed.
+        self.safety: Safety | None = None
         self.mc_dropout = False  # the switch that keeps dropout on at inference
         # Training too runs the first decoder layer with z_T's input projection computed once
         # (a third fewer FLOPs for one layer; benchmarks/train_throughput.py measures it
@@ -103,6 +107,10 @@ class Seq2Seq(nn.Module):
         with torch.no_grad():
             self.skip.weight.copy_(weights)
             self.skip.bias.copy_(bias)
+
+    def set_safety(self, spec: dict | None) -> None:
+        """Apply the safety described by ``spec`` (:func:`models.safety.fit_safety`'s)."""
+        self.safety = None if spec is None else Safety(spec, self.input_size, self.output_size)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
         # A hybrid saved before the guard existed has none: its gain stays 1 (no guard).
@@ -152,7 +160,7 @@ class Seq2Seq(nn.Module):
         if masks is None and self.dropout_active:
             masks = self.draw_masks(x.shape[0], device=x.device)
         states, z_last = self._encode(x, masks)
-        return self._decode(states, z_last, self._linear(x), masks=masks)
+        return self._safe(x, self._decode(states, z_last, self._linear(x), masks=masks))
 
     def sample(
         self,
@@ -184,7 +192,12 @@ class Seq2Seq(nn.Module):
                 None if linear is None else linear.repeat(samples, 1, 1),
                 masks=masks,
             )
+            out = self._safe(x, out)
         return out.view(samples, batch, self.decoder_steps, self.output_size)
+
+    def _safe(self, x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """The output as served: switched and handed over where the safety says so."""
+        return out if self.safety is None else self.safety(x, out)
 
     def _linear(self, x: torch.Tensor) -> torch.Tensor | None:
         if self.skip is None:

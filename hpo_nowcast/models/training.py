@@ -29,6 +29,7 @@ from hpo_nowcast.errors import ConfigError
 from hpo_nowcast.metrics import nrmse
 from hpo_nowcast.models.baselines import LinearBaseline, linear_baseline
 from hpo_nowcast.models.model import Seq2Seq
+from hpo_nowcast.models.safety import fit_safety
 from hpo_nowcast.models.training_state import (
     TrainingState,
     random_states,
@@ -322,6 +323,7 @@ def fit_residual_gain(model: Seq2Seq, data: PreparedData) -> dict[str, dict[str,
     if model.skip is None:
         raise ValueError("the guard is the hybrid's (model.skip: linear)")
     windows = data.validation.with_stride(1)
+    model.safety = None  # fitted on the guarded model, after this
     model.residual_gain.fill_(1.0)
     x, y = windows.tensors()
     full = predict(model, windows).astype(np.float64)  # (N, T', K)
@@ -422,6 +424,7 @@ def train(
     model.cpu().eval()  # checkpoints, tables and exports take it on the CPU
     if model.skip is not None:
         fit_residual_gain(model, data)  # after the best weights; the paused state keeps gain 1
+        fit_safety(model, data)  # the guarded hybrid's robust switch (models/safety.py)
     seconds = clock.this_call()
     epochs = epochs_before + trainer.current_epoch
     stopped = stopper.stopping_reason != EarlyStoppingReason.NOT_STOPPED
@@ -472,6 +475,7 @@ def _nothing_left(
     model.cpu().eval()
     if model.skip is not None:
         fit_residual_gain(model, data)
+        fit_safety(model, data)
     return TrainResult(
         model=model,
         best_val_loss=paused.best_loss,

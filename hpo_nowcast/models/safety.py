@@ -1,0 +1,251 @@
+"""What keeps a model sound off its training sea: a robust map, a novelty switch, persistence.
+
+On the nearly deterministic training sea the tuned map's ridge is 0: the map leans on input
+directions that barely vary there, and sensor noise, another heading or spreading excites
+them (forecasts a thousand times the signal's size, docs/model.md). Three parts, fitted after
+training on the training and validation parts only, and carried by the model into every
+export format:
+
+- **the robust map**: least squares for inputs that carry the sensor-noise model
+  (``data.sensor_noise``). Noise of variance s^2 on a feature acts, in expectation, as a
+  ridge of N s^2 on it (Bishop 1995), so the map is a ridge on the features divided by their
+  noise; per target variable the multiple of that penalty is chosen on validation windows
+  with noise drawn from the model (seeded) and clean targets.
+- **the novelty switch**: a window's squared Mahalanobis distance to the training windows,
+  per feature, over every direction above round-off. Its threshold is :data:`NOVELTY_MARGIN`
+  times the validation windows' 99.9th percentile; from there to :data:`BLEND` times it, the
+  output moves continuously (in the log of the distance) from the model to the robust map.
+- **the persistence hand-off**: a target whose persistence beats the switched model on
+  validation is served by persistence (the last observed value).
+
+It also records what the on-board checks compare against (:mod:`hpo_nowcast.onboard.health`):
+per target the validation NRMSE of the model, the robust map and persistence, and per lead
+step the error scale of each fallback's band.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from hpo_nowcast.config import SensorNoiseConfig
+from hpo_nowcast.data.windows import PreparedData, WindowSet
+from hpo_nowcast.models.baselines import _RidgePath, persistence
+from hpo_nowcast.models.files import decode_array, encode_array
+
+_logger = logging.getLogger(__name__)
+
+VERSION = 1
+#: The novelty threshold: this many times the validation windows' 99.9th percentile.
+NOVELTY_MARGIN = 2.0
+#: The switch is complete at this many times the threshold (the blend is in log distance).
+BLEND = 4.0
+#: Multiples of the noise model's penalty the robust map chooses from, per target.
+NOISE_PATH: tuple[float, ...] = tuple(10.0 ** (e / 2) for e in range(-4, 5))
+#: The fallbacks' bands: the 95 % quantile of |error| per lead step, as 2 sigma.
+BAND_QUANTILE = 0.95
+
+
+class Safety(nn.Module):
+    """The fitted switch and hand-off, applied to a model's output (see the module's doc).
+
+    Built from its JSON ``spec`` (what the checkpoint and every export carry); its tensors are
+    not part of the model's state dict, so the spec is their one copy.
+    """
+
+    def __init__(self, spec: dict[str, Any], input_size: int, output_size: int) -> None:
+        super().__init__()
+        self.spec = spec
+        novelty = spec["novelty"]
+        self.register_buffer("mean", _tensor(novelty["mean"]), persistent=False)
+        self.register_buffer("whitening", _tensor(novelty["whitening"]), persistent=False)
+        self.threshold, self.blend = float(novelty["threshold"]), float(novelty["blend"])
+        robust = spec.get("robust_map")
+        self.robust = robust is not None
+        if self.robust:
+            weights = _tensor(robust["weights"])  # (T*D + 1, T'*K)
+            self.register_buffer("robust_weight", weights[:-1], persistent=False)
+            self.register_buffer("robust_bias", weights[-1], persistent=False)
+        handed = torch.zeros(output_size, dtype=torch.bool)
+        source = torch.zeros(output_size, dtype=torch.long)
+        for target, column in spec["persistence"]:
+            handed[target], source[target] = True, column
+        self.register_buffer("handed", handed, persistent=False)
+        self.register_buffer("source", source, persistent=False)
+        self.any_handed = bool(handed.any())
+
+    def novelty(self, x: torch.Tensor) -> torch.Tensor:
+        """(batch,) squared Mahalanobis distance per feature of (batch, T, D) windows."""
+        centred = x.flatten(1).double() - self.mean
+        return (centred @ self.whitening.T).pow(2).mean(dim=1)
+
+    def switch_weight(self, x: torch.Tensor) -> torch.Tensor:
+        """(batch,) 0 where the window looks like training, 1 where the robust map serves."""
+        ratio = torch.log(self.novelty(x) / self.threshold) / float(np.log(self.blend))
+        return ratio.clamp(0.0, 1.0)
+
+    def forward(self, x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """The served output for (batch, T, D) windows and the model's (R * batch, T', K),
+        realization-major."""
+        batch = x.shape[0]
+        steps, count = out.shape[1:]
+        out = out.view(-1, batch, steps, count)
+        if self.robust:
+            robust = (x.flatten(1).double() @ self.robust_weight + self.robust_bias).to(out.dtype)
+            weight = self.switch_weight(x).to(out.dtype)[None, :, None, None]
+            out = out + weight * (robust.view(1, batch, steps, count) - out)
+        if self.any_handed:
+            last = x[:, -1, :][:, self.source]  # (batch, K)
+            out = torch.where(self.handed, last[None, :, None, :].to(out.dtype), out)
+        return out.reshape(-1, steps, count)
+
+
+def _tensor(encoded: dict[str, Any]) -> torch.Tensor:
+    return torch.from_numpy(decode_array(encoded))
+
+
+def noise_std(data: PreparedData, noise: SensorNoiseConfig) -> np.ndarray:
+    """(D,) each input channel's sensor-noise std, in scaled units."""
+    values = np.concatenate([s.values for s in data.train.segments])
+    columns = [data.variables.index(v) for v in data.inputs]
+    spread = values[:, columns].std(axis=0)
+    physical = np.array(
+        [
+            noise.channels.get(v, noise.relative * s)
+            for v, s in zip(data.inputs, spread, strict=True)
+        ]
+    )
+    scaler = data.scaler.subset(data.inputs)
+    return physical * 2 / (scaler.maximum - scaler.minimum)
+
+
+@torch.no_grad()
+def fit_safety(model: nn.Module, data: PreparedData) -> dict[str, Any]:
+    """Fit the robust map, the novelty switch and the hand-off of ``model`` (a Seq2Seq) on
+    ``data``'s training and validation parts, for its sensor-noise model; sets
+    ``model.safety`` and returns its spec."""
+    noise = data.config.sensor_noise
+    model.safety = None
+    train, validation = data.train.with_stride(1), data.validation.with_stride(1)
+    x, y = train.tensors()
+    xv, yv = validation.tensors()
+    features, targets = _flat(x), y.reshape(len(y), -1).double().numpy()
+    truth = yv.double().numpy()
+    flat_targets = y.double().numpy().reshape(-1, y.shape[2])
+    scale = 2 * flat_targets.std(axis=0)  # 2 sigma, scaled
+    scale = np.where(scale > 0, scale, 1.0)
+
+    def nrmse(guess: np.ndarray) -> np.ndarray:  # (K,) on the validation windows
+        return (np.sqrt(np.mean(((truth - guess) / scale) ** 2, axis=1))).mean(axis=0)
+
+    path = _RidgePath(features, targets)
+    keep = path.eigenvalues > path.cut
+    whitening = path.eigenvectors[:, keep].T / np.sqrt(path.eigenvalues[keep])[:, None]
+    distance = np.mean(((_flat(xv) - path.x_mean) @ whitening.T) ** 2, axis=1)
+    p999 = float(np.quantile(distance, 0.999)) if len(distance) else 1.0
+    spec: dict[str, Any] = {
+        "version": VERSION,
+        "novelty": {
+            "mean": encode_array(path.x_mean),
+            "whitening": encode_array(whitening),
+            "threshold": NOVELTY_MARGIN * p999,
+            "blend": BLEND,
+            "validation_p999": p999,
+        },
+        "robust_map": None,
+        "persistence": [],
+        "target_scale": scale.tolist(),
+        "target_mean": flat_targets.mean(axis=0).tolist(),
+    }
+    std = noise_std(data, noise)
+    noisy = xv + torch.from_numpy(np.random.default_rng(0).normal(size=xv.shape) * std).to(xv.dtype)
+    robust_nrmse = robust_band = None
+    if not noise.off:
+        weights, multipliers = _robust_map(features, targets, _flat(noisy), truth, std, x.shape)
+        spec["robust_map"] = {"weights": encode_array(weights), "noise_multipliers": multipliers}
+        guess = (_with_intercept(_flat(noisy)) @ weights).reshape(truth.shape)
+        robust_nrmse, robust_band = nrmse(guess), _band(truth - guess)
+    model.safety = Safety(spec, x.shape[2], y.shape[2])
+    served = _predict(model, validation)
+    model_nrmse = nrmse(served)
+    held = persistence(xv, data.inputs, data.targets, yv.shape[1])
+    persistence_nrmse = persistence_band = None
+    if held is not None:
+        persistence_nrmse, persistence_band = nrmse(held), _band(truth - held)
+        spec["persistence"] = [
+            [k, data.inputs.index(target)]
+            for k, target in enumerate(data.targets)
+            if persistence_nrmse[k] < model_nrmse[k]
+        ]
+        if spec["persistence"]:
+            model.safety = Safety(spec, x.shape[2], y.shape[2])
+            model_nrmse = nrmse(_predict(model, validation))
+    spec["validation_nrmse"] = {
+        "model": model_nrmse.tolist(),
+        "robust_map": None if robust_nrmse is None else robust_nrmse.tolist(),
+        "persistence": None if persistence_nrmse is None else persistence_nrmse.tolist(),
+    }
+    spec["bands"] = {
+        "robust_map": None if robust_band is None else encode_array(robust_band),
+        "persistence": None if persistence_band is None else encode_array(persistence_band),
+    }
+    if spec["persistence"]:
+        names = ", ".join(data.targets[k] for k, _ in spec["persistence"])
+        _logger.info("persistence beats the model on validation for %s: handed over", names)
+    return spec
+
+
+def _robust_map(
+    features: np.ndarray,
+    targets: np.ndarray,
+    noisy_validation: np.ndarray,
+    truth: np.ndarray,
+    std: np.ndarray,
+    shape: tuple[int, ...],
+) -> tuple[np.ndarray, list[float]]:
+    """(T*D + 1, T'*K) weights of the least squares map for noisy inputs, intercept last, and
+    each target's multiple of the noise penalty (chosen on the noisy validation windows)."""
+    per_feature = np.tile(std, shape[1])  # flattened (step, channel) order
+    per_feature = np.where(per_feature > 0, per_feature, per_feature.max(initial=1.0) * 1e-6)
+    path = _RidgePath(features / per_feature, targets)
+    errors = path.validation_mse(noisy_validation / per_feature, truth, NOISE_PATH)
+    chosen = np.array(NOISE_PATH)[np.argmin(errors, axis=0)]
+    steps, count = truth.shape[1:]
+    weights = np.empty((features.shape[1] + 1, steps * count))
+    for multiple in np.unique(chosen):
+        columns = np.flatnonzero(np.tile(chosen == multiple, steps))
+        weights[:, columns] = path.weights(multiple)[:, columns]
+    weights[:-1] /= per_feature[:, None]  # back to the unscaled features; the intercept stays
+    return weights, chosen.tolist()
+
+
+def _band(error: np.ndarray) -> np.ndarray:
+    """(T', K) half the 95 % quantile of |error| per lead step: a band of +- 2 of it."""
+    if not len(error):
+        return np.zeros(error.shape[1:])
+    return np.quantile(np.abs(error), BAND_QUANTILE, axis=0) / 2
+
+
+def _flat(x: torch.Tensor) -> np.ndarray:
+    return x.reshape(len(x), -1).double().numpy()
+
+
+def _with_intercept(flat: np.ndarray) -> np.ndarray:
+    return np.hstack([flat, np.ones((len(flat), 1))])
+
+
+def _predict(model: nn.Module, windows: WindowSet) -> np.ndarray:
+    """(N, T', K) deterministic outputs of ``model`` (dropout off), float64."""
+    was_training, was_mc = model.training, model.mc_dropout
+    model.eval()
+    model.mc_dropout = False
+    try:
+        out = [model(x).double().numpy() for x, _ in windows.loader(4096, shuffle=False)]
+    finally:
+        model.train(was_training)
+        model.mc_dropout = was_mc
+    return np.concatenate(out)
