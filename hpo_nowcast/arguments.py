@@ -365,6 +365,11 @@ def _experiment_commands(command, p: SimpleNamespace) -> None:
         ("--study", "or a study: its final (refit) model"),
         ("--config", "YAML whose data section names the other records", {"required": True}),
         ("--out", "CSV of the table"),
+        (
+            "--no-on-board",
+            "leave out the 'on board' column (every run streamed through the Nowcaster)",
+            {"action": "store_true"},
+        ),
     )
 
 

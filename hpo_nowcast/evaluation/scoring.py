@@ -34,6 +34,7 @@ class ScoreResult:
     windows: int
     runs: tuple[str, ...]
     linear: str  # the linear map's ridge(s)
+    records: list = dataclasses.field(default_factory=list)  # the runs scored, model rate
 
 
 def score_model(model_path: str | Path, records: DataConfig) -> ScoreResult:
@@ -96,7 +97,7 @@ def score_model(model_path: str | Path, records: DataConfig) -> ScoreResult:
     table.loc["mean"] = table.mean(axis=0)
     if guesses["linear (these records)"] is None:
         table = table.drop(columns="linear (these records)")
-    return ScoreResult(table, len(windows), tuple(r.name for r in runs), linear.describe())
+    return ScoreResult(table, len(windows), tuple(r.name for r in runs), linear.describe(), runs)
 
 
 def _linear_of_these_records(runs: list, windows_of, ridge: float | str) -> np.ndarray | None:

@@ -77,6 +77,7 @@ def export_metadata(checkpoint: Checkpoint, provenance: dict[str, Any]) -> dict[
             "masks": {name: shape[1] for name, shape in model.mask_shapes(1).items()},
         },
         "calibration": checkpoint.calibration,
+        "safety": None if model.safety is None else model.safety.spec,
         "provenance": provenance,
     }
 

@@ -44,6 +44,7 @@ from hpo_nowcast.data.scaling import MinMaxScaler
 from hpo_nowcast.errors import NowcastError
 from hpo_nowcast.evaluation.band import AdaptiveBand
 from hpo_nowcast.onboard.formats import ExportedModel
+from hpo_nowcast.onboard.health import MODEL, Health
 from hpo_nowcast.onboard.runtime import load_model
 
 _logger = logging.getLogger(__name__)
@@ -73,6 +74,10 @@ class Forecast:
     std: np.ndarray  # (T', K), calibrated where the model has a calibration
     targets: tuple[str, ...]
     issued_s: float | None = None  # the latest raw sample's stamp when it was made
+    # per target, the predictor that served it (onboard/health.py) and why ("" for the model)
+    served_by: tuple[str, ...] = ()
+    reasons: tuple[str, ...] = ()
+    novelty: float = 0.0  # the window's novelty over its threshold (above 1: novel)
 
     @property
     def horizon_s(self) -> float:
@@ -112,6 +117,9 @@ class Nowcaster:
         samples: int | None = None,
         seed: int = 0,
         adapt: bool = True,
+        checks: bool = True,
+        online: bool = True,
+        deterministic_mean: bool = False,
     ) -> None:
         meta = model.metadata
         data = meta["data"]
@@ -146,6 +154,21 @@ class Nowcaster:
             raise NowcastError("samples: at least 2 Monte Carlo realizations")
         self._keep = 1.0 - float(mc["dropout"])
         self._rng = np.random.default_rng(seed)
+        # the mean: of the realizations, or the deterministic forecast (one more realization
+        # with masks of ones), which is what ``score`` compares with the offline model
+        self.deterministic_mean = deterministic_mean
+        safety = meta.get("safety")
+        self.health: Health | None = None
+        if checks and safety is not None:
+            self.health = Health(
+                safety,
+                self.inputs,
+                self.targets,
+                self.encoder_steps,
+                self.decoder_steps,
+                self.model_rate_hz,
+                online=online,
+            )
         self.gaps: list[Gap] = []
         self._clock: float | None = None  # the last finite stamp pushed
         self._last_time: float | None = None  # the last kept sample's stamp; None after a drop
@@ -165,9 +188,13 @@ class Nowcaster:
         seed: int = 0,
         threads: int | None = None,
         adapt: bool = True,
+        checks: bool = True,
+        online: bool = True,
+        deterministic_mean: bool = False,
     ) -> Nowcaster:
         """A nowcaster for the model file at ``path`` and a stream at ``rate_hz``."""
-        return cls(load_model(path, threads), rate_hz, samples, seed, adapt)
+        model = load_model(path, threads)
+        return cls(model, rate_hz, samples, seed, adapt, checks, online, deterministic_mean)
 
     def _reset(self, time_s: float | None) -> None:
         self._resampler = CausalResampler(self.rate_hz, self.model_rate_hz, len(self.inputs))
@@ -177,6 +204,8 @@ class Nowcaster:
         self._emitted = 0  # model-rate samples of this segment
         # forecasts of this segment still within their horizon, newest last: (mean, std)
         self._pending: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.decoder_steps)
+        if getattr(self, "health", None) is not None:
+            self.health.reset_stream()
 
     def push(self, values: np.ndarray, times_s: np.ndarray | None = None) -> list[Forecast]:
         """Feed samples ``(n, inputs)`` in physical units (columns in ``self.inputs`` order)
@@ -287,6 +316,8 @@ class Nowcaster:
             issued = self._resampler.completed_by(self._emitted) - first
             self._emitted += 1
             self._verify(row)
+            if self.health is not None and self.verifies:
+                self.health.verify(self._targets_scaler.transform(row[self._truth_columns]))
             self._window.append(self._inputs_scaler.transform(row))
             if len(self._window) == self.encoder_steps:
                 forecast = self.forecast(float(time_s), float(times_s[issued]))
@@ -347,14 +378,31 @@ class Nowcaster:
             raise NowcastError(
                 f"the window holds {len(self._window)} of {self.encoder_steps} samples"
             )
-        x = np.stack(self._window)[None].astype(np.float32)
+        window = np.stack(self._window)
+        x = window[None].astype(np.float32)
         masks = {
             name: (self._rng.random((self.samples, size)) < self._keep).astype(np.float32)
             / np.float32(self._keep)
             for name, size in self.model.mask_sizes.items()
         }
+        if self.deterministic_mean:  # a first realization with every unit kept
+            masks = {
+                n: np.vstack([np.ones((1, m.shape[1]), np.float32), m]) for n, m in masks.items()
+            }
         draws = self.model.run(x, masks)  # (S, T', K) scaled
-        mean = self._targets_scaler.inverse(draws.mean(axis=0))
-        std = draws.std(axis=0) * self._half_range * self._std_factor * self.band_factor
+        if self.deterministic_mean:
+            centre, draws = draws[0], draws[1:]
+        else:
+            centre = draws.mean(axis=0)
+        spread = draws.std(axis=0) * self._std_factor * self.band_factor
+        count = len(self.targets)
+        served_by, reasons, novelty = (MODEL,) * count, ("",) * count, 0.0
+        if self.health is not None:
+            centre, spread, verdict = self.health.serve(window, centre, spread)
+            served_by, reasons, novelty = verdict.served_by, verdict.reasons, verdict.novelty
+        mean = self._targets_scaler.inverse(centre)
+        std = spread * self._half_range
         times = time_s + (np.arange(self.decoder_steps) + 1) / self.model_rate_hz
-        return Forecast(time_s, times, mean, std, self.targets, issued_s)
+        return Forecast(
+            time_s, times, mean, std, self.targets, issued_s, served_by, reasons, novelty
+        )

@@ -123,6 +123,52 @@ def replay_record(
     return Replay(record, nowcaster, forecasts, time.perf_counter() - started)
 
 
+@dataclass
+class OnBoardScore:
+    """The on-board path's NRMSE per target over records, and what served it."""
+
+    nrmse: np.ndarray  # (K,)
+    forecasts: int
+    alarms: int  # forecasts with a fallback on some target (a hand-off is not one)
+    served: dict[str, dict[str, int]]  # target -> predictor -> forecasts it served
+
+
+def score_on_board(
+    model: str | Path,
+    runs: list[tuple[np.ndarray, tuple[str, ...]]],
+    online: bool = True,
+    samples: int = 2,
+) -> OnBoardScore:
+    """Each run (model-rate values and their variables) streamed in time order through a
+    :class:`Nowcaster` of ``model`` (checks, fallbacks, adaptation) at the model's rate, its
+    served forecast scored on every window that :func:`evaluation.scoring.score_model`
+    scores. The mean is the deterministic forecast, as the offline ``model`` column's; one
+    health state runs through all runs (a run boundary is a gap)."""
+    from hpo_nowcast.metrics import nrmse
+
+    nowcaster = Nowcaster.load(
+        model, samples=samples, threads=1, deterministic_mean=True, online=online
+    )
+    steps, ahead = nowcaster.encoder_steps, nowcaster.decoder_steps
+    truths, guesses, alarms = [], [], 0
+    served: dict[str, dict[str, int]] = {t: {} for t in nowcaster.targets}
+    clock = 0.0
+    for values, variables in runs:
+        columns = [variables.index(v) for v in nowcaster.inputs]
+        targets = values[:, [variables.index(v) for v in nowcaster.targets]]
+        times = clock + np.arange(len(values)) / nowcaster.model_rate_hz
+        clock = times[-1] + 10.0  # the next run comes after a gap
+        forecasts = nowcaster.push(values[:, columns], times)
+        count = len(values) - steps - ahead + 1
+        for i, forecast in enumerate(forecasts[:count]):
+            guesses.append(forecast.mean)
+            truths.append(targets[i + steps : i + steps + ahead])
+            alarms += any(r and r != "hand-off" for r in forecast.reasons)
+            for target, name in zip(nowcaster.targets, forecast.served_by, strict=True):
+                served[target][name] = served[target].get(name, 0) + 1
+    return OnBoardScore(nrmse(np.stack(truths), np.stack(guesses)), len(guesses), alarms, served)
+
+
 def forecast_frame(forecasts: list[Forecast], targets: tuple[str, ...]) -> pd.DataFrame:
     """One row per forecast and step: when it was issued, its origin, the step's time, and
     per target the mean and the band's lower and upper edges."""
@@ -138,7 +184,26 @@ def forecast_frame(forecasts: list[Forecast], targets: tuple[str, ...]) -> pd.Da
             columns[f"{variable}_{name}"] = np.concatenate(
                 [getattr(f, name)[:, k] for f in forecasts]
             )
+        if forecasts[0].served_by:  # which predictor served it, and why (onboard/health.py)
+            columns[f"{variable}_served_by"] = np.repeat([f.served_by[k] for f in forecasts], steps)
+            columns[f"{variable}_reason"] = np.repeat([f.reasons[k] for f in forecasts], steps)
     return pd.DataFrame(columns)
+
+
+def served_counts(forecasts: list[Forecast], targets: tuple[str, ...]) -> str | None:
+    """Per target, the forecasts each predictor served and why, in words; None where the
+    model served every forecast of every target."""
+    lines = []
+    for k, target in enumerate(targets):
+        counts: dict[str, int] = {}
+        for forecast in forecasts:
+            if forecast.served_by and forecast.served_by[k] != "model":
+                key = f"{forecast.served_by[k]} ({forecast.reasons[k]})"
+                counts[key] = counts.get(key, 0) + 1
+        if counts:
+            parts = ", ".join(f"{name} {n}" for name, n in sorted(counts.items()))
+            lines.append(f"  {target}: {parts} of {len(forecasts)}")
+    return "\n".join(lines) or None
 
 
 def plot_replay(replay: Replay, path: Path, step: int) -> Path:
