@@ -248,6 +248,63 @@ def measure_guard(
     return frame
 
 
+def measure_checks(
+    checkpoint: Checkpoint, label: str, samples: int, repeats: int, rounds: int, folder: Path
+) -> pd.DataFrame:
+    """One step of the Nowcaster on a real stream (a fresh paper sea, seed 1, run 1, at the
+    model's rate): a sample pushed, the forecast it completes, in .onnx. ``today``: the model
+    without its safety and the Nowcaster without checks, as before the safety existed;
+    ``checks``: the model with its switch and hand-off, the Nowcaster with its novelty and
+    realized-error checks, fallbacks and the on-line map (and ``checks, no on-line map``)."""
+    from hpo_nowcast.data.records import surrogate_records
+
+    if checkpoint.model.safety is None:
+        raise SystemExit(f"{label}: has no safety (trained before models/safety.py)")
+    spec = checkpoint.model.safety.spec
+    extra = {**checkpoint.extra, "mc_samples": samples}
+    paths = {}
+    for name, safety in (("today", None), ("checks", spec)):
+        checkpoint.model.set_safety(safety)
+        variant = Checkpoint(checkpoint.model, checkpoint.config, checkpoint.data, extra)
+        paths[name] = export_model(variant, folder / f"{name}.onnx")
+    checkpoint.model.set_safety(spec)
+    variants = {
+        "today": (paths["today"], {"checks": False}),
+        "checks": (paths["checks"], {"checks": True, "online": True}),
+        "checks, no on-line map": (paths["checks"], {"checks": True, "online": False}),
+    }
+    data = checkpoint.data
+    run = surrogate_records(1, float(data["rate_hz"]))[0]
+    values = run.values[:, [run.variables.index(v) for v in data["inputs"]]]
+    nowcasters, positions = {}, {}
+    for name, (path, options) in variants.items():
+        nowcaster = Nowcaster(load_model(path, threads=1), samples=samples, **options)
+        nowcaster.push(values[:400])  # past the first window and the first verified forecasts
+        nowcasters[name], positions[name] = nowcaster, 400
+    times: dict[str, list[float]] = {name: [] for name in nowcasters}
+    for _ in range(rounds):  # interleaved: the machine's noise falls on every variant alike
+        for name, nowcaster in nowcasters.items():
+            for _ in range(repeats):
+                row = values[positions[name] % len(values)]
+                positions[name] += 1
+                started = time.perf_counter()
+                nowcaster.push(row)
+                times[name].append(1000 * (time.perf_counter() - started))
+    reference = np.array(times["today"])
+    rows = [
+        {
+            "model": label,
+            "nowcaster": name,
+            "median_ms": float(np.median(ms)),
+            "p99_ms": float(np.percentile(ms, 99)),
+            "p99_to_today": float(np.percentile(ms, 99) / np.percentile(reference, 99)),
+            "steps": len(ms),
+        }
+        for name, ms in times.items()
+    ]
+    return pd.DataFrame(rows)
+
+
 COLD_START = """
 import sys, time
 started = time.perf_counter()
@@ -315,6 +372,11 @@ def main() -> None:
         help="with --model: also untrained GRU hybrids of these shapes, LAYERSxUNITS (1x34)",
     )
     parser.add_argument("--rounds", type=int, default=5, help="--model: interleaved rounds")
+    parser.add_argument(
+        "--checks",
+        action="store_true",
+        help="with --model: one Nowcaster step with its on-board checks against today's",
+    )
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
     for noisy in ("torch.onnx", "torch.export", "torch._export", "onnxscript"):
@@ -325,6 +387,19 @@ def main() -> None:
         from hpo_nowcast.models.checkpoint import load_checkpoint
 
         models = {Path(m).name: load_checkpoint(m) for m in args.model}
+        if args.checks:
+            frame = pd.concat(
+                [
+                    measure_checks(c, label, args.samples, args.repeats, args.rounds, folder)
+                    for label, c in models.items()
+                ],
+                ignore_index=True,
+            )
+            results = Path(args.results)
+            results.mkdir(parents=True, exist_ok=True)
+            frame.to_csv(results / "nowcast-latency-checks.csv", index=False, float_format="%.4g")
+            print(frame.to_markdown(index=False, floatfmt=".3f"))
+            return
         models.update({f"untrained {a}": hybrid_of(a) for a in args.architecture})
         frames = []
         for label, checkpoint in models.items():
