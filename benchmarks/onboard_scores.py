@@ -2,7 +2,8 @@
 
 For each condition, ``hpo-nowcast score``'s table on the fresh sea (seed 1) of that condition:
 the exported model (its switch and hand-off included), the ``on board`` path (every run
-streamed in time order through the Nowcaster: checks, fallbacks, the on-line map), the
+streamed in time order through the Nowcaster of its ``.onnx`` export on one thread: checks,
+fallbacks, the on-line map), the
 clean-tuned map and persistence; and the share of forecasts on which a fallback served some
 target. A variable *moves* on a sea where its standard deviation there is at least 1 % of
 the training sea's; the summary's worst ratio is over those.
@@ -20,11 +21,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
+import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from robust_map import versions  # noqa: E402
@@ -33,6 +38,7 @@ from hpo_nowcast.config import DataConfig  # noqa: E402
 from hpo_nowcast.data.conditions import packaged_conditions  # noqa: E402
 from hpo_nowcast.evaluation.scoring import score_model  # noqa: E402
 from hpo_nowcast.models.checkpoint import load_checkpoint  # noqa: E402
+from hpo_nowcast.onboard.export import export_model  # noqa: E402
 from hpo_nowcast.onboard.replay import score_on_board  # noqa: E402
 from hpo_nowcast.tables import markdown_table  # noqa: E402
 
@@ -47,8 +53,15 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/onboard")
     args = parser.parse_args()
+    warnings.filterwarnings("ignore")
+    for noisy in ("torch.onnx", "torch.export", "onnxscript", "hpo_nowcast.onboard.nowcaster"):
+        logging.getLogger(noisy).setLevel(logging.ERROR)
+    torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     checkpoint = load_checkpoint(args.model)
+    # the on-board path runs the model as a ship's computer would: its .onnx export, one thread
+    streamed = Path(tempfile.mkdtemp()) / "model.onnx"
+    export_model(checkpoint, streamed)
     scaler = checkpoint.scaler.subset(tuple(checkpoint.data["targets"]))
     # each target's training spread: the model's safety records it (2 sigma, scaled)
     scale = np.asarray(checkpoint.model.safety.spec["target_scale"]) / 2
@@ -66,7 +79,7 @@ def main() -> None:
             named = None if condition == "paper" else condition
             records = DataConfig(surrogate_seed=args.seed, condition=named)
             result = score_model(args.model, records)
-            board = score_on_board(args.model, [(r.values, r.variables) for r in result.records])
+            board = score_on_board(streamed, [(r.values, r.variables) for r in result.records])
             table = result.table
             table.insert(1, "on board", [*board.nrmse, float(np.nanmean(board.nrmse))])
             sigma = {

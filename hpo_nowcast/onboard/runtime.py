@@ -33,6 +33,10 @@ def load_model(path: str | Path, threads: int | None = None) -> ExportedModel:
         return _load_onnx(path, threads)
     from hpo_nowcast.onboard import export  # torch
 
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
     return export.load_checkpoint_model(path) if kind == "ckpt" else export.load_program(path)
 
 
