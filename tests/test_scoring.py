@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from helpers import write_records_config, write_runs
 
@@ -34,7 +35,13 @@ def test_a_model_is_scored_on_every_window_of_other_records(tmp_path, capsys):
     csv = tmp_path / "score.csv"
     arguments = ["--model", str(out / "model.safetensors"), "--config", str(records)]
     assert main(["score", *arguments, "--out", str(csv)]) == 0
-    assert "every one scored" in capsys.readouterr().out and csv.is_file()
+    printed = capsys.readouterr().out
+    assert "every one scored" in printed and csv.is_file()
+    assert "on board: each run streamed in time order through the Nowcaster" in printed
+    table = pd.read_csv(csv, index_col=0)
+    assert list(table.columns) == ["model", "on board", "linear", "persistence"]
+    # a plain model has no safety: the Nowcaster serves its deterministic forecast, as offline
+    np.testing.assert_allclose(table["on board"], table["model"], rtol=1e-4)
     assert main(["score", "--config", str(records)]) == 2
     assert "--model PATH or --study NAME" in capsys.readouterr().err
 
