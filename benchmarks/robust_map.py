@@ -82,10 +82,10 @@ def main() -> None:
     weights, _ = _robust_map(
         x.reshape(len(x), -1).double().numpy(),
         y.reshape(len(y), -1).double().numpy(),
-        noisy.reshape(len(xv), -1),
-        yv.double().numpy(),
-        std,
-        tuple(x.shape),
+        noisy_validation=noisy.reshape(len(xv), -1),
+        truth=yv.double().numpy(),
+        std=std,
+        shape=tuple(x.shape),
     )
 
     def robust(window: torch.Tensor) -> np.ndarray:

@@ -284,7 +284,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 def cmd_score(args: argparse.Namespace) -> int:
     """Score a saved model on other records, next to the baselines fitted as it was."""
-    from hpo_nowcast.evaluation.scoring import score_model
+    from hpo_nowcast.onboard.replay import score_with_on_board
 
     if (args.model is None) == (args.study is None):
         raise NowcastError("score: give --model PATH or --study NAME (its final model)")
@@ -297,35 +297,8 @@ def cmd_score(args: argparse.Namespace) -> int:
         model, taken = model_source(study, trial, None)
         print(f"scoring trial {trial.number}: {taken}")
     records = _config(args.config).data
-    result = score_model(model, records)
-    on_board = None
-    if not args.no_on_board:
-        import numpy as np
-
-        from hpo_nowcast.onboard.replay import score_on_board
-
-        on_board = score_on_board(model, [(r.values, r.variables) for r in result.records])
-        result.table.insert(1, "on board", [*on_board.nrmse, float(np.nanmean(on_board.nrmse))])
-    print(
-        f"{len(result.runs)} runs ({', '.join(result.runs)}), "
-        f"{result.windows} windows, every one scored; NRMSE, dropout off:"
-    )
-    print(markdown_table(result.table, ".4f"))
-    if on_board is not None:
-        share = on_board.alarms / max(on_board.forecasts, 1)
-        print(
-            "on board: each run streamed in time order through the Nowcaster (checks, "
-            f"fallbacks, the on-line map); a fallback served some variable in "
-            f"{on_board.alarms} of {on_board.forecasts} forecasts ({100 * share:.2f} %)"
-        )
-        for target, counts in on_board.served.items():
-            others = {n: c for n, c in counts.items() if n != "model"}
-            if others:
-                words = ", ".join(f"{n} {c}" for n, c in sorted(others.items()))
-                print(f"  {target}: {words} of {on_board.forecasts}")
-    print(f"linear: the linear map fitted on the model's own training data, {result.linear}")
-    if "linear (these records)" in result.table:
-        print("linear (these records): each run by a linear map fitted on the others")
+    result, on_board = score_with_on_board(model, records, on_board=not args.no_on_board)
+    print(result.describe() + ("" if on_board is None else "\n" + on_board.describe()))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         result.table.to_csv(args.out, float_format="%.6g")
@@ -371,13 +344,7 @@ def cmd_nowcast(args: argparse.Namespace) -> int:
     """Replay a record through an exported model, as a live stream; write the forecasts."""
     from tqdm import tqdm
 
-    from hpo_nowcast.onboard.replay import (
-        ReplayOptions,
-        forecast_frame,
-        plot_replay,
-        replay_record,
-        served_counts,
-    )
+    from hpo_nowcast.onboard.replay import ReplayOptions, forecast_frame, plot_replay, replay_record
 
     for existing in filter(None, (args.out, args.plot)):
         if Path(existing).exists() and not args.overwrite:
@@ -402,14 +369,8 @@ def cmd_nowcast(args: argparse.Namespace) -> int:
     )
     if replay.coverage():
         print(f"band coverage over the replay (% of truths inside +-2 sigma): {replay.coverage()}")
-    served = served_counts(forecasts, replay.nowcaster.targets)
-    if served:
-        alarms = sum(any(r and r != "hand-off" for r in f.reasons) for f in forecasts)
-        print(
-            f"on-board checks: a fallback served some target in {alarms} of {len(forecasts)} "
-            f"forecasts ({100 * alarms / len(forecasts):.2f} %); per target, what else served "
-            "(columns <target>_served_by and <target>_reason):\n" + served
-        )
+    if replay.fallbacks():
+        print(replay.fallbacks())
     if args.plot:
         print(f"plot: {plot_replay(replay, Path(args.plot), args.plot_step)}")
     return 0

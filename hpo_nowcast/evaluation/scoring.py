@@ -36,6 +36,20 @@ class ScoreResult:
     linear: str  # the linear map's ridge(s)
     records: list = dataclasses.field(default_factory=list)  # the runs scored, model rate
 
+    def describe(self) -> str:
+        """The table and what its columns are, in words (what ``score`` prints)."""
+        from hpo_nowcast.tables import markdown_table
+
+        lines = [
+            f"{len(self.runs)} runs ({', '.join(self.runs)}), {self.windows} windows, every one "
+            "scored; NRMSE, dropout off:",
+            markdown_table(self.table, ".4f"),
+            f"linear: the linear map fitted on the model's own training data, {self.linear}",
+        ]
+        if "linear (these records)" in self.table:
+            lines.append("linear (these records): each run by a linear map fitted on the others")
+        return "\n".join(lines)
+
 
 def score_model(model_path: str | Path, records: DataConfig) -> ScoreResult:
     """Score the checkpoint at ``model_path`` on every window of the runs ``records`` names.

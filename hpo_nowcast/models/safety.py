@@ -165,14 +165,16 @@ def fit_safety(model: nn.Module, data: PreparedData) -> dict[str, Any]:
     noisy = xv + torch.from_numpy(np.random.default_rng(0).normal(size=xv.shape) * std).to(xv.dtype)
     robust_nrmse = robust_band = None
     if not noise.off:
-        weights, multipliers = _robust_map(features, targets, _flat(noisy), truth, std, x.shape)
+        weights, multipliers = _robust_map(
+            features, targets, noisy_validation=_flat(noisy), truth=truth, std=std, shape=x.shape
+        )
         spec["robust_map"] = {"weights": encode_array(weights), "noise_multipliers": multipliers}
         guess = (_with_intercept(_flat(noisy)) @ weights).reshape(truth.shape)
         robust_nrmse, robust_band = nrmse(guess), _band(truth - guess)
     model.safety = Safety(spec, x.shape[2], y.shape[2])
     served = _predict(model, validation)
     model_nrmse = nrmse(served)
-    held = persistence(xv, data.inputs, data.targets, yv.shape[1])
+    held = persistence(xv, data.inputs, data.targets, decoder_steps=yv.shape[1])
     persistence_nrmse = persistence_band = None
     if held is not None:
         persistence_nrmse, persistence_band = nrmse(held), _band(truth - held)

@@ -67,6 +67,19 @@ class Replay:
             "anti-aliasing filter's delay; forecast times are true times)",
         ]
 
+    def fallbacks(self) -> str | None:
+        """What served the forecasts other than the model (the on-board checks), in words;
+        None where the model served every target of every forecast."""
+        served = served_counts(self.forecasts, self.nowcaster.targets)
+        if served is None:
+            return None
+        alarms = sum(any(r and r != "hand-off" for r in f.reasons) for f in self.forecasts)
+        return (
+            f"on-board checks: a fallback served some target in {alarms} of "
+            f"{len(self.forecasts)} forecasts ({100 * alarms / len(self.forecasts):.2f} %); per "
+            "target, what else served (columns <target>_served_by and <target>_reason):\n" + served
+        )
+
     def coverage(self) -> str | None:
         """The band's coverage over the replay per target, where the stream verified it."""
         if not self.nowcaster.verifies:
@@ -132,6 +145,25 @@ class OnBoardScore:
     alarms: int  # forecasts with a fallback on some target (a hand-off is not one)
     served: dict[str, dict[str, int]]  # target -> predictor -> forecasts it served
 
+    def column(self) -> list[float]:
+        """The ``on board`` column of ``score``'s table: per target, then the mean."""
+        return [*self.nrmse, float(np.nanmean(self.nrmse))]
+
+    def describe(self) -> str:
+        """What the column is, and what served other than the model, in words."""
+        share = self.alarms / max(self.forecasts, 1)
+        lines = [
+            "on board: each run streamed in time order through the Nowcaster (checks, "
+            f"fallbacks, the on-line map); a fallback served some variable in {self.alarms} "
+            f"of {self.forecasts} forecasts ({100 * share:.2f} %)"
+        ]
+        for target, counts in self.served.items():
+            others = {n: c for n, c in counts.items() if n != "model"}
+            if others:
+                words = ", ".join(f"{n} {c}" for n, c in sorted(others.items()))
+                lines.append(f"  {target}: {words} of {self.forecasts}")
+        return "\n".join(lines)
+
 
 def score_on_board(
     model: str | Path,
@@ -167,6 +199,19 @@ def score_on_board(
             for target, name in zip(nowcaster.targets, forecast.served_by, strict=True):
                 served[target][name] = served[target].get(name, 0) + 1
     return OnBoardScore(nrmse(np.stack(truths), np.stack(guesses)), len(guesses), alarms, served)
+
+
+def score_with_on_board(model: str | Path, records, on_board: bool = True) -> tuple:
+    """``score``'s table (:func:`evaluation.scoring.score_model`) with, unless ``on_board`` is
+    False, its ``on board`` column (:func:`score_on_board`) second; and the on-board score."""
+    from hpo_nowcast.evaluation.scoring import score_model
+
+    result = score_model(model, records)
+    if not on_board:
+        return result, None
+    board = score_on_board(model, [(r.values, r.variables) for r in result.records])
+    result.table.insert(1, "on board", board.column())
+    return result, board
 
 
 def forecast_frame(forecasts: list[Forecast], targets: tuple[str, ...]) -> pd.DataFrame:
