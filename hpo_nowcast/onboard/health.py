@@ -173,11 +173,6 @@ class Health:
             maxlen=decoder_steps
         )
         self.alarms = 0  # forecasts with a fallback on any target
-        self.forecasts = 0
-
-    @property
-    def has_fallback(self) -> bool:
-        return bool(self.fallbacks)
 
     def novelty(self, window: np.ndarray) -> float:
         """The window's (T, D scaled) novelty over the threshold, from the float32 window the
@@ -243,7 +238,6 @@ class Health:
                 old_std = model_std[:, k] if old == MODEL else self._band[old][:, k]
                 mean[:, k] = (1 - weight) * forecasts[old][:, k] + weight * mean[:, k]
                 std[:, k] = (1 - weight) * old_std + weight * std[:, k]
-        self.forecasts += 1
         if any(r and r != "hand-off" for r in reasons):
             self.alarms += 1
         verdict = Verdict(tuple(self._serving), tuple(reasons), novelty)

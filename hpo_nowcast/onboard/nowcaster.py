@@ -204,7 +204,7 @@ class Nowcaster:
         self._emitted = 0  # model-rate samples of this segment
         # forecasts of this segment still within their horizon, newest last: (mean, std)
         self._pending: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.decoder_steps)
-        if getattr(self, "health", None) is not None:
+        if self.health is not None:  # set before the first reset
             self.health.reset_stream()
 
     def push(self, values: np.ndarray, times_s: np.ndarray | None = None) -> list[Forecast]:
