@@ -246,6 +246,9 @@ class TrainingConfig:
     seed: int = 0
     threads: int | None = None  # torch intra-op threads; None keeps torch's default
     accelerator: Accelerator = "cpu"  # where to train and sample (cpu, gpu, auto)
+    #: put data.sensor_noise on the training windows' inputs (fresh draws every batch; the
+    #: targets stay clean), so that the network learns from what a ship's sensors give
+    input_noise: bool = False
 
     def __post_init__(self) -> None:
         for key in ("batch_size", "max_epochs", "patience"):
@@ -287,14 +290,16 @@ class RunConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready form (tuples become lists); :func:`config_from_dict` reverses it.
-        The paper's condition (``data.condition`` unset) and the default sensor noise are left
-        out, so that every config, checkpoint and study fingerprint from before they existed
-        reads the same."""
+        The paper's condition (``data.condition`` unset), the default sensor noise and clean
+        training inputs are left out, so that every config, checkpoint and study fingerprint
+        from before they existed reads the same."""
         plain = _plain(dataclasses.asdict(self))
         if plain["data"]["condition"] is None:
             del plain["data"]["condition"]
         if self.data.sensor_noise == SensorNoiseConfig():
             del plain["data"]["sensor_noise"]
+        if not self.training.input_noise:
+            del plain["training"]["input_noise"]
         return plain
 
 

@@ -105,14 +105,17 @@ def test_training_the_hybrid_trains_the_plain_model_next_to_it(tmp_path, monkeyp
     assert load_checkpoint(run.checkpoint).config.model.skip == "linear"
 
 
-@pytest.mark.parametrize("skip", ["none", "linear"])
-def test_a_resumed_training_is_the_one_run_for_the_hybrid_too(runs, tiny_config, tmp_path, skip):
-    """2 + 2 epochs, through a saved training state, give the weights of 4 in one call; a
-    resumed frozen hybrid keeps its linear part frozen (it once trained it)."""
+@pytest.mark.parametrize(("skip", "noise"), [("none", False), ("linear", False), ("linear", True)])
+def test_a_resumed_training_is_the_one_run_for_the_hybrid_too(
+    runs, tiny_config, tmp_path, skip, noise
+):
+    """2 + 2 epochs, through a saved training state, give the weights of 4 in one call (noisy
+    training inputs too: their draws resume); a resumed frozen hybrid keeps its linear part
+    frozen (it once trained it)."""
     from hpo_nowcast.models.training_state import load_training_state, save_training_state
 
     config = tiny_config.replace("model", skip=skip).replace(
-        "training", max_epochs=4, patience=10, learning_rate=0.02
+        "training", max_epochs=4, patience=10, learning_rate=0.02, input_noise=noise
     )
     data = prepare_data(config.data, runs)
     one_run = train(config, data, progress=False)
@@ -195,3 +198,25 @@ def test_a_guarded_hybrid_keeps_its_guard_in_its_checkpoint(runs, hybrid_config,
     fresh = build_model(hybrid_config.model, data)
     fresh.load_state_dict(weights)
     assert torch.equal(fresh.residual_gain, torch.ones_like(fresh.residual_gain))
+
+
+def test_noisy_training_inputs_change_the_network_not_its_targets(runs, hybrid_config):
+    """training.input_noise trains on inputs with data.sensor_noise drawn afresh every batch
+    (another network than clean inputs train); it is off by default and then left out of the
+    config's dict, so every fingerprint from before it reads the same."""
+    from hpo_nowcast.config import SensorNoiseConfig
+
+    config = hybrid_config.replace("training", max_epochs=2)
+    assert "input_noise" not in config.to_dict()["training"]
+    noisy = config.replace("training", input_noise=True)
+    assert noisy.to_dict()["training"]["input_noise"] is True
+    data = prepare_data(config.data, runs)
+    clean = train(config, data, progress=False).model.state_dict()
+    trained = train(noisy, data, progress=False).model.state_dict()
+    assert not all(torch.equal(clean[n], trained[n]) for n in clean)
+    silent = noisy.replace("data", sensor_noise=SensorNoiseConfig(relative=0.0))
+    quiet = prepare_data(silent.data, runs)
+    same = train(silent.replace("training", input_noise=False), quiet, progress=False)
+    off = train(silent, quiet, progress=False)
+    for name, tensor in same.model.state_dict().items():  # no noise model: nothing added
+        assert torch.equal(tensor, off.model.state_dict()[name]), name

@@ -29,7 +29,7 @@ from hpo_nowcast.errors import ConfigError
 from hpo_nowcast.metrics import nrmse
 from hpo_nowcast.models.baselines import LinearBaseline, linear_baseline
 from hpo_nowcast.models.model import Seq2Seq
-from hpo_nowcast.models.safety import fit_safety
+from hpo_nowcast.models.safety import fit_safety, noise_std
 from hpo_nowcast.models.training_state import (
     TrainingState,
     random_states,
@@ -45,12 +45,17 @@ class NowcastModule(pl.LightningModule):
     """Trains a :class:`Seq2Seq` on scaled windows with MSE and Adam."""
 
     def __init__(
-        self, model: Seq2Seq, learning_rate: float, optimizer_state: dict | None = None
+        self,
+        model: Seq2Seq,
+        learning_rate: float,
+        optimizer_state: dict | None = None,
+        input_noise: torch.Tensor | None = None,
     ) -> None:
         super().__init__()
         self.model = model
         self.learning_rate = learning_rate
         self.optimizer_state = optimizer_state  # a paused training's Adam, to continue it
+        self.input_noise = input_noise  # (D,) sensor-noise std on the training inputs, scaled
         self.loss = nn.MSELoss()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -58,6 +63,8 @@ class NowcastModule(pl.LightningModule):
 
     def training_step(self, batch: tuple[torch.Tensor, torch.Tensor], batch_index: int):
         x, y = batch
+        if self.input_noise is not None:  # drawn from torch's stream: resumable, seeded
+            x = x + torch.randn_like(x) * self.input_noise.to(x)
         loss = self.loss(self.model(x), y)
         self.log("train_loss", loss, on_step=False, on_epoch=True, prog_bar=True, batch_size=len(x))
         return loss
@@ -404,7 +411,12 @@ def train(
         if paused.stopped or epochs_before >= training.max_epochs:
             return _nothing_left(model, paused, data=data, clock=clock)
         restore_random_states(paused.random, shuffle)
-    module = NowcastModule(model, training.learning_rate, paused and paused.optimizer)
+    noise = None  # training.input_noise: the sensor-noise model on the training inputs
+    if training.input_noise and not data.config.sensor_noise.off:
+        noise = torch.from_numpy(noise_std(data, data.config.sensor_noise)).float()
+    module = NowcastModule(
+        model, training.learning_rate, optimizer_state=paused and paused.optimizer, input_noise=noise
+    )
     best, epoch_clock, pause = BestWeights(paused), EpochClock(), Pause(shuffle)
     stopper = _early_stopping(training.patience, paused)
     identity, saving = training_identity(config, data), []
