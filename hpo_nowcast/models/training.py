@@ -415,7 +415,10 @@ def train(
     if training.input_noise and not data.config.sensor_noise.off:
         noise = torch.from_numpy(noise_std(data, data.config.sensor_noise)).float()
     module = NowcastModule(
-        model, training.learning_rate, optimizer_state=paused and paused.optimizer, input_noise=noise
+        model,
+        training.learning_rate,
+        optimizer_state=paused and paused.optimizer,
+        input_noise=noise,
     )
     best, epoch_clock, pause = BestWeights(paused), EpochClock(), Pause(shuffle)
     stopper = _early_stopping(training.patience, paused)
