@@ -80,7 +80,6 @@ import json
 import logging
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -88,6 +87,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from hpo_nowcast.errors import ConfigError
+from hpo_nowcast.paths import replace_atomically
 
 if TYPE_CHECKING:
     import pandas
@@ -601,15 +601,12 @@ def generate(
             _logger.warning("ignoring unreadable surrogate cache %s: %s", path, exc)
     _logger.info("generating %d surrogate runs -> %s", config.n_runs, path)
     runs = [simulate_run(config, i) for i in range(config.n_runs)]
-    folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=path.stem, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **{f"run_{i}": run for i, run in enumerate(runs)})
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+
+    def write(temporary: Path) -> None:
+        with temporary.open("wb") as file:  # a file object: np.savez adds no suffix
+            np.savez(file, **{f"run_{i}": run for i, run in enumerate(runs)})
+
+    replace_atomically(path, write)
     return runs
 
 
