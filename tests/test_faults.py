@@ -2,7 +2,8 @@
 
 - Two commands open a new storage at the same moment: both open it.
 - PostgreSQL restarted during a study: the study goes on; cut off while the server is down,
-  the same command resumes it. No finished trial is lost.
+  the same command resumes it. No finished trial is lost. These stop the machine's server, so
+  they run only where HPO_NOWCAST_TEST_RESTART_POSTGRES=1 allows it (.ci/run sets it).
 - An SQLite file truncated, or not a database: one line naming the file; the file untouched.
 - evaluate SIGKILLed while writing: the last calibrated model is intact until the new one
   replaces it; running it again gives a consistent report, with no artifact twice.
@@ -133,8 +134,19 @@ def study_process(plan, data, inside, go_on):
     run_study(plan, data, n_trials=None, timeout=None, progress=False)
 
 
+#: The opt-in for the tests that restart PostgreSQL: without it, ``pytest`` on a user's machine
+#: would stop their database server.
+RESTART_POSTGRES = "HPO_NOWCAST_TEST_RESTART_POSTGRES"
+
+
+def skip_unless_restarts_are_allowed() -> None:
+    if os.environ.get(RESTART_POSTGRES) != "1":
+        pytest.skip(f"restarts the PostgreSQL server: set {RESTART_POSTGRES}=1 to allow it")
+
+
 def pg_cluster(action: str) -> int:
     """pg_ctlcluster on the cluster .ci/run starts (the first version in /etc/postgresql)."""
+    skip_unless_restarts_are_allowed()  # a second guard, for a test that skips the fixture
     version = sorted(os.listdir("/etc/postgresql"))[0]
     command = ["pg_ctlcluster", "--skip-systemctl-redirect", version, "main", action]
     return subprocess.run(command, capture_output=True, check=False).returncode
@@ -152,6 +164,7 @@ def cluster_restored():
 
 @pytest.fixture
 def pg_plan(tmp_path, tiny_config):
+    skip_unless_restarts_are_allowed()
     url = postgres_or_skip()
     if shutil.which("pg_ctlcluster") is None or not Path("/etc/postgresql").is_dir():
         pytest.skip("no pg_ctlcluster to restart the server with")
@@ -194,6 +207,20 @@ def assert_each_point_complete_once(plan, before):
     after = {t.number: t.value for t in complete}
     assert len(before) == HELD and {n: after.get(n) for n in before} == before  # none lost
     return study
+
+
+def test_without_the_opt_in_no_test_runs_pg_ctlcluster(request, monkeypatch):
+    # As on a user's machine: pg_ctlcluster on the path, the opt-in unset.
+    monkeypatch.delenv(RESTART_POSTGRES, raising=False)
+    monkeypatch.setattr(shutil, "which", lambda name: f"/usr/bin/{name}")
+    commands = []
+    monkeypatch.setattr(subprocess, "run", lambda command, **_: commands.append(command))
+    with pytest.raises(pytest.skip.Exception, match=RESTART_POSTGRES):
+        request.getfixturevalue("pg_plan")
+    for action in ("status", "stop", "restart"):
+        with pytest.raises(pytest.skip.Exception, match=RESTART_POSTGRES):
+            pg_cluster(action)
+    assert commands == []
 
 
 @pytest.mark.slow
