@@ -55,3 +55,36 @@ def test_the_readme_shows_each_horizons_reproduction_from_its_committed_file():
         marker = f"<!-- table: benchmarks/results/reproduce-{horizon}/cells.csv -->"
         assert marker in text, f"the README does not show reproduce-{horizon}/cells.csv"
         assert (ROOT / "benchmarks" / "results" / f"reproduce-{horizon}" / "cells.csv").is_file()
+
+
+def test_every_prose_figure_that_names_its_file_agrees_with_it():
+    generator = _generator()
+    texts = {page.name: page.read_text() for page in generator.pages()}
+    assert sum(len(generator.FIGURE.findall(t)) for t in texts.values()) >= 10
+    for name, text in texts.items():
+        assert generator.figure_errors(text) == [], name
+
+
+def test_a_prose_figure_is_its_files_cell_as_rounded_in_the_prose(tmp_path):
+    generator = _generator()
+    (tmp_path / "t.csv").write_text(
+        'variable,ratio,seeds\nwave,1.0019,"0.888 (0.874 to 0.910)"\nmean,0.6486,x\n'
+    )
+    (tmp_path / "t.json").write_text('{"a": {"b": [0.25, 12.5]}}')
+
+    def errors(prose: str) -> list[str]:
+        return generator.figure_errors(prose, tmp_path)
+
+    assert errors("0.65<!-- figure: t.csv row=mean col=ratio -->") == []
+    assert errors("0.6486<!-- figure: t.csv row=mean col=ratio -->") == []
+    assert errors("64.9 %<!-- figure: t.csv row=mean col=ratio scale=100 -->") == []
+    assert errors("at most 1.002<!-- figure: t.csv variable!=mean col=ratio agg=max -->") == []
+    assert errors("0.874<!-- figure: t.csv row=wave col=seeds part=1 -->") == []
+    assert errors("12.5 s<!-- figure: t.json key=a.b.1 -->") == []
+    assert errors("0.67<!-- figure: t.csv row=mean col=ratio -->") == [
+        "0.67: t.csv row=mean col=ratio: the file says 0.6486"
+    ]
+    assert errors("1.003<!-- figure: t.csv variable!=mean col=ratio agg=max -->") != []
+    assert "2 rows match" in errors("1<!-- figure: t.csv col=ratio -->")[0]
+    assert "no column" in errors("1<!-- figure: t.csv row=wave col=gain -->")[0]
+    assert "no such file" in errors("1<!-- figure: u.csv row=wave col=ratio -->")[0]
