@@ -28,6 +28,7 @@ from pathlib import Path
 
 import optuna
 import pandas as pd
+from provenance import write_versions  # benchmarks/, the script's own folder
 
 from hpo_nowcast.config import RunConfig
 from hpo_nowcast.data.windows import prepare_data
@@ -100,6 +101,7 @@ def main() -> int:
     log.merge(table, on="part", how="left").to_csv(
         out, mode="a", header=not out.exists(), index=False
     )
+    write_versions(out)
     print(f"{len(table)} trials reproduce to the last bit: {len(moved)} runs adopted ({out})")
     return 0
 

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import optuna
 import pandas as pd
+from provenance import write_versions  # benchmarks/, the script's own folder
 
 from hpo_nowcast.data.records import load_records
 from hpo_nowcast.data.windows import Segment, WindowSet, prepare_data
@@ -178,6 +179,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     stem = out / f"band-coverage-{args.study}"
     table.to_csv(f"{stem}.csv", float_format="%.2f")
+    write_versions(f"{stem}.csv")
     print(
         f"{args.study} {folder.name}: share of truths inside +-2 sigma (%), "
         f"{len(test.index)} test windows ({len(np.unique(test.segment))} segments), "

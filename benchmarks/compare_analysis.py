@@ -37,6 +37,7 @@ import warnings
 from pathlib import Path
 
 import pandas as pd
+from provenance import write_versions  # benchmarks/, the script's own folder
 
 from hpo_nowcast.paths import RunPaths
 from hpo_nowcast.study.compare import COMPARED, RunHistory, grid_budget, load_part
@@ -358,6 +359,8 @@ def main() -> None:
             spaces=tuple(args.spaces),
             methods=tuple(args.methods),
         )
+    main_file = {"importance": "importance-by-method", "accounting": "cpu-accounting"}
+    write_versions(out / f"{main_file.get(args.what, args.what)}.csv")
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ if [[ "${1:-}" == "--collect" ]]; then
   "$PY" benchmarks/objective_noise.py > /dev/null  # its tables, from the runs (trains nothing)
   "$PY" -m hpo_nowcast.cli compare --report-only --out "$OUT" --runs "$CLONE-runs/report" \
     --noise benchmarks/results/objective-noise.csv
+  "$PY" benchmarks/provenance.py "$OUT/comparison.csv" bash benchmarks/compare_equal_cpu.sh "$@"
   "$PY" benchmarks/compare_analysis.py importance
   "$PY" benchmarks/compare_analysis.py stopping
   exit 0

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from provenance import write_versions  # benchmarks/, the script's own folder
 
 from hpo_nowcast.data.records import Record, surrogate_records, write_records
 from hpo_nowcast.onboard.replay import ReplayOptions, forecast_frame, replay_record
@@ -150,6 +151,7 @@ def main() -> None:
     table.index.name = "time_s"
     step = max(1, int(round(rate)))  # the file keeps one row a second; the figure has all
     table.iloc[::step].to_csv(args.out / "switch-coverage.csv", float_format="%.4f")
+    write_versions(args.out / "switch-coverage.csv")
     summary = {
         "record": f"{args.before} -> {args.after}, seed {args.seed}, run {args.run}, "
         f"crossfade {args.crossfade_s:g} s from {switch[0]:.0f} s",

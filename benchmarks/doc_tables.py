@@ -26,6 +26,8 @@ import json
 import statistics
 from pathlib import Path
 
+from provenance import write_versions  # benchmarks/, the script's own folder
+
 RESULTS = Path(__file__).resolve().parent / "results"
 #: The reproductions whose refit seeds are tabled: folders under results/.
 REPRODUCTIONS = (
@@ -54,6 +56,7 @@ def write(path: Path, header: list[str], rows: list[list[str]]) -> None:
         writer = csv.writer(handle, lineterminator="\n")
         writer.writerow(header)
         writer.writerows(rows)
+    write_versions(path)
     print(f"{path.relative_to(RESULTS.parents[1])}: {len(rows)} rows")
 
 

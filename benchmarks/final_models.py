@@ -39,6 +39,7 @@ from pathlib import Path
 
 import optuna
 import pandas as pd
+from provenance import write_versions  # benchmarks/, the script's own folder
 
 from hpo_nowcast.cli import main as cli
 from hpo_nowcast.config import RunConfig, load_config
@@ -182,6 +183,7 @@ def main() -> None:
     (trial, table), *_ = result.tables.items()
     table = with_ratio(table)
     table.to_csv(out / f"final-{args.case}.csv", float_format="%.4g", index_label="variable")
+    write_versions(out / f"final-{args.case}.csv")
     print(f"study {plan.name}, trial {trial} ({study.trials[trial].params}), refit:")
     print(table.to_markdown(floatfmt=".4f"))
     print(f"linear: {result.record.linear}")

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from provenance import write_versions  # benchmarks/, the script's own folder
 
 from hpo_nowcast.config import RunConfig, load_config
 from hpo_nowcast.data.windows import prepare_data
@@ -142,6 +143,7 @@ def main() -> None:
     results.mkdir(parents=True, exist_ok=True)
     tag = Path(args.config).stem if args.config else "embedded"
     per_variable.to_csv(results / f"hybrid-{tag}.csv", float_format="%.4f", index_label="variable")
+    write_versions(results / f"hybrid-{tag}.csv")
     per_seed.to_csv(results / f"hybrid-{tag}-seeds.csv", float_format="%.4f", index_label="run")
     print(f"linear: {linear.describe()}; tables in {results}")
 

@@ -31,7 +31,7 @@ import pandas as pd
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from robust_map import versions  # noqa: E402
+from provenance import write_versions  # noqa: E402
 
 from hpo_nowcast.config import DataConfig  # noqa: E402
 from hpo_nowcast.data.windows import prepare_data  # noqa: E402
@@ -122,9 +122,7 @@ def main() -> None:
         for _, row in summary.iterrows()
     ]
     summary.to_csv(args.out / "summary.csv", index=False, float_format="%.5g")
-    (args.out / "summary-versions.json").write_text(
-        json.dumps({"command": "python benchmarks/input_noise.py", **versions()}, indent=1) + "\n"
-    )
+    write_versions(args.out / "summary.csv")
     print(markdown_table(summary.set_index("sea"), ".4g"))
 
 

@@ -37,6 +37,7 @@ from pathlib import Path
 import optuna
 import pandas as pd
 import torch
+from provenance import write_versions  # benchmarks/, the script's own folder
 
 from hpo_nowcast.config import load_config
 from hpo_nowcast.data.windows import prepare_data
@@ -141,6 +142,7 @@ def main() -> None:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     points.to_csv(out, index=False)
+    write_versions(out)
     pd.DataFrame([summary]).to_csv(out.with_name(out.stem + "-summary.csv"), index=False)
     print(points.to_markdown(index=False, floatfmt=".5g"))
     for key, value in summary.items():

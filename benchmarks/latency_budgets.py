@@ -27,6 +27,7 @@ from pathlib import Path
 
 import optuna
 import pandas as pd
+from provenance import write_versions  # benchmarks/, the script's own folder
 from scipy.stats import spearmanr
 
 from hpo_nowcast.errors import NowcastError
@@ -144,6 +145,7 @@ def main() -> None:
     print(summary.to_markdown(index=False, floatfmt=".3f"))
     budgets = budget_rows(study, args.budgets, args.refit_budget, args.seeds)
     rounded(budgets).to_csv(out / "latency-budgets.csv", index=False)
+    write_versions(out / "latency-budgets.csv")
     print(budgets.to_markdown(index=False, floatfmt=".4g"))
 
 

@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
+from provenance import write_versions  # benchmarks/, the script's own folder
 from torch import nn
 
 from hpo_nowcast.config import RunConfig
@@ -432,6 +433,7 @@ def main() -> None:
     results = Path(args.results)
     results.mkdir(parents=True, exist_ok=True)
     pd.DataFrame(table).to_csv(results / "nowcast-latency.csv", index=False)
+    write_versions(results / "nowcast-latency.csv")
     print("| " + " | ".join(table[0]) + " |")
     print("|" + "---|" * len(table[0]))
     for row in table:

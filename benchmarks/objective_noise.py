@@ -27,6 +27,7 @@ from pathlib import Path
 
 import optuna
 import pandas as pd
+from provenance import write_versions  # benchmarks/, the script's own folder
 
 from hpo_nowcast.config import RunConfig
 from hpo_nowcast.data.windows import prepare_data
@@ -142,6 +143,7 @@ def main() -> None:
     per_config, per_space = summarize(runs)
     per_config, per_space = (four_digits(t) for t in (per_config, per_space))
     per_config.to_csv(args.out / "objective-noise.csv", index=False)
+    write_versions(args.out / "objective-noise.csv")
     per_space.to_csv(args.out / "objective-noise-spaces.csv", index=False)
     text = (
         "Per configuration (5 training seeds, quick budget, one thread):\n\n"

@@ -22,6 +22,7 @@ echo "README command 1: $(( $(date +%s) - start )) s"
 echo "README command 1 and the refit: $(( $(date +%s) - start )) s"
 mkdir -p "$results"
 cp studies/runs/gru-tpe-quick-hybrid/refit/trial-4-test-nrmse.csv "$results/final-main-refit.csv"
+.venv/bin/python "$here/benchmarks/provenance.py" "$results/final-main-refit.csv" bash benchmarks/onboard_main_job.sh "$@"
 model=$clone/final.safetensors
 .venv/bin/hpo-nowcast export --study gru-tpe-quick-hybrid --format ckpt --out "$model" --overwrite
 cd "$here"

@@ -32,7 +32,7 @@ import pandas as pd
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from robust_map import versions  # noqa: E402
+from provenance import write_versions  # noqa: E402
 
 from hpo_nowcast.config import DataConfig  # noqa: E402
 from hpo_nowcast.data.conditions import packaged_conditions  # noqa: E402
@@ -122,16 +122,7 @@ def main() -> None:
         print(f"{condition}: done", flush=True)
     summary = pd.DataFrame(rows).set_index("condition")
     summary.to_csv(args.out / "summary.csv", float_format="%.4g")
-    (args.out / "summary-versions.json").write_text(
-        json.dumps(
-            {
-                "command": "python benchmarks/onboard_scores.py",
-                "model": str(args.model),
-                **versions(),
-            },
-            indent=1,
-        )
-    )
+    write_versions(args.out / "summary.csv", extra={"model": str(args.model)})
     print(markdown_table(summary, ".4g"))
 
 

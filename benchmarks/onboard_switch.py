@@ -39,7 +39,7 @@ import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from condition_switch import spliced  # noqa: E402
-from robust_map import versions  # noqa: E402
+from provenance import write_versions  # noqa: E402
 
 from hpo_nowcast.data.records import surrogate_records  # noqa: E402
 from hpo_nowcast.data.windows import Segment, WindowSet  # noqa: E402
@@ -190,9 +190,7 @@ def main() -> None:
     step = max(1, int(round(rate)))
     table.iloc[::step].to_csv(args.out / "switch-served.csv", float_format="%.5g")
     (args.out / "switch-served.json").write_text(json.dumps(summary, indent=1) + "\n")
-    (args.out / "switch-served-versions.json").write_text(
-        json.dumps({"command": "python benchmarks/onboard_switch.py", **versions()}, indent=1)
-    )
+    write_versions(args.out / "switch-served.csv")
     figure(table, (start_s, end_s), args.out / "switch-served.png")
     print(json.dumps(summary, indent=1))
 

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from provenance import write_versions  # benchmarks/, the script's own folder
 
 from hpo_nowcast.config import config_from_dict
 from hpo_nowcast.data import seakeeping
@@ -212,6 +213,7 @@ def main() -> None:
     order = {c: i for i, c in enumerate(ORDER)}
     table = table.sort_values("condition", key=lambda c: c.map(order), kind="stable")
     (args.out / "predictability.md").write_text(summary_tables(table))
+    write_versions(args.out / "predictability.csv")
     figure(table, args.out / "predictability.png")
     print((args.out / "predictability.md").read_text())
 

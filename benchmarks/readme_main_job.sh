@@ -16,6 +16,7 @@ start=$(date +%s)
 python3 -m venv .venv && .venv/bin/pip install -q -c constraints.txt -e . && .venv/bin/hpo-nowcast study --cell gru
 seconds=$(( $(date +%s) - start ))
 printf 'step,seconds\nREADME command 1 (venv + install + study),%s\n' "$seconds" > "$results/readme-command-1.csv"
+.venv/bin/python benchmarks/provenance.py "$results/readme-command-1.csv" bash benchmarks/readme_main_job.sh "$@"
 echo "README command 1: $seconds s (install included)"
 .venv/bin/pip install -q -c constraints.txt -e ".[all]"
 .venv/bin/python benchmarks/final_models.py --case main --out "$results"

@@ -20,6 +20,7 @@ import json
 from pathlib import Path
 
 import pandas as pd
+from provenance import write_versions  # benchmarks/, the script's own folder
 
 from hpo_nowcast.config import DataConfig
 from hpo_nowcast.evaluation.scoring import score_model
@@ -49,6 +50,7 @@ def main() -> None:
     table.loc["to linear"] = table.loc["mean"] / table.loc["mean", "linear"]
     out = folder / "fresh-sea.csv"
     table.to_csv(out, float_format="%.4g", index_label="variable")
+    write_versions(out)
     print(table.to_markdown(floatfmt=".4f"))
     print(f"written: {out}")
 

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from provenance import write_versions  # benchmarks/, the script's own folder
 from scipy import signal
 
 from hpo_nowcast.cli import main as cli
@@ -150,6 +151,7 @@ def main() -> None:
     print(filters.to_markdown(index=False, floatfmt=".4g"))
     records = records_at_50hz_table()
     records.to_csv(out / "resampling-50hz.csv", index=False, float_format="%.4f")
+    write_versions(out / "resampling-50hz.csv")
     print(records.to_markdown(index=False, floatfmt=".4f"))
 
 

@@ -21,15 +21,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
-import platform
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import torch
+from provenance import versions, write_versions  # noqa: F401 - versions: for older scripts
 
 from hpo_nowcast.config import DataConfig
 from hpo_nowcast.data.conditions import packaged_conditions
@@ -42,18 +40,6 @@ from hpo_nowcast.tables import markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
 RIDGES = (0.0, 1e-8, 1e-6, 1e-4)
-PACKAGES = ("hpo-nowcast", "torch", "numpy", "scipy", "optuna", "lightning", "pandas")
-
-
-def versions() -> dict[str, str]:
-    """The Python and package versions a result was computed with."""
-    found = {"python": platform.python_version()}
-    for name in PACKAGES:
-        try:
-            found[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            found[name] = "not installed"
-    return found
 
 
 def fresh_windows(data, condition: str, seed: int) -> WindowSet:
@@ -109,10 +95,7 @@ def main() -> None:
     print(markdown_table(frame, ".4g"))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     frame.to_csv(args.out, float_format="%.6g")
-    side = args.out.with_name(args.out.stem + "-versions.json")
-    side.write_text(
-        json.dumps({"command": "python benchmarks/robust_map.py", **versions()}, indent=1)
-    )
+    side = write_versions(args.out)
     print(f"wrote {args.out} and {side}")
 
 

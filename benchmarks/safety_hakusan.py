@@ -17,7 +17,6 @@ to the model without its safety) and ``safety-hakusan-versions.json``.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -26,7 +25,7 @@ import pandas as pd
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from robust_map import versions  # noqa: E402
+from provenance import write_versions  # noqa: E402
 
 from hpo_nowcast.config import load_config  # noqa: E402
 from hpo_nowcast.data.windows import prepare_data  # noqa: E402
@@ -87,17 +86,12 @@ def main() -> None:
     print(f"targets handed to persistence, per seed: {handed}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     table.to_csv(args.out, float_format="%.5g")
-    side = args.out.with_name(args.out.stem + "-versions.json")
-    side.write_text(
-        json.dumps(
-            {
-                "command": "python benchmarks/safety_hakusan.py",
-                "switched test windows per seed": switched,
-                "handed to persistence per seed": handed,
-                **versions(),
-            },
-            indent=1,
-        )
+    side = write_versions(
+        args.out,
+        extra={
+            "switched test windows per seed": switched,
+            "handed to persistence per seed": handed,
+        },
     )
     print(f"wrote {args.out} and {side}")
 

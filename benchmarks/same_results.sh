@@ -25,6 +25,7 @@ cli() { "$python" -m hpo_nowcast.cli "$@"; }
 cli study --cell gru --n-trials 4 --runs "$runs" --no-progress
 cli refit --study gru-tpe-quick-hybrid --budget quick --seeds 2 --runs "$runs" --no-progress
 cli export --study gru-tpe-quick-hybrid --format ckpt --out "$out/model.safetensors" --overwrite --runs "$runs"
+"$python" "$(dirname "$0")/provenance.py" "$out/digest.txt" bash "$0" "$@"
 "$python" - "$runs" "$out" <<'PY' | tee "$out/digest.txt"
 import hashlib, json, sys
 from pathlib import Path

@@ -21,6 +21,7 @@ RUNS="$(realpath -m "${1:-$HERE/../sea-runs}")"
 OUT="$HERE/benchmarks/results/sea-conditions"
 mkdir -p "$RUNS/configs" "$OUT"
 cli() { "$PY" -m hpo_nowcast.cli "$@" --runs "$RUNS"; }
+versions() { "$PY" "$HERE/benchmarks/provenance.py" "$1" hpo-nowcast "${@:2}"; }  # RESULT ARGS...
 config() {  # NAME SEED CONDITION...: a run config of those conditions' embedded runs
   local name="$1" seed="$2"
   shift 2
@@ -37,7 +38,9 @@ main_job() {  # [CONFIG]: the main job's study and its final model (refit, 3 see
   echo "$study"
 }
 score() {  # STUDY CONFIG NAME
-  [[ -f "$OUT/$3.csv" ]] || cli score --study "$1" --config "$2" --out "$OUT/$3.csv"
+  [[ -f "$OUT/$3.csv" ]] && return
+  cli score --study "$1" --config "$2" --out "$OUT/$3.csv"
+  versions "$OUT/$3.csv" score --study "$1" --config "$2" --out "$OUT/$3.csv" > /dev/null
 }
 score_seeds() {  # STUDY CONFIG NAME: each of the refit's 3 seeds exported and scored alone
   mkdir -p "$RUNS/models"
@@ -47,6 +50,7 @@ score_seeds() {  # STUDY CONFIG NAME: each of the refit's 3 seeds exported and s
     model="$RUNS/models/$1-seed$seed.safetensors"
     [[ -f "$model" ]] || cli export --study "$1" --seed "$seed" --format ckpt --out "$model" > /dev/null
     cli score --model "$model" --config "$2" --out "$OUT/$3-seed$seed.csv"
+    versions "$OUT/$3-seed$seed.csv" score --model "$model" --config "$2" > /dev/null
   done
 }
 

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 import pandas as pd
+from provenance import write_versions  # benchmarks/, the script's own folder
 
 from hpo_nowcast.tables import markdown_table
 
@@ -183,6 +184,7 @@ def main() -> None:
             summary(final, ratios).to_csv(folder / f"{name}-summary.csv")
     text = "\n\n".join(parts) + "\n"
     (folder / "sea-conditions.md").write_text(text)
+    write_versions(folder / "sea-conditions.md")
     print(text)
 
 

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from provenance import write_versions  # benchmarks/, the script's own folder
 
 ROOT = Path(__file__).resolve().parents[1]
 POSTGRES = "postgresql://postgres@127.0.0.1:5432/test"
@@ -221,6 +222,7 @@ def main() -> None:
     one = table[table["processes"] == 1].set_index("storage")["trials_per_s"]
     table["of_linear"] = table["trials_per_s"] / (table["storage"].map(one) * table["processes"])
     table.to_csv(args.out / "storage-overhead.csv", index=False, float_format="%.4g")
+    write_versions(args.out / "storage-overhead.csv")
     plot(table, args.out / "storage-overhead.png")
     print(table.to_string(index=False))
 

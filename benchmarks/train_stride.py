@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from provenance import write_versions  # benchmarks/, the script's own folder
 
 from hpo_nowcast.config import RunConfig, load_config
 from hpo_nowcast.data.windows import prepare_data
@@ -121,6 +122,7 @@ def main() -> None:
             runs.to_csv(runs_path, index=False)
     table, chosen = summary(runs, args.tolerance)
     table.to_csv(out / f"{stem}-summary.csv", index=False, float_format="%.5g")
+    write_versions(out / f"{stem}-summary.csv")
     print(table.to_markdown(index=False, floatfmt=".5g"))
     print(
         f"largest stride within {100 * args.tolerance:g} % of stride 1's validation NRMSE: {chosen}"

@@ -36,6 +36,7 @@ import lightning.pytorch as pl
 import numpy as np
 import pandas as pd
 import torch
+from provenance import write_versions  # benchmarks/, the script's own folder
 from torch import nn
 
 from hpo_nowcast.config import ModelConfig, TrainingConfig
@@ -190,6 +191,7 @@ def main() -> None:
     table = pd.DataFrame(rows)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     table.to_csv(args.out, index=False)
+    write_versions(args.out)
     print(table.to_markdown(index=False))
     print(f"wrote {args.out}")
 
