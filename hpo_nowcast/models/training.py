@@ -411,14 +411,11 @@ def train(
         if paused.stopped or epochs_before >= training.max_epochs:
             return _nothing_left(model, paused, data=data, clock=clock)
         restore_random_states(paused.random, shuffle)
-    noise = None  # training.input_noise: the sensor-noise model on the training inputs
-    if training.input_noise and not data.config.sensor_noise.off:
-        noise = torch.from_numpy(noise_std(data, data.config.sensor_noise)).float()
     module = NowcastModule(
         model,
         training.learning_rate,
         optimizer_state=paused and paused.optimizer,
-        input_noise=noise,
+        input_noise=_input_noise(training, data),
     )
     best, epoch_clock, pause = BestWeights(paused), EpochClock(), Pause(shuffle)
     stopper = _early_stopping(training.patience, paused)
@@ -464,6 +461,14 @@ def train(
         stopped_early=stopped,
         state=state,
     )
+
+
+def _input_noise(training: TrainingConfig, data: PreparedData) -> torch.Tensor | None:
+    """(D,) the sensor-noise std put on the training inputs (``training.input_noise``), or
+    None for clean inputs (a noise model that is off adds nothing)."""
+    if not training.input_noise or data.config.sensor_noise.off:
+        return None
+    return torch.from_numpy(noise_std(data, data.config.sensor_noise)).float()
 
 
 def _early_stopping(patience: int, paused: TrainingState | None) -> EarlyStopping:
