@@ -45,17 +45,14 @@ class NowcastModule(pl.LightningModule):
     """Trains a :class:`Seq2Seq` on scaled windows with MSE and Adam."""
 
     def __init__(
-        self,
-        model: Seq2Seq,
-        learning_rate: float,
-        optimizer_state: dict | None = None,
-        input_noise: torch.Tensor | None = None,
+        self, model: Seq2Seq, learning_rate: float, optimizer_state: dict | None = None
     ) -> None:
         super().__init__()
         self.model = model
         self.learning_rate = learning_rate
         self.optimizer_state = optimizer_state  # a paused training's Adam, to continue it
-        self.input_noise = input_noise  # (D,) sensor-noise std on the training inputs, scaled
+        # (D,) the sensor-noise std put on the training inputs (scaled), or None
+        self.input_noise: torch.Tensor | None = None
         self.loss = nn.MSELoss()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -389,8 +386,7 @@ def train(
     ``paused``: continue that training (``result.state`` of an earlier call with the same
     config) up to ``config.training.max_epochs`` epochs in all, with its optimizer, early
     stopping and random streams: the same run as one call that trained all the epochs.
-    ``save_progress``: (path, N): write the training state there every N epochs, for
-    ``paused`` to continue from should this call be stopped.
+    ``save_progress``: (path, N): write the training state every N epochs, to continue from.
     """
     training = config.training
     if training.threads is not None:
@@ -411,12 +407,8 @@ def train(
         if paused.stopped or epochs_before >= training.max_epochs:
             return _nothing_left(model, paused, data=data, clock=clock)
         restore_random_states(paused.random, shuffle)
-    module = NowcastModule(
-        model,
-        training.learning_rate,
-        optimizer_state=paused and paused.optimizer,
-        input_noise=_input_noise(training, data),
-    )
+    module = NowcastModule(model, training.learning_rate, paused and paused.optimizer)
+    module.input_noise = _input_noise(training, data)
     best, epoch_clock, pause = BestWeights(paused), EpochClock(), Pause(shuffle)
     stopper = _early_stopping(training.patience, paused)
     identity, saving = training_identity(config, data), []
