@@ -44,7 +44,8 @@ from hpo_nowcast.evaluation.forecasts import (
 )
 from hpo_nowcast.metrics import coverage, crps_gaussian
 from hpo_nowcast.models.checkpoint import load_checkpoint
-from hpo_nowcast.paths import REPORT, ReportPaths, RunPaths, recorded, study_paths
+from hpo_nowcast.paths import ReportPaths, RunPaths
+from hpo_nowcast.study.attrs import REPORT, recorded, study_paths
 from hpo_nowcast.study.storage import open_storage
 
 
@@ -108,10 +109,11 @@ def main() -> None:
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
 
-    storage = open_storage(RunPaths.resolve(args.runs).existing_storage())
+    paths = RunPaths.resolve(args.runs)
+    storage = open_storage(paths.existing_storage())
     study = optuna.load_study(study_name=args.study, storage=storage)
-    folder = recorded(study, REPORT)
-    report = ReportPaths(folder) if folder else study_paths(study).report
+    folder = recorded(study, REPORT, paths.root)
+    report = ReportPaths(folder) if folder else study_paths(study, paths).report
     folders = sorted(report.folder.glob("trial-*"), key=lambda p: int(p.name.split("-")[1]))
     if args.trial is not None:
         folders = [report.trial(args.trial)]

@@ -39,9 +39,9 @@ from pathlib import Path
 import pandas as pd
 from provenance import write_versions  # benchmarks/, the script's own folder
 
+from hpo_nowcast.experiments.compare import COMPARED, RunHistory, grid_budget, load_part
+from hpo_nowcast.experiments.compare_report import budgeted
 from hpo_nowcast.paths import RunPaths
-from hpo_nowcast.study.compare import COMPARED, RunHistory, grid_budget, load_part
-from hpo_nowcast.study.compare_report import budgeted
 from hpo_nowcast.study.importance import importance_table, plot_importances
 from hpo_nowcast.study.stopping import Noise
 
@@ -218,9 +218,9 @@ def fidelity(
 
     from hpo_nowcast.config import RunConfig
     from hpo_nowcast.data.windows import prepare_data
+    from hpo_nowcast.experiments.compare import ComparisonPlan
     from hpo_nowcast.models.train_run import nrmse_table
     from hpo_nowcast.models.training import train
-    from hpo_nowcast.study.compare import ComparisonPlan
     from hpo_nowcast.study.definitions import BUDGETS, REFIT_BUDGET, apply_params
 
     torch.set_num_threads(threads)

@@ -45,7 +45,9 @@ from hpo_nowcast.cli import main as cli
 from hpo_nowcast.config import RunConfig, load_config
 from hpo_nowcast.data.windows import prepare_data
 from hpo_nowcast.evaluation.scoring import score_model
-from hpo_nowcast.paths import REPORT, recorded
+from hpo_nowcast.paths import RunPaths
+from hpo_nowcast.study.artifacts import ArtifactStore
+from hpo_nowcast.study.attrs import REPORT, recorded
 from hpo_nowcast.study.plan import plan_study
 from hpo_nowcast.study.refit import refit_study
 from hpo_nowcast.study.run import run_study
@@ -68,7 +70,7 @@ def walk_through(out: Path, config: str | None) -> None:
     """The README's main job and walk-through, through the CLI, each step timed."""
     from hpo_nowcast.models.checkpoint import load_checkpoint
     from hpo_nowcast.study.plan import study_name
-    from hpo_nowcast.study.refit import RefitRecord
+    from hpo_nowcast.study.refit_record import RefitRecord
 
     data = ["--config", config] if config else []
     label = Path(config).stem if config else ""
@@ -86,7 +88,8 @@ def walk_through(out: Path, config: str | None) -> None:
     step("study", ["study", "--cell", "gru", "--no-progress", *data])
     step("refit", ["refit", "--study", name, "--seeds", "3", "--jobs", "2"])
     study = study_again_named(name)
-    record = RefitRecord.load(Path(study.user_attrs["refit"]))
+    root = RunPaths.resolve().root
+    record = RefitRecord.load(root / study.user_attrs["refit"], root)
     chosen = record.choose()
     table = record.table(chosen.trial)
     table.to_csv(out / f"final-{case}.csv", float_format="%.4g", index_label="variable")
@@ -112,7 +115,7 @@ def walk_through(out: Path, config: str | None) -> None:
         frame = with_ratio(pd.read_csv(fresh, index_col=0))
         frame.to_csv(fresh, float_format="%.4g", index_label="variable")
         step("evaluate", ["evaluate", "--study", name, "--no-progress"])
-        report = recorded(study_again_named(name), REPORT)
+        report = recorded(study_again_named(name), REPORT, RunPaths.resolve().root)
         write_evaluation(report, report / f"trial-{chosen.trial}", out, case)
         # the paper's Fig. 5 for the final model: a test window, its band and the truth
         shutil.copy(
@@ -137,8 +140,6 @@ def walk_through(out: Path, config: str | None) -> None:
 
 def study_again_named(name: str) -> optuna.Study:
     """A study of the default runs root, as stored now."""
-    from hpo_nowcast.paths import RunPaths
-
     return optuna.load_study(study_name=name, storage=RunPaths.resolve().create_storage())
 
 
@@ -178,7 +179,8 @@ def main() -> None:
     study = run_study(plan, prepare_data(plan.config.data), args.trials, None, jobs=args.jobs)
     print(f"study {plan.name}: {time.perf_counter() - started:.0f} s this run", flush=True)
     started = time.perf_counter()
-    result = refit_study(study, top=1, seeds=args.seeds, budget="paper")  # as measured then
+    store = ArtifactStore.of(RunPaths.resolve())
+    result = refit_study(study, store, top=1, seeds=args.seeds, budget="paper")  # as then
     print(f"refit: {time.perf_counter() - started:.0f} s this run", flush=True)
     (trial, table), *_ = result.tables.items()
     table = with_ratio(table)
@@ -190,7 +192,7 @@ def main() -> None:
     if args.evaluate:
         started = time.perf_counter()
         assert cli(["evaluate", "--study", plan.name, "--no-progress"]) == 0
-        report = recorded(study_again(plan), REPORT)
+        report = recorded(study_again(plan), REPORT, store.root)
         chosen = result.record.choose()
         evaluated = report / f"trial-{chosen.trial}"
         write_evaluation(report, evaluated, out, args.case)

@@ -34,17 +34,19 @@ from hpo_nowcast.errors import NowcastError
 from hpo_nowcast.models.checkpoint import load_checkpoint
 from hpo_nowcast.onboard.latency import measure_latency
 from hpo_nowcast.paths import RunPaths
-from hpo_nowcast.study.evaluate import load_study, model_source
+from hpo_nowcast.study.artifacts import ArtifactStore
 from hpo_nowcast.study.export import pick_for_latency
 from hpo_nowcast.study.front import latency_ms, loss, measured, pareto_front
+from hpo_nowcast.study.lookups import load_study, model_source
 from hpo_nowcast.study.refit import refit_study
 
 
-def proxy_rows(study, repeats: int) -> tuple[pd.DataFrame, pd.DataFrame]:
+def proxy_rows(study, store, repeats: int) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Each front trial's latency objective against its measured medians (then and now)."""
     rows = []
     for trial in pareto_front(study):
-        now = measure_latency(load_checkpoint(model_source(study, trial)[0]).model, repeats=repeats)
+        model = load_checkpoint(model_source(study, trial, store)[0]).model
+        now = measure_latency(model, repeats=repeats)
         rows.append(
             {
                 "trial": trial.number,
@@ -92,15 +94,15 @@ def _all_trials_spearman(study) -> float:
     return spearmanr(*zip(*pairs, strict=True)).statistic
 
 
-def budget_rows(study, budgets: list[float], refit_budget: str, seeds: int) -> pd.DataFrame:
+def budget_rows(study, store, budgets: list[float], refit_budget: str, seeds: int) -> pd.DataFrame:
     rows = []
     for budget in budgets:
         try:
-            chosen = pick_for_latency(study, budget)
+            chosen = pick_for_latency(study, store, max_latency_ms=budget)
         except NowcastError as error:  # nothing on the front is that fast here
             rows.append({"budget_ms": budget, "trial": None, "note": str(error)})
             continue
-        result = refit_study(study, seeds=seeds, budget=refit_budget, trials=[chosen])
+        result = refit_study(study, store, seeds=seeds, budget=refit_budget, trials=[chosen])
         run = result.record.choose(chosen.number)
         timing = measure_latency(load_checkpoint(Path(run.checkpoint)).model)
         rows.append(
@@ -137,13 +139,17 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
-    study, _ = load_study(RunPaths.resolve(args.runs), args.study)
+    paths = RunPaths.resolve(args.runs)
+    study, _ = load_study(paths, args.study)
+    store = ArtifactStore.of(paths)
     out = Path(args.out)
-    proxy, summary = proxy_rows(study, args.repeats)
+    proxy, summary = proxy_rows(study, store, args.repeats)
     rounded(proxy).to_csv(out / "latency-proxy.csv", index=False)
     rounded(summary).to_csv(out / "latency-proxy-summary.csv", index=False)
     print(summary.to_markdown(index=False, floatfmt=".3f"))
-    budgets = budget_rows(study, args.budgets, args.refit_budget, args.seeds)
+    budgets = budget_rows(
+        study, store, budgets=args.budgets, refit_budget=args.refit_budget, seeds=args.seeds
+    )
     rounded(budgets).to_csv(out / "latency-budgets.csv", index=False)
     write_versions(out / "latency-budgets.csv")
     print(budgets.to_markdown(index=False, floatfmt=".4g"))

@@ -31,8 +31,8 @@ from provenance import write_versions  # benchmarks/, the script's own folder
 
 from hpo_nowcast.config import RunConfig
 from hpo_nowcast.data.windows import prepare_data
+from hpo_nowcast.experiments.compare import ComparisonPlan
 from hpo_nowcast.paths import RunPaths
-from hpo_nowcast.study.compare import ComparisonPlan
 from hpo_nowcast.study.objective import objective
 from hpo_nowcast.tables import markdown_table
 

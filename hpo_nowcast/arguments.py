@@ -2,18 +2,74 @@
 
 Shared options come from parent parsers (the paths of :mod:`hpo_nowcast.paths`, the
 accelerator, the progress bar, the study); every set of choices comes from the module that
-owns it.
+owns it. :func:`run_paths` is where the environment's two variables become paths: no module
+of the library reads them.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
+from pathlib import Path
 from types import SimpleNamespace
 
-from hpo_nowcast.config import ACCELERATORS, CELLS, TIME_FORMATS
-from hpo_nowcast.paths import DEFAULT_RUNS, PRECEDENCE, RESULTS, RUNS_VARIABLE, STORAGE_FILE
+from hpo_nowcast.config import ACCELERATORS, CELLS, TIME_FORMATS, RunConfig, load_config
+from hpo_nowcast.paths import ARTIFACTS, DEFAULT_RUNS, RESULTS, STORAGE_FILE, RunPaths, portable
+
+#: The environment variable that moves the runs root, as --runs does.
+RUNS_VARIABLE = "HPO_NOWCAST_RUNS"
+#: The environment variable that names the artifact store, as --artifacts does.
+STORE_VARIABLE = "HPO_NOWCAST_ARTIFACTS"
+
+PRECEDENCE = (
+    f"Paths: an explicit --storage or --artifacts wins, then --runs, then ${RUNS_VARIABLE}, "
+    f"then ./{DEFAULT_RUNS.as_posix()} under the working directory. The runs root holds the "
+    f"storage ({STORAGE_FILE}), the artifact store ({ARTIFACTS}/) and one folder per study; "
+    f"${STORE_VARIABLE} stands for --artifacts (a folder, or s3://bucket/prefix). A model "
+    "names its records relative to the working directory: run a study's later commands, on "
+    "any host, from a folder that holds them at the same relative path."
+)
+
+
+def run_paths(args: argparse.Namespace, environment=os.environ) -> RunPaths:
+    """The run paths of a command's --runs, --storage, --artifacts and --s3-endpoint, with
+    ``$HPO_NOWCAST_RUNS`` and ``$HPO_NOWCAST_ARTIFACTS`` where the options are not given."""
+    given = {k: getattr(args, k, None) for k in ("runs", "storage", "artifacts", "s3_endpoint")}
+    return RunPaths.resolve(
+        runs=given["runs"] or environment.get(RUNS_VARIABLE),
+        storage=given["storage"],
+        artifacts=given["artifacts"] or environment.get(STORE_VARIABLE),
+        s3_endpoint=given["s3_endpoint"],
+    )
+
+
+def artifact_store(paths: RunPaths):
+    """The command's one artifact store, built from its paths and passed to what it calls."""
+    from hpo_nowcast.study.artifacts import ArtifactStore
+
+    return ArtifactStore.of(paths)
+
+
+def run_config(path: str | None) -> RunConfig:
+    """The run config of ``--config``; its records named relative to the working directory
+    where they lie under it (records by name), else absolute: a checkpoint that records them
+    finds the copy of whichever host runs from a folder that holds them at the same place."""
+    if not path:
+        return RunConfig()
+    config = load_config(Path(path).absolute())
+    records, here = config.data.records, Path.cwd()
+    if records is None:
+        return config
+
+    def named(value: str) -> str:
+        return portable(value, here) if Path(value).is_relative_to(here) else value
+
+    files = tuple(named(f) for f in records.files)
+    folder = None if records.folder is None else named(records.folder)
+    return config.replace("data", records=dataclasses.replace(records, files=files, folder=folder))
+
 
 RIDGE_HELP = (
     "auto (the default): chosen on the validation windows, per target variable, over 0 "
@@ -80,9 +136,15 @@ def build_parser() -> argparse.ArgumentParser:
     storage = ("--storage", f"Optuna storage URL (default: <runs root>/{STORAGE_FILE})")
     store = (
         "--artifacts",
-        "Optuna artifact store (default: the one evaluate recorded, else next to an SQLite "
+        "Optuna artifact store: a folder, or s3://bucket/prefix (default: next to an SQLite "
         "storage, else <runs root>/artifacts)",
-        {"metavar": "DIR"},
+        {"metavar": "DIR|URL"},
+    )
+    endpoint = (
+        "--s3-endpoint",
+        "the S3 endpoint URL of an s3:// artifact store (default: boto3's own, from its "
+        "environment and config files)",
+        {"metavar": "URL"},
     )
     quiet = ("--no-progress", "no progress bar", {"action": "store_true"})
     accelerator = (
@@ -95,7 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.runs_only, p.paths, p.paths_store = (
         _options(runs),
         _options(runs, storage),
-        _options(runs, storage, store),
+        _options(*(runs, storage, store, endpoint)),  # the store's options: one list
     )
     p.trains = _options(accelerator, quiet)
     p.a_study = _options(("--study", "study name, e.g. gru-tpe-quick", {"required": True}))
@@ -207,7 +269,7 @@ def _training_commands(command, p: SimpleNamespace) -> None:
 
 
 def _compare_command(command, p: SimpleNamespace) -> None:
-    from hpo_nowcast.study.compare import COMPARED, SPACES
+    from hpo_nowcast.experiments.compare import COMPARED, SPACES
 
     _add(
         command(
@@ -312,7 +374,7 @@ def _model_commands(command, p: SimpleNamespace) -> None:
 
 def _experiment_commands(command, p: SimpleNamespace) -> None:
     """reproduce and score."""
-    from hpo_nowcast.study.reproduce_plan import HORIZONS
+    from hpo_nowcast.experiments.reproduce_plan import HORIZONS
 
     _add(
         command(

@@ -15,24 +15,17 @@ from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
 
-from hpo_nowcast.arguments import build_parser, options_from
-from hpo_nowcast.config import RunConfig, load_config
+from hpo_nowcast.arguments import (
+    artifact_store,
+    build_parser,
+    options_from,
+    run_config,
+    run_paths,
+)
+from hpo_nowcast.config import RunConfig
 from hpo_nowcast.errors import NowcastError, interrupt_on_stop_signals, storage_lost
-from hpo_nowcast.paths import ARTIFACT_STORE, RunPaths, record, recorded, study_paths
+from hpo_nowcast.paths import RunPaths
 from hpo_nowcast.tables import markdown_table
-
-
-def _paths(args: argparse.Namespace) -> RunPaths:
-    """The run paths of a command's --runs, --storage and --artifacts (hpo_nowcast.paths)."""
-    runs, storage, artifacts = (getattr(args, k, None) for k in ("runs", "storage", "artifacts"))
-    return RunPaths.resolve(runs, storage, artifacts).for_this_command()
-
-
-def _config(path: str | None) -> RunConfig:
-    """The run config of ``--config``; its record paths come out absolute, so the checkpoints
-    that record it find their data from any folder."""
-    return load_config(Path(path).absolute()) if path else RunConfig()
-
 
 _OVERRIDES = {  # train's options that replace a config key, by section
     "model": ("cell", "skip", "skip_training", "skip_ridge"),
@@ -42,7 +35,7 @@ _OVERRIDES = {  # train's options that replace a config key, by section
 
 
 def _run_config(args: argparse.Namespace) -> RunConfig:
-    config = _with_accelerator(_config(args.config), args)
+    config = _with_accelerator(run_config(args.config), args)
     for section, keys in _OVERRIDES.items():
         given = {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
         config = config.replace(section, **given) if given else config
@@ -76,7 +69,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     config = _run_config(args)
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-    out = Path(args.out) if args.out else _paths(args).train(config.model.cell, stamp)
+    out = Path(args.out) if args.out else run_paths(args).train(config.model.cell, stamp)
     run = train_run(config, out, not args.no_plain, progress=not args.no_progress, stamp=stamp)
     print("NRMSE (the paper's definition; dropout off):")
     print(format_table(run.table))
@@ -92,8 +85,9 @@ def cmd_study(args: argparse.Namespace) -> int:
     from hpo_nowcast.study.stopping import StopBelowNoise
     from hpo_nowcast.study.tables import summarize
 
-    config = _with_accelerator(_config(args.config), args)
-    paths = _paths(args)
+    config = _with_accelerator(run_config(args.config), args)
+    paths = run_paths(args)
+    store = artifact_store(paths)
     plan = plan_study(
         config,
         args.cell,
@@ -106,6 +100,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         # a study of other data is another study: its config names it
         data_label=Path(args.config).stem if args.config else "",
         max_latency_ms=args.max_latency_ms,
+        store=store,
     )
     storage = plan.storage_url
     print(
@@ -125,12 +120,10 @@ def cmd_study(args: argparse.Namespace) -> int:
         jobs=args.jobs,
         callbacks=[StopBelowNoise(args.stop_below_noise)] if args.stop_below_noise else None,
     )
-    if paths.artifacts is not None:  # evaluate attaches its figures there
-        record(study, ARTIFACT_STORE, paths.artifacts)
     summary = summarize(study)
     if len(summary.table):
         print(markdown_table(summary.table, ".5g", index=False, missing=""))
-    for line in summary.describe(plan.paths, paths.artifact_store):
+    for line in summary.describe(plan.paths, store):
         print(line)
     if summary.baselines:
         linear, held = summary.baselines["linear"], summary.baselines["persistence"]
@@ -144,11 +137,8 @@ def cmd_study(args: argparse.Namespace) -> int:
             f"next: hpo-nowcast refit --study {plan.name} --seeds 3 (the best trial trained "
             f"at the full budget: the study's final model), then evaluate and export"
         )
-    print(
-        f"dashboard: optuna-dashboard {storage} --artifact-dir "
-        f"{recorded(study, ARTIFACT_STORE) or paths.artifact_store}"
-        f" (or: hpo-nowcast dashboard --study {plan.name})"
-    )
+    d = "" if store.location.startswith("s3://") else f"--artifact-dir {store.location} "
+    print(f"optuna-dashboard {storage} {d}(or: hpo-nowcast dashboard --study {plan.name})")
     return 0
 
 
@@ -156,15 +146,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
     """Grid, random, TPE and GP at equal CPU seconds: table, CSV and figure."""
     import optuna
 
-    from hpo_nowcast.study.compare import ComparisonPlan, run_comparison
-    from hpo_nowcast.study.compare_report import read_noise, write_comparison
+    from hpo_nowcast.experiments.compare import ComparisonPlan, run_comparison
+    from hpo_nowcast.experiments.compare_report import read_noise, write_comparison
 
     seeds, methods, spaces = tuple(range(args.seeds)), tuple(args.methods), tuple(args.spaces)
     plan = ComparisonPlan(args.cell, args.budget, seeds, methods, spaces, args.max_trials)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     started = time.perf_counter()
-    paths = _paths(args)
-    config = _with_accelerator(_config(args.config), args)
+    paths = run_paths(args)
+    config = _with_accelerator(run_config(args.config), args)
     out = Path(args.out) if args.out else paths.comparison(args.cell, args.budget)
     parts, progress, only = paths.comparison_parts(out), not args.no_progress, args.report_only
     histories, budgets = run_comparison(
@@ -178,22 +168,27 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _load_study(paths: RunPaths, name: str):
-    from hpo_nowcast.study.evaluate import load_study
+    from hpo_nowcast.study.lookups import load_study
 
     return load_study(paths, name)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """MC-dropout evaluation of a study's best trials: tables, figures, calibration, artifacts."""
-    from hpo_nowcast.study.evaluate import EvaluationOptions, complete_trial, evaluate_study
-    from hpo_nowcast.study.refit import best_trials, refit_rows, refit_study
+    from hpo_nowcast.study.attrs import study_paths
+    from hpo_nowcast.study.evaluate import EvaluationOptions, evaluate_study
+    from hpo_nowcast.study.lookups import best_trials, complete_trial
+    from hpo_nowcast.study.refit import refit_study
+    from hpo_nowcast.study.refit_record import refit_rows
 
-    paths = _paths(args)
+    paths = run_paths(args)
+    store = artifact_store(paths)
     study, storage = _load_study(paths, args.study)
     reseed = None
     if args.reseed:  # the same code as hpo-nowcast refit
         refit = refit_study(
             study,
+            store,
             top=args.top,
             seeds=args.reseed,
             budget=args.refit_budget,
@@ -219,6 +214,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         reseed=reseed,
         command=command,
         progress=not args.no_progress,
+        store=store,
     )
     print(f"NRMSE (MC mean; every {args.train_stride}th training window, every test window):")
     print(markdown_table(result.table2))
@@ -236,13 +232,16 @@ def cmd_refit(args: argparse.Namespace) -> int:
     """Retrain a study's best configurations at the full budget: the study's final model."""
     import optuna
 
-    from hpo_nowcast.study.refit import describe, refit_study
+    from hpo_nowcast.study.attrs import study_paths
+    from hpo_nowcast.study.refit import refit_study
+    from hpo_nowcast.study.refit_record import describe
 
-    paths = _paths(args)
+    paths = run_paths(args)
     study, _ = _load_study(paths, args.study)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     result = refit_study(
         study,
+        artifact_store(paths),
         top=args.top,
         seeds=args.seeds,
         budget=args.budget,
@@ -266,16 +265,19 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     """The paper's experiment: grid per cell at the multi-fidelity paper budget, refit, MC."""
     import optuna
 
+    from hpo_nowcast.experiments.reproduce import reproduce
+    from hpo_nowcast.experiments.reproduce_plan import plan_reproduction
     from hpo_nowcast.study.evaluate import EvaluationOptions
-    from hpo_nowcast.study.reproduce import reproduce
-    from hpo_nowcast.study.reproduce_plan import plan_reproduction
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     keys = ("seeds", "jobs", "rung_epochs", "accelerator")
     settings = {k: getattr(args, k) for k in keys} | {"train_stride": args.window_stride}
     evaluation = EvaluationOptions(samples=args.samples)
     plan = plan_reproduction(args.horizon, tuple(args.cells), evaluation=evaluation, **settings)
-    result = reproduce(plan, _paths(args), Path(args.results), progress=not args.no_progress)
+    paths = run_paths(args)
+    result = reproduce(
+        plan, paths, Path(args.results), progress=not args.no_progress, store=artifact_store(paths)
+    )
     print(markdown_table(result.table2))
     print(f"report: {result.report}; copied to {result.results}")
     print(f"{result.record.seconds() / 3600:.2f} h in all, summed over resumed calls")
@@ -290,13 +292,15 @@ def cmd_score(args: argparse.Namespace) -> int:
         raise NowcastError("score: give --model PATH or --study NAME (its final model)")
     model = args.model
     if args.study is not None:
-        from hpo_nowcast.study.evaluate import final_trial, model_source
+        from hpo_nowcast.study.lookups import final_trial, model_source
 
-        study, _ = _load_study(_paths(args), args.study)
-        trial = final_trial(study)
-        model, taken = model_source(study, trial, None)
+        paths = run_paths(args)
+        study, _ = _load_study(paths, args.study)
+        store = artifact_store(paths)
+        trial = final_trial(study, store)
+        model, taken = model_source(study, trial, store)
         print(f"scoring trial {trial.number}: {taken}")
-    records = _config(args.config).data
+    records = run_config(args.config).data
     result, on_board = score_with_on_board(model, records, on_board=not args.no_on_board)
     print(result.describe() + ("" if on_board is None else "\n" + on_board.describe()))
     if args.out:
@@ -310,7 +314,8 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
     """Serve optuna-dashboard on the studies' storage and artifact store, on 127.0.0.1."""
     from hpo_nowcast.dashboard import serve
 
-    serve(_paths(args), args.study, args.port)
+    paths = run_paths(args)
+    serve(paths, artifact_store(paths), study=args.study, port=args.port)
     return 0
 
 
@@ -319,11 +324,12 @@ def cmd_export(args: argparse.Namespace) -> int:
     from hpo_nowcast.onboard.formats import format_of
     from hpo_nowcast.study.export import export_study_model
 
-    paths = _paths(args)
+    paths = run_paths(args)
     study, _ = _load_study(paths, args.study)
     result = export_study_model(
         study,
         paths,
+        artifact_store(paths),
         trial=args.trial,
         seed=args.seed,
         out=Path(args.out) if args.out else None,
@@ -425,8 +431,7 @@ def main(argv: list[str] | None = None) -> int:
     interrupt_on_stop_signals()
     try:
         key = " ".join(filter(None, (args.command, getattr(args, "data_command", None))))
-        with RunPaths.one_command():  # the runs root the storage's paths are relative to
-            return _COMMANDS[key](args)
+        return _COMMANDS[key](args)
     except NowcastError as error:
         print(f"hpo-nowcast: error: {error}", file=sys.stderr)
         return 2

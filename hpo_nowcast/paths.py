@@ -2,9 +2,9 @@
 
 The runs root holds the embedded storage (``studies.db``), the Optuna artifact store
 (``artifacts/``), one folder per study, ``train/`` and the comparisons. It is
-``./studies/runs`` under the working directory unless ``--runs DIR`` or the environment
-variable ``HPO_NOWCAST_RUNS`` moves it. Precedence: an explicit ``--storage`` or
-``--artifacts``, then ``--runs``, then ``HPO_NOWCAST_RUNS``, then the default.
+``./studies/runs`` under the working directory unless the command line moves it (the entry
+layer, :mod:`hpo_nowcast.arguments`, says how); an explicit storage URL or artifact store
+(a folder, or ``s3://bucket/prefix``) wins over the runs root's own.
 
 A study's folder holds what its commands write::
 
@@ -17,13 +17,10 @@ A study's folder holds what its commands write::
 and ``reproduce-<horizon>/`` holds a reproduction of the paper (its record, tables, figures
 and ``reproduce.md``), copied to ``benchmarks/results/reproduce-<horizon>/`` for committing.
 
-Commands record what they write as study user attributes, with absolute paths, and later
-commands read the records instead of deriving the paths again: ``study`` records its run
-folder, ``refit`` its record (``refit``), ``evaluate`` its report folder, the artifact store
-it attached to and each calibrated model. So ``evaluate --out X`` then ``export`` exports
-the model calibrated in X, and every command works from any folder.
-
-The paths are plain values; the records go through the study object a command holds.
+Commands record what they write as study user attributes (:mod:`hpo_nowcast.study.attrs`),
+relative to the runs root (:func:`portable`), and later commands read the records instead of
+deriving the paths again. The paths here are plain values, passed as arguments: nothing in
+the library reads them from the environment.
 """
 
 from __future__ import annotations
@@ -37,36 +34,14 @@ import sqlite3
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from hpo_nowcast.errors import ConfigError, NowcastError
 
-if TYPE_CHECKING:
-    import optuna
-
-#: The environment variable that moves the runs root.
-RUNS_VARIABLE = "HPO_NOWCAST_RUNS"
-#: The environment variable that names the artifact store, as --artifacts does.
-STORE_VARIABLE = "HPO_NOWCAST_ARTIFACTS"
-#: The runs root where neither ``--runs`` nor the variable says otherwise.
+#: The runs root where the command line gives none.
 DEFAULT_RUNS = Path("studies", "runs")
 STORAGE_FILE = "studies.db"
 ARTIFACTS = "artifacts"
 COST_MODEL_FILE = "latency-cost-model.json"  # this machine's nowcast latency cost model
-
-# Study user attributes: where a command wrote what a later command reads.
-RUN_FOLDER = "run_folder"  # by study
-REPORT = "report"  # by evaluate: its report folder
-CALIBRATED = "calibrated"  # by evaluate: trial number -> its calibrated model
-ARTIFACT_STORE = "artifact_store"  # by evaluate (and study --artifacts)
-# refit.REFIT_ATTRIBUTE ("refit"), by refit: the path of its record
-
-PRECEDENCE = (
-    f"Paths: an explicit --storage or --artifacts wins, then --runs, then ${RUNS_VARIABLE}, "
-    f"then ./{DEFAULT_RUNS.as_posix()} under the working directory. The runs root holds the "
-    f"storage ({STORAGE_FILE}), the artifact store ({ARTIFACTS}/) and one folder per study; "
-    f"${STORE_VARIABLE} stands for --artifacts."
-)
 
 
 def packaged_files(folder: str) -> dict[str, Path]:
@@ -93,9 +68,8 @@ def packaged_or_file(name: str | Path, folder: str, what: str) -> Path:
 
 
 def runs_root(runs: str | Path | None = None) -> Path:
-    """The runs root: ``runs``, else ``$HPO_NOWCAST_RUNS``, else ``./studies/runs``; absolute."""
-    chosen = runs or os.environ.get(RUNS_VARIABLE) or DEFAULT_RUNS
-    return Path(chosen).expanduser().absolute()
+    """The runs root: ``runs``, else ``./studies/runs``; absolute."""
+    return Path(runs or DEFAULT_RUNS).expanduser().absolute()
 
 
 def sqlite_file(url: str) -> Path | None:
@@ -183,7 +157,8 @@ class RunPaths:
 
     root: Path
     storage: str | None = None  # an explicit storage URL (--storage)
-    artifacts: Path | None = None  # an explicit artifact store (--artifacts)
+    artifacts: str | None = None  # an explicit artifact store: a folder or s3://bucket/prefix
+    s3_endpoint: str | None = None  # an S3 endpoint URL; None: boto3's own configuration
 
     @classmethod
     def resolve(
@@ -191,36 +166,18 @@ class RunPaths:
         runs: str | Path | None = None,
         storage: str | None = None,
         artifacts: str | Path | None = None,
+        s3_endpoint: str | None = None,
     ) -> RunPaths:
-        """The paths as the command line gives them, with the precedence of the module doc."""
-        artifacts = artifacts or os.environ.get(STORE_VARIABLE)
-        store = Path(artifacts).expanduser().absolute() if artifacts else None
-        return cls(runs_root(runs), storage or None, store)
-
-    @staticmethod
-    @contextlib.contextmanager
-    def one_command():
-        """A command's length, for :meth:`for_this_command`: ``$HPO_NOWCAST_RUNS`` and
-        ``$HPO_NOWCAST_ARTIFACTS`` are restored after it (a command called in-process, as the
-        tests do, leaves no trace)."""
-        before = {name: os.environ.get(name) for name in (RUNS_VARIABLE, STORE_VARIABLE)}
-        try:
-            yield
-        finally:
-            for name, value in before.items():
-                if value is None:
-                    os.environ.pop(name, None)
-                else:
-                    os.environ[name] = value
-
-    def for_this_command(self) -> RunPaths:
-        """These paths, with their runs root and artifact store made this process's
-        (``$HPO_NOWCAST_RUNS``, ``$HPO_NOWCAST_ARTIFACTS``, which the workers it spawns
-        inherit): what the storage's relative paths resolve against, and where a trial's
-        checkpoint is fetched from when this host has no copy."""
-        os.environ[RUNS_VARIABLE] = str(self.root)
-        os.environ[STORE_VARIABLE] = str(self.artifact_store)
-        return self
+        """The paths as the command line gives them: folders made absolute."""
+        store = str(artifacts) if artifacts else None
+        if store and not store.startswith("s3://"):
+            store = str(Path(store).expanduser().absolute())
+        return cls(
+            runs_root(runs),
+            storage=storage or None,
+            artifacts=store,
+            s3_endpoint=s3_endpoint or None,
+        )
 
     @property
     def storage_url(self) -> str:
@@ -254,10 +211,12 @@ class RunPaths:
         return self.root / COST_MODEL_FILE
 
     @property
-    def artifact_store(self) -> Path:
-        """``--artifacts``; else next to an SQLite storage file; else under the runs root."""
+    def artifact_store(self) -> Path | str:
+        """The explicit artifact store; else next to an SQLite storage file; else under the
+        runs root: a folder, or an ``s3://`` URL
+        (:class:`hpo_nowcast.study.artifacts.ArtifactStore` opens it)."""
         if self.artifacts is not None:
-            return self.artifacts
+            return self.artifacts if self.artifacts.startswith("s3://") else Path(self.artifacts)
         file = sqlite_file(self.storage_url)
         return (file.parent.absolute() if file else self.root) / ARTIFACTS
 
@@ -288,88 +247,22 @@ class RunPaths:
 RESULTS = Path("benchmarks", "results")
 
 
-def portable(path: str | Path, root: str | Path | None = None) -> str:
-    """``path`` as the storage records it: relative to the runs root ``root`` (default: this
-    command's, :func:`runs_root`) where it lies under it, so that the runs root moved or
-    copied elsewhere, or mounted elsewhere on another host, still finds it; absolute where
-    it lies outside (a folder the user named)."""
-    path, root = Path(path).absolute(), runs_root(root)
+def portable(path: str | Path, root: str | Path) -> str:
+    """``path`` as the storage records it: relative to the runs root ``root`` where it lies
+    under it, so that the runs root moved or copied elsewhere, or mounted elsewhere on another
+    host, still finds it; absolute where it lies outside (a folder the user named)."""
+    path, root = Path(path).absolute(), Path(root).absolute()
     try:
         return path.relative_to(root).as_posix()
     except ValueError:
         return str(path)
 
 
-def located(value: str | Path, root: str | Path | None = None) -> Path:
-    """Where a recorded path lies now: a relative one under the runs root ``root`` (default:
-    this command's); an absolute one (recorded before paths were portable) as it is."""
+def located(value: str | Path, root: str | Path) -> Path:
+    """Where a recorded path lies now: a relative one under the runs root ``root``; an
+    absolute one as it is."""
     path = Path(value)
-    return path if path.is_absolute() else runs_root(root) / path
-
-
-def record(study: optuna.Study, key: str, path: Path, root: Path | None = None) -> None:
-    """Record, as a study user attribute, where a command wrote something (:func:`portable`).
-    The artifact store is recorded only under the runs root: one outside it (shared by the
-    hosts of a study, each mounting it where it likes) is given to every command
-    (``--artifacts`` or ``$HPO_NOWCAST_ARTIFACTS``), not kept as one host's path."""
-    value = portable(path, root)
-    if key == ARTIFACT_STORE and Path(value).is_absolute():
-        return
-    if study.user_attrs.get(key) != value:
-        study.set_user_attr(key, value)
-
-
-def recorded(study: optuna.Study, key: str, root: Path | None = None) -> Path | None:
-    value = study.user_attrs.get(key)
-    return located(value, root) if value else None
-
-
-def study_paths(study: optuna.Study, runs: RunPaths | None = None) -> StudyPaths:
-    """A study's folder as ``study`` recorded it; for a study started before that record,
-    where its trials' checkpoints lie; else (no trial yet) under ``runs``."""
-    root = None if runs is None else runs.root
-    folder = recorded(study, RUN_FOLDER, root)
-    if folder is not None:
-        return StudyPaths(folder)
-    for trial in study.get_trials(deepcopy=False):
-        path = trial.user_attrs.get("checkpoint")
-        if path:  # <run folder>/checkpoints/trial-N.safetensors
-            return StudyPaths(located(path, root).parent.parent)
-    if runs is not None:
-        return runs.study(study.study_name)
-    raise NowcastError(f"study '{study.study_name}' has no trial with a checkpoint yet")
-
-
-def record_calibrated(
-    study: optuna.Study, trial: int, path: Path, root: Path | None = None
-) -> None:
-    """Record the calibrated model ``evaluate`` wrote for ``trial``."""
-    models = dict(study.user_attrs.get(CALIBRATED, {}))
-    models[str(trial)] = portable(path, root)
-    study.set_user_attr(CALIBRATED, models)
-
-
-def calibrated_model(study: optuna.Study, trial: int) -> Path | None:
-    """The calibrated model of ``trial`` as ``evaluate`` recorded it; for a study evaluated
-    before that record, where ``evaluate`` wrote it by default; None if neither."""
-    value = study.user_attrs.get(CALIBRATED, {}).get(str(trial))
-    if value:
-        return located(value)
-    try:
-        return study_paths(study).report.calibrated(trial)
-    except NowcastError:
-        return None
-
-
-def recorded_artifact_store(storage, study: str | None = None) -> Path | None:
-    """The artifact store ``evaluate`` recorded: the given study's, else the one all the
-    storage's studies that recorded one agree on."""
-    stores = {
-        frozen.user_attrs[ARTIFACT_STORE]
-        for frozen in storage.get_all_studies()
-        if ARTIFACT_STORE in frozen.user_attrs and study in (None, frozen.study_name)
-    }
-    return located(stores.pop()) if len(stores) == 1 else None
+    return path if path.is_absolute() else Path(root) / path
 
 
 def replace_atomically(path: Path, write: Callable[[Path], object]) -> Path:

@@ -10,9 +10,9 @@ import pytest
 from helpers import write_records_config, write_runs
 
 from hpo_nowcast.cli import main
-from hpo_nowcast.study import compare
-from hpo_nowcast.study.compare import CPUBudget, RunHistory, Space, grid_budget
-from hpo_nowcast.study.compare_report import NOT_REACHED, comparison_table, headline
+from hpo_nowcast.experiments import compare
+from hpo_nowcast.experiments.compare import CPUBudget, RunHistory, Space, grid_budget
+from hpo_nowcast.experiments.compare_report import NOT_REACHED, comparison_table, headline
 
 NAN = math.nan
 
@@ -160,7 +160,7 @@ def test_compare_command_runs_every_method_at_the_grid_budget_and_resumes(
     committed = tmp_path / "committed"
     shutil.copytree(folder, committed)
     shutil.rmtree(tmp_path / "studies")
-    monkeypatch.setattr("hpo_nowcast.study.compare.run_study", trained_again)
+    monkeypatch.setattr("hpo_nowcast.experiments.compare.run_study", trained_again)
     assert main([*args, "--out", str(committed)]) == 0
     assert "finished, taken from" in capsys.readouterr().out
     assert pd.read_csv(committed / "runs.csv").equals(runs)

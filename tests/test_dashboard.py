@@ -17,7 +17,7 @@ from pathlib import Path
 import optuna
 import pytest
 
-from hpo_nowcast.study.storage import attach_to_trial
+from hpo_nowcast.study.artifacts import ArtifactStore
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMEDRIVER = Path("/usr/bin/chromedriver")
@@ -46,9 +46,8 @@ def make_study_with_a_figure(folder: Path) -> tuple[str, int]:
     axis.set_title("nowcast example")
     figure.savefig(folder / "examples.png")
     plt.close(figure)
-    store = optuna.artifacts.FileSystemArtifactStore(runs / "artifacts")
-    (runs / "artifacts").mkdir()
-    attach_to_trial(storage, study.best_trial, store, folder / "examples.png")
+    store = ArtifactStore(str(runs / "artifacts"), runs)
+    store.put(folder / "examples.png", attach_to=study.best_trial, storage=storage)
     return url, study.best_trial.number
 
 

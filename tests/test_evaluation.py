@@ -232,7 +232,7 @@ def test_the_trial_report_figures_carry_units_on_their_axes(tmp_path, data, monk
 def test_the_reproduction_figures_carry_units_on_their_axes(tmp_path, monkeypatch):
     from hpo_nowcast.config import DataConfig
     from hpo_nowcast.evaluation.figures import variable_units
-    from hpo_nowcast.study.reproduce_report import (
+    from hpo_nowcast.experiments.reproduce_report import (
         plot_examples,
         plot_residual_pdfs,
         plot_residual_stats,

@@ -44,16 +44,19 @@ from hpo_nowcast.cli import main
 from hpo_nowcast.models.checkpoint import load_checkpoint, save_checkpoint
 from hpo_nowcast.models.model import Seq2Seq
 from hpo_nowcast.models.training_state import TrainingState, save_training_state
-from hpo_nowcast.paths import RunPaths, calibrated_model
+from hpo_nowcast.paths import RunPaths, located
 from hpo_nowcast.study import objective as objective_module
 from hpo_nowcast.study import refit as refit_module
 from hpo_nowcast.study import storage as storage_module
+from hpo_nowcast.study.artifacts import ArtifactStore
+from hpo_nowcast.study.attrs import calibrated_model
 from hpo_nowcast.study.definitions import study_definition_from_dict
-from hpo_nowcast.study.evaluate import EvaluationOptions, evaluate_study, load_study
+from hpo_nowcast.study.evaluate import EvaluationOptions, evaluate_study
+from hpo_nowcast.study.lookups import load_study
 from hpo_nowcast.study.plan import StudyPlan
-from hpo_nowcast.study.refit import RefitRecord
+from hpo_nowcast.study.refit_record import RefitRecord
 from hpo_nowcast.study.run import run_study
-from hpo_nowcast.study.storage import CHECKPOINT_ARTIFACT, default_storage_url, open_storage
+from hpo_nowcast.study.storage import default_storage_url, open_storage
 
 SPAWN = multiprocessing.get_context("spawn")
 
@@ -425,10 +428,11 @@ def assert_consistent(paths, name, result):
     study, storage = load_study(paths, name)
     (evaluation,) = result.evaluations
     trial = next(t for t in study.trials if t.number == evaluation.trial)
-    model = load_checkpoint(calibrated_model(study, trial.number))
+    model = load_checkpoint(calibrated_model(study, trial.number, paths.root))
     assert model.calibration == evaluation.calibration.to_dict()
     assert "examples.png" in result.report.read_text()
-    checkpoints = {t.user_attrs.get(CHECKPOINT_ARTIFACT) for t in study.trials}  # the study's
+    store = ArtifactStore.of(paths)  # the trials' checkpoints, by their ids in the store
+    checkpoints = {store.key(located(t.user_attrs["checkpoint"], paths.root)) for t in study.trials}
     metas = [
         m for m in get_all_artifact_meta(trial, storage=storage) if m.artifact_id not in checkpoints
     ]
@@ -451,7 +455,7 @@ def test_evaluate_killed_while_writing_keeps_the_last_model_and_runs_again(
     folder, paths, name = evaluated
     monkeypatch.chdir(folder)  # the config's records are relative to it
     study, _ = load_study(paths, name)
-    model = calibrated_model(study, study.best_trial.number)
+    model = calibrated_model(study, study.best_trial.number, paths.root)
     before = model.read_bytes()
     run_killed(evaluate_killed, paths, name, what)
     if what == "the calibrated model":
@@ -481,7 +485,7 @@ def test_refit_killed_while_saving_a_model_is_continued_by_the_same_command(eval
     refit += ["--seeds", "3", "--no-progress"]
     run_killed(refit_killed, refit)  # seed 0 is the trial's own model; seed 2 dies saving
     record = paths.study(name).refit_record
-    assert [r.seed for r in RefitRecord.load(record).runs] == [0, 1]
+    assert [r.seed for r in RefitRecord.load(record, paths.root).runs] == [0, 1]
     real_train, trained = refit_module.train, []
 
     def train(config, data, **kwargs):
@@ -491,7 +495,7 @@ def test_refit_killed_while_saving_a_model_is_continued_by_the_same_command(eval
     monkeypatch.setattr(refit_module, "train", train)
     assert main(refit) == 0
     assert trained == [2]
-    runs = RefitRecord.load(record).runs
+    runs = RefitRecord.load(record, paths.root).runs
     assert [r.seed for r in runs] == [0, 1, 2]
     for run in runs:
         assert load_checkpoint(run.checkpoint).extra["refit_seed"] == run.seed

@@ -106,11 +106,11 @@ def test_a_two_objective_study_runs_resumes_and_keeps_the_front(tmp_path, tiny_c
     assert summary.fastest_near_best is fastest_near_best(study) or (
         summary.fastest_near_best.number == fastest_near_best(study).number
     )
-    lines = summary.describe(plan.paths, tmp_path / "artifacts")
+    lines = summary.describe(plan.paths, plan.store)
     assert any(line.startswith("Pareto front of") for line in lines)
     assert plan.paths.front_figure.is_file() and plan.paths.front_table.is_file()
     assert study.user_attrs["front_artifact"]["trials"] == sorted(t.number for t in front)
-    summary.describe(plan.paths, tmp_path / "artifacts")  # the same front: attached once
+    summary.describe(plan.paths, plan.store)  # the same front: attached once
     again = optuna.load_study(study_name="two", storage=plan.storage_url)
     assert len(optuna.artifacts.get_all_artifact_meta(again)) == 1
 
@@ -171,7 +171,7 @@ def test_max_latency_takes_the_most_accurate_front_trial_measured_within_it():
     assert within_budget(front, lambda t: measured[t.number], max_latency_ms=1)[0] is None
     table = front_table(study)
     assert list(table.trial) == [3, 2, 1, 0]
-    from hpo_nowcast.study.refit import best_trials
+    from hpo_nowcast.study.lookups import best_trials
 
     assert [t.number for t in best_trials(study, 2)] == [3, 2]  # --top 2 of evaluate, refit
     assert fastest_near_best(study).number == 3  # none other within 5 % of 0.2
@@ -182,20 +182,22 @@ def test_export_with_a_latency_budget_names_each_measurement(monkeypatch):
 
     study = hand_built_front()
     lines = []
-    monkeypatch.setattr(export, "model_source", lambda s, t, seed=None: (t.number, ""))
+    monkeypatch.setattr(export, "model_source", lambda s, t, store, seed=None: (t.number, ""))
     monkeypatch.setattr(export, "load_checkpoint", lambda number: type("C", (), {"model": number}))
     speeds = {3: 28.0, 2: 11.0, 1: 4.5, 0: 1.2}
     monkeypatch.setattr(
         latency, "measure_latency", lambda n: latency.Latency(speeds[n], speeds[n] * 1.2, "x", 40)
     )
-    assert export.pick_for_latency(study, 10, announce=lines.append).number == 1
+    assert (
+        export.pick_for_latency(study, None, max_latency_ms=10, announce=lines.append).number == 1
+    )
     assert lines[0].startswith("trial 2: measured 13.20 ms p99 (11.00 ms median;")
     assert lines[0].endswith(": over 10 ms")
     assert lines[1].startswith("trial 1: measured 5.40 ms p99 (4.50 ms median;")
     assert lines[1].endswith(": within 10 ms")
     assert lines[-1] == "took trial 1: the most accurate with a p99 within 10 ms"
     with pytest.raises(NowcastError, match="no trial on the front .* within 1 ms p99"):
-        export.pick_for_latency(study, 1, announce=lines.append)
+        export.pick_for_latency(study, None, max_latency_ms=1, announce=lines.append)
 
 
 def test_a_latency_budget_holds_at_the_p99_not_the_median(monkeypatch):
@@ -205,20 +207,20 @@ def test_a_latency_budget_holds_at_the_p99_not_the_median(monkeypatch):
 
     study = hand_built_front()
     lines = []
-    monkeypatch.setattr(export, "model_source", lambda s, t, seed=None: (t.number, ""))
+    monkeypatch.setattr(export, "model_source", lambda s, t, store, seed=None: (t.number, ""))
     monkeypatch.setattr(export, "load_checkpoint", lambda number: type("C", (), {"model": number}))
     # (median, p99): trial 2 is over at both; trial 1 has a median of 4.5 ms, under a 5 ms
     # budget, and a p99 of 9 ms, over it (the 2 ms case of trial 42: 1.8 ms median, 3.5 p99)
     timings = {3: (28.0, 30.0), 2: (5.5, 7.0), 1: (4.5, 9.0), 0: (1.2, 1.6)}
     monkeypatch.setattr(latency, "measure_latency", lambda n: latency.Latency(*timings[n], "x", 40))
-    assert export.pick_for_latency(study, 5, announce=lines.append).number == 0
+    assert export.pick_for_latency(study, None, max_latency_ms=5, announce=lines.append).number == 0
     assert [line.split(":")[0] for line in lines[:-1]] == ["trial 2", "trial 1", "trial 0"]
     assert lines[1].startswith("trial 1: measured 9.00 ms p99 (4.50 ms median;")
     assert lines[1].endswith(": over 5 ms")
     assert lines[-1] == "took trial 0: the most accurate with a p99 within 5 ms"
     # no trial's p99 is within 1.5 ms, though trial 0's median is: none is taken
     with pytest.raises(NowcastError, match=r"within 1.5 ms p99 here \(3: over 2x, unmeasured, "):
-        export.pick_for_latency(study, 1.5, announce=lines.append)
+        export.pick_for_latency(study, None, max_latency_ms=1.5, announce=lines.append)
 
 
 def test_the_packaged_two_objective_space_loads_and_a_limit_needs_it(tmp_path, capsys):

@@ -5,7 +5,8 @@ import optuna
 import pandas as pd
 import pytest
 
-from hpo_nowcast.study.importance import attach_to_study, importance_table, write_importances
+from hpo_nowcast.study.artifacts import ArtifactStore
+from hpo_nowcast.study.importance import importance_table, write_importances
 
 
 def synthetic_study(storage=None, trials=24):
@@ -42,20 +43,20 @@ def test_the_parameter_the_loss_depends_on_matters_most_to_both_evaluators():
 def test_importances_are_attached_to_the_study_once(tmp_path):
     storage = optuna.storages.RDBStorage(f"sqlite:///{tmp_path}/studies.db")
     study = synthetic_study(storage)
-    store = optuna.artifacts.FileSystemArtifactStore(tmp_path / "artifacts")
-    (tmp_path / "artifacts").mkdir()
+    store = ArtifactStore(str(tmp_path / "artifacts"), tmp_path)
     table, files = write_importances(study.trials, tmp_path / "report", title="synthetic")
     assert [f.name for f in files] == ["importances.csv", "importances.png"]
     assert pd.read_csv(files[0]).equals(table.reset_index(drop=True))
     assert files[1].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    attach_to_study(study, store, files)
-    attach_to_study(study, store, files)  # evaluating again replaces, attaches nothing twice
+    for _ in range(2):  # evaluating again replaces, attaches nothing twice
+        for path in files:
+            store.put(path, attach_to=study)
     loaded = optuna.load_study(study_name="synthetic", storage=storage)
     metas = optuna.artifacts.get_all_artifact_meta(loaded)
     assert sorted(m.filename for m in metas) == ["importances.csv", "importances.png"]
     back = tmp_path / "back.csv"
     csv = next(m for m in metas if m.filename == "importances.csv")
     optuna.artifacts.download_artifact(
-        artifact_store=store, file_path=str(back), artifact_id=csv.artifact_id
+        artifact_store=store.backend, file_path=str(back), artifact_id=csv.artifact_id
     )
     assert back.read_bytes() == files[0].read_bytes()

@@ -19,6 +19,7 @@ LAYERS = (
     ("evaluation", None),
     ("onboard", None),
     ("study", None),
+    ("experiments", None),
     ("entry", {"cli", "arguments", "dashboard", "__init__"}),
 )
 LONG_MODULES = {"data/seakeeping.py"}  # one physical model whose docstring derives it: kept whole

@@ -1,9 +1,11 @@
 """Three hosts that share only the PostgreSQL URL and one artifact folder run one study;
 three more, given only those two, refit, evaluate and export its best trial, each taking what
-the one before wrote from the artifact store."""
+the one before wrote from the artifact store. Every host has its own copy of the records, at
+a path of its own: a model names its records relative to the folder a command runs in."""
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import uuid
@@ -11,9 +13,9 @@ import uuid
 import optuna
 import pytest
 from helpers import postgres_or_skip, write_records_config, write_runs
+from optuna.artifacts import get_all_artifact_meta
 
 from hpo_nowcast.study.grid_once import counts_for_total
-from hpo_nowcast.study.storage import CHECKPOINT_ARTIFACT
 
 SPACE = (
     "sampler: tpe\nn_startup_trials: 4\npruner: none\n"
@@ -63,7 +65,12 @@ def test_three_hosts_run_one_study_and_a_fourth_refits_evaluates_and_exports(tmp
     points = [json.dumps(t.params, sort_keys=True) for t in counted]
     assert len(set(points)) == 12  # no two hosts proposed the same point
     complete = [t for t in counted if t.state.name == "COMPLETE"]
-    assert complete and all(CHECKPOINT_ARTIFACT in t.user_attrs for t in complete)
+    attached = [{m.filename for m in get_all_artifact_meta(t, storage=storage)} for t in complete]
+    assert complete and all(
+        f"trial-{t.number}.safetensors" in a for t, a in zip(complete, attached, strict=True)
+    )
+    for folder in folders[:3]:  # the study's hosts and their records are gone
+        shutil.rmtree(folder)
     # Three more hosts, each given only the URL and the artifact folder: the fourth refits,
     # the fifth evaluates its refit model, the sixth exports the model the fifth calibrated.
     extra = [tmp_path / f"host{i}" for i in range(4, 6)]
@@ -76,7 +83,8 @@ def test_three_hosts_run_one_study_and_a_fourth_refits_evaluates_and_exports(tmp
         process = command(folders[index], envs[index], *arguments)
         out, _ = process.communicate(timeout=600)
         assert process.returncode == 0, out
-    assert list((folders[3] / "runs" / "cache").glob("*.safetensors"))  # fetched from the store
+    # fetched from the store, into the place the trial recorded under this host's runs root
+    assert list((folders[3] / "runs" / name / "checkpoints").glob("*.safetensors"))
     assert "refit model of trial" in out and "has not been evaluated" not in out  # calibrated
     (exported,) = (folders[5] / "runs" / name / "exports").glob("*.onnx")
     from hpo_nowcast.onboard.runtime import load_model
@@ -91,27 +99,21 @@ def test_three_hosts_run_one_study_and_a_fourth_refits_evaluates_and_exports(tmp
     assert str(tmp_path) not in json.dumps(recorded, default=str)  # no host's path, no store's
 
 
-def test_a_file_one_host_shares_is_fetched_into_place_by_another(tmp_path, monkeypatch):
-    """Training states, refit records and models, calibrated models: shared under their path
+def test_a_file_one_host_puts_is_fetched_into_place_by_another(tmp_path):
+    """Training states, refit records and models, calibrated models: put under their path
     relative to the runs root, fetched into the same place under another host's runs root."""
-    from hpo_nowcast.paths import RUNS_VARIABLE, STORE_VARIABLE
-    from hpo_nowcast.study.storage import fetch, share, unshare
+    from hpo_nowcast.study.artifacts import ArtifactStore
 
-    monkeypatch.setenv(STORE_VARIABLE, str(tmp_path / "store"))
     first, second = tmp_path / "a" / "runs", tmp_path / "b" / "runs"
-    monkeypatch.setenv(RUNS_VARIABLE, str(first))
+    here, there = (ArtifactStore(str(tmp_path / "store"), root) for root in (first, second))
     state = first / "study" / "rungs" / "trial-3.safetensors"
     state.parent.mkdir(parents=True)
     state.write_bytes(b"a training state")
-    share(state)
-    outside = tmp_path / "elsewhere.bin"
-    outside.write_bytes(b"not the runs root's")
-    share(outside)  # a file outside the runs root is not shared
-    monkeypatch.setenv(RUNS_VARIABLE, str(second))  # the other host
-    there = second / "study" / "rungs" / "trial-3.safetensors"
-    assert fetch(there) == there and there.read_bytes() == b"a training state"
+    here.put(state)
+    fetched = second / "study" / "rungs" / "trial-3.safetensors"
+    assert there.get(fetched) == fetched and fetched.read_bytes() == b"a training state"
     missing = second / "study" / "rungs" / "trial-4.safetensors"
-    assert fetch(missing) == missing and not missing.exists()  # nobody shared it
+    assert there.get(missing) == missing and not missing.exists()  # nobody put it
     assert len(list((tmp_path / "store").iterdir())) == 1
-    unshare(there)  # no longer needed: its copy leaves the store
+    there.drop(fetched)  # no longer needed: its copy leaves the store
     assert not list((tmp_path / "store").iterdir())

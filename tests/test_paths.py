@@ -10,10 +10,12 @@ import pytest
 from helpers import run_tiny_grid_study, write_records_config, write_runs
 
 from hpo_nowcast.arguments import build_parser as _parser
+from hpo_nowcast.arguments import run_paths
 from hpo_nowcast.cli import main
 from hpo_nowcast.errors import ConfigError
 from hpo_nowcast.models.checkpoint import load_checkpoint
-from hpo_nowcast.paths import CALIBRATED, REPORT, RUN_FOLDER, RunPaths, StudyPaths
+from hpo_nowcast.paths import RunPaths, StudyPaths
+from hpo_nowcast.study.attrs import CALIBRATED, REPORT, RUN_FOLDER
 from hpo_nowcast.study.definitions import definition_file, packaged_definitions
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,9 +33,14 @@ def test_the_runs_root_precedence(tmp_path, monkeypatch):
     assert default.artifact_store == default.root / "artifacts"
     assert default.study("s") == StudyPaths(default.root / "s")
     assert default.train("gru", "t") == default.root / "train" / "gru-t"
-    monkeypatch.setenv("HPO_NOWCAST_RUNS", str(tmp_path / "variable"))
-    assert RunPaths.resolve().root == tmp_path / "variable"
-    assert RunPaths.resolve("flag").root == tmp_path / "flag"  # --runs before the variable
+    variable = {"HPO_NOWCAST_RUNS": str(tmp_path / "variable")}  # only the entry layer reads it
+    assert run_paths(_parser().parse_args(["export", "--study", "s"]), variable).root == (
+        tmp_path / "variable"
+    )
+    flag = _parser().parse_args(["export", "--study", "s", "--runs", "flag"])
+    assert run_paths(flag, variable).root == tmp_path / "flag"  # --runs before the variable
+    store = {"HPO_NOWCAST_ARTIFACTS": "s3://bucket/prefix"}
+    assert run_paths(flag, store).artifact_store == "s3://bucket/prefix"
     explicit = RunPaths.resolve("flag", storage=f"sqlite:///{tmp_path}/elsewhere/my.db")
     assert explicit.storage_url == f"sqlite:///{tmp_path}/elsewhere/my.db"
     assert explicit.artifact_store == tmp_path / "elsewhere" / "artifacts"  # beside its storage
@@ -133,6 +140,7 @@ def test_evaluate_out_then_export_takes_the_calibrated_model_from_any_folder(
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
     monkeypatch.setenv("HPO_NOWCAST_RUNS", str(runs))
+    write_runs(elsewhere / "records")  # records by name: this folder holds its own copy
     out = tmp_path / "my-report"
     evaluate = ["evaluate", "--study", STUDY, "--samples", "10", "--out", str(out)]
     assert main([*evaluate, "--no-progress"]) == 0
@@ -154,7 +162,6 @@ def test_evaluate_out_then_export_takes_the_calibrated_model_from_any_folder(
     assert (runs / STUDY / "refit" / "refit.json").is_file()
     printed = capsys.readouterr().out  # the printed form: the table and the model it hands over
     assert "refit mean" in printed and "final model: refit model of trial" in printed
-    write_runs(elsewhere / "records")
     config = write_records_config(elsewhere / "run.yaml", folder="records")
     assert main(["train", "--config", str(config), "--max-epochs", "1", "--no-progress"]) == 0
     (trained,) = (runs / "train").glob("gru-*/model.safetensors")

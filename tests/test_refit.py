@@ -8,11 +8,18 @@ import pytest
 from helpers import run_tiny_grid_study
 
 from hpo_nowcast.models.checkpoint import load_checkpoint
-from hpo_nowcast.paths import portable
+from hpo_nowcast.paths import RunPaths, portable
 from hpo_nowcast.study import refit as refit_module
-from hpo_nowcast.study.refit import REFIT_ATTRIBUTE, refit_record, refit_study
+from hpo_nowcast.study.artifacts import ArtifactStore
+from hpo_nowcast.study.attrs import REFIT
+from hpo_nowcast.study.lookups import best_trials, refit_record
+from hpo_nowcast.study.refit import refit_study
 
 STUDY = "gru-grid-quick-tiny-run"
+
+
+def store(tmp_path) -> ArtifactStore:
+    return ArtifactStore.of(RunPaths(tmp_path / "studies" / "runs"))
 
 
 def load(tmp_path) -> optuna.Study:
@@ -36,8 +43,8 @@ def test_refit_trains_each_seed_once_and_resumes_after_a_kill(tmp_path, monkeypa
     # exactly so), not trained again; seeds 1 and 2 train.
     monkeypatch.setattr(refit_module, "train", killed_after_two)
     with pytest.raises(KeyboardInterrupt):
-        refit_study(study, top=2, seeds=3, budget="quick", progress=False)
-    record = refit_record(load(tmp_path))
+        refit_study(study, store(tmp_path), top=2, seeds=3, budget="quick", progress=False)
+    record = refit_record(load(tmp_path), store(tmp_path))
     assert len(record.runs) == 4  # written after each seed: 0 (the trial), 1, 2, then 0
     values = {t.number: t.value for t in study.trials}
     for run in record.runs:
@@ -50,10 +57,12 @@ def test_refit_trains_each_seed_once_and_resumes_after_a_kill(tmp_path, monkeypa
         "train",
         lambda *a, **k: trained.append(a[0].training.seed) or real_train(*a, **k),
     )
-    result = refit_study(load(tmp_path), top=2, seeds=3, budget="quick", progress=False)
+    result = refit_study(
+        load(tmp_path), store(tmp_path), top=2, seeds=3, budget="quick", progress=False
+    )
     assert result.trained == 2 and trained == [1, 2]
     assert sorted((r.trial, r.seed) for r in result.record.runs) == sorted(
-        (t.number, s) for t in refit_module.best_trials(study, 2) for s in (0, 1, 2)
+        (t.number, s) for t in best_trials(study, 2) for s in (0, 1, 2)
     )
     table = result.tables[result.record.runs[0].trial]
     assert list(table.columns) == [
@@ -65,7 +74,7 @@ def test_refit_trains_each_seed_once_and_resumes_after_a_kill(tmp_path, monkeypa
         "best",  # the plain model of the grid has no guard: no gain column
     ]
     assert table.loc["mean"].notna().all()
-    path = load(tmp_path).user_attrs[REFIT_ATTRIBUTE]  # relative to the runs root
+    path = load(tmp_path).user_attrs[REFIT]  # relative to the runs root
     assert path == f"{STUDY}/refit/refit.json"
     assert json.loads((tmp_path / "studies" / "runs" / path).read_text())["budget"] == "quick"
     for run in result.record.runs:  # each refit model trained at the refit budget, its seed
@@ -97,15 +106,17 @@ def test_a_refit_seed_stopped_midway_continues_from_its_saved_progress(tmp_path,
 
     monkeypatch.setattr(refit_module, "train", stopped_after_3_epochs)
     with pytest.raises(KeyboardInterrupt):
-        refit_study(load(tmp_path), top=1, seeds=2, budget="quick", progress=False)
+        refit_study(load(tmp_path), store(tmp_path), top=1, seeds=2, budget="quick", progress=False)
     (saved,) = tmp_path.glob("studies/runs/*/refit/*-seed-1-progress.safetensors")
     cut_off = load_training_state(saved)
     assert cut_off.epochs == 3 and cut_off.seconds > 0
-    result = refit_study(load(tmp_path), top=1, seeds=2, budget="quick", progress=False)
+    result = refit_study(
+        load(tmp_path), store(tmp_path), top=1, seeds=2, budget="quick", progress=False
+    )
     assert continued[1] == 3 and not saved.exists()  # continued from epoch 3, then deleted
     run = result.record.choose(seed=1)
     trial = next(t for t in load(tmp_path).trials if t.number == run.trial)
-    config = refit_module.BUDGETS["quick"].apply(refit_module.trial_config(trial))
+    config = refit_module.BUDGETS["quick"].apply(refit_module.trial_config(trial, store(tmp_path)))
     config = config.replace("training", seed=1)
     whole = real_train(config, prepare_data(config.data), progress=False)
     assert (run.val_loss, run.epochs) == (whole.best_val_loss, whole.epochs)
@@ -117,14 +128,14 @@ def test_a_refit_seed_stopped_midway_continues_from_its_saved_progress(tmp_path,
 
 @pytest.mark.slow
 def test_evaluate_and_export_take_the_refit_model(tmp_path, monkeypatch):
-    from hpo_nowcast.paths import RunPaths
-    from hpo_nowcast.study.evaluate import EvaluationOptions, evaluate_study, load_study
+    from hpo_nowcast.study.evaluate import EvaluationOptions, evaluate_study
     from hpo_nowcast.study.export import export_study_model
+    from hpo_nowcast.study.lookups import load_study
 
     run_tiny_grid_study(tmp_path, monkeypatch)
     paths = RunPaths(tmp_path / "studies" / "runs")
     study, storage = load_study(paths, STUDY)
-    result = refit_study(study, top=1, seeds=2, budget="quick", progress=False)
+    result = refit_study(study, store(tmp_path), top=1, seeds=2, budget="quick", progress=False)
     chosen = result.record.choose()
     assert chosen.val_loss == min(r.val_loss for r in result.record.runs)
     study, storage = load_study(paths, STUDY)
@@ -143,14 +154,22 @@ def test_evaluate_and_export_take_the_refit_model(tmp_path, monkeypatch):
     )
     calibrated = load_checkpoint(evaluation.calibrated[chosen.trial])
     # the model it calibrated, by its path in the runs root (any host's export reads it so)
-    assert calibrated.extra["source"] == portable(chosen.checkpoint) and calibrated.calibration
+    assert (
+        calibrated.extra["source"] == portable(chosen.checkpoint, paths.root)
+        and calibrated.calibration
+    )
     exported = export_study_model(
-        study, paths, out=tmp_path / "m.safetensors", announce=lambda line: None
+        study, paths, store(tmp_path), out=tmp_path / "m.safetensors", announce=lambda line: None
     )
     assert exported.trial == chosen.trial and exported.calibrated  # the evaluated refit model
     assert exported.taken.startswith(f"refit model of trial {chosen.trial}")
     other = export_study_model(
-        study, paths, seed=1 - chosen.seed, out=tmp_path / "o.safetensors", announce=print
+        study,
+        paths,
+        store(tmp_path),
+        seed=1 - chosen.seed,
+        out=tmp_path / "o.safetensors",
+        announce=print,
     )
     assert f"seed {1 - chosen.seed}" in other.taken and not other.calibrated  # not evaluated
 
@@ -169,14 +188,16 @@ def test_refit_seeds_in_worker_processes_train_the_same_models(tmp_path, monkeyp
     torch.set_num_threads(1)  # as in the workers, so the sums run in the same order
     try:
         parallel = refit_study(
-            load(tmp_path), top=1, seeds=3, budget="quick", jobs=2, progress=False
+            load(tmp_path), store(tmp_path), top=1, seeds=3, budget="quick", jobs=2, progress=False
         )
         parallel.path.unlink()
         reported = {(r.seed, r.epoch) for r in seen}
         for run in parallel.record.runs[1:]:  # seeds 1 and 2, trained in the workers
             assert {(run.seed, e) for e in range(1, run.epochs + 1)} <= reported
         assert all(r.best_loss <= r.val_loss and r.seconds_left_at_least >= 0 for r in seen)
-        serial = refit_study(load(tmp_path), top=1, seeds=3, budget="quick", progress=False)
+        serial = refit_study(
+            load(tmp_path), store(tmp_path), top=1, seeds=3, budget="quick", progress=False
+        )
     finally:
         torch.set_num_threads(threads)
     assert parallel.trained == serial.trained == 3  # seed 0 the trial itself, 1 and 2 trained
@@ -211,13 +232,14 @@ def never_ending(task, data, report=None):
     Path({folder!r}, str(os.getpid())).touch()
     train(config, prepared, progress=False)  # Lightning's, with its own SIGTERM handler
 
-refit.trained_as = lambda trial, config: False
+refit.trained_as = lambda trial, config, store: False
 refit.prepare_data = lambda data: None
 refit._refit_one = never_ending
 
 if __name__ == "__main__":
     interrupt_on_stop_signals()  # as the command line does
-    tasks = [SimpleNamespace(trial=None, config=SimpleNamespace(data=None)) for _ in range(3)]
+    tasks = [SimpleNamespace(trial=None, config=SimpleNamespace(data=None), store=None)
+             for _ in range(3)]
     try:
         list(refit._run_tasks(tasks, bar=tqdm(disable=True), jobs=2))
     except KeyboardInterrupt:
@@ -287,7 +309,7 @@ def test_an_epoch_report_says_where_a_refit_model_stands():
 
 
 def test_a_hybrids_refit_table_shows_its_guard_and_who_wins_each_variable():
-    from hpo_nowcast.study.refit import RefitRecord, RefitRun
+    from hpo_nowcast.study.refit_record import RefitRecord, RefitRun
 
     runs = [
         RefitRun(

@@ -10,12 +10,12 @@ from helpers import TINY_LADDER_BUDGET, write_records_config, write_runs
 from hpo_nowcast.arguments import build_parser
 from hpo_nowcast.config import load_config
 from hpo_nowcast.data.seakeeping import VARIABLES
+from hpo_nowcast.experiments.reproduce import reproduce
+from hpo_nowcast.experiments.reproduce_plan import HORIZONS, PAPER_TABLE2, plan_reproduction
 from hpo_nowcast.paths import RunPaths
 from hpo_nowcast.study import objective as objective_module
 from hpo_nowcast.study import refit as refit_module
 from hpo_nowcast.study.evaluate import EvaluationOptions
-from hpo_nowcast.study.reproduce import reproduce
-from hpo_nowcast.study.reproduce_plan import HORIZONS, PAPER_TABLE2, plan_reproduction
 
 GRID = """sampler: grid
 pruner: none
@@ -197,7 +197,7 @@ def test_a_cell_whose_results_are_committed_is_not_run_again(reproduced, monkeyp
     assert (copy / "fig5-examples.png").stat().st_mtime_ns == figure  # not redrawn
     # A part of other settings (another study) is not taken: the cell would run.
     record = json.loads((copy / "cells" / "rnn" / "record.json").read_text())
-    from hpo_nowcast.study.reproduce_report import read_cell_part
+    from hpo_nowcast.experiments.reproduce_report import read_cell_part
 
     assert read_cell_part(copy / "cells" / "rnn", record["study"]) is not None
     assert read_cell_part(copy / "cells" / "rnn", "another-study") is None
@@ -244,7 +244,7 @@ def test_the_accelerator_moves_grid_refit_and_evaluation_but_names_no_new_study(
 
 def test_a_damaged_committed_cell_is_one_line_naming_it(tmp_path):
     from hpo_nowcast.errors import NowcastError
-    from hpo_nowcast.study.reproduce_report import CELL_FILES, read_cell_part
+    from hpo_nowcast.experiments.reproduce_report import CELL_FILES, read_cell_part
 
     for name in CELL_FILES:
         (tmp_path / name).write_text("a\n1\n")

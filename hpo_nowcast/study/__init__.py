@@ -1,8 +1,12 @@
-"""Studies: the workflows over many trainings, each module one job.
+"""Studies: one study and its final model, each module one job.
 
-``definitions`` (search spaces, samplers, pruners, budgets) -> ``plan`` (one study, opened on
-its storage) -> ``storage`` -> ``grid_once`` (each grid point once) -> ``objective`` ->
-``workers`` and ``climb`` (the ladder's rungs, ``ladder``) -> ``run`` -> ``tables``; then
-``refit``, ``evaluate`` and ``export`` of a study, ``compare``, ``front``, ``reproduce``.
-The last stage: it may import every stage below it.
+``definitions`` (search spaces, samplers, pruners, budgets) -> ``attrs`` (every key a study
+stores) -> ``storage`` (the RDB storage) and ``artifacts`` (the artifact store, a folder or
+S3) -> ``front`` (the Pareto front) -> ``plan`` (one study, opened on its storage) ->
+``grid_once`` (each grid point once) and ``ladder`` -> ``objective`` (one trial) ->
+``processes`` and ``progress`` (worker processes and what they report) -> ``workers`` and
+``climb`` (the ladder's rungs) -> ``run`` (``study``) -> ``tables``; then ``lookups`` (the
+study, its trials, the model to take), ``refit_record`` and ``refit`` (the final model),
+``evaluate``, ``export``, ``importance``, ``stopping``. Above it, :mod:`hpo_nowcast.experiments`
+runs many studies.
 """

@@ -22,19 +22,10 @@ import optuna
 from hpo_nowcast.data.windows import PreparedData
 from hpo_nowcast.errors import ConfigError
 from hpo_nowcast.paths import located
+from hpo_nowcast.study.attrs import CONTINUES, POINT, RUNG, STATE, TRAIN_SECONDS
 from hpo_nowcast.study.grid_once import is_done, params_key, point_of, rung_key, visited
-from hpo_nowcast.study.ladder import (
-    CONTINUES,
-    POINT,
-    RUNG,
-    STATE,
-    LadderState,
-    Rung,
-    RungResult,
-    ladder_state,
-)
+from hpo_nowcast.study.ladder import LadderState, Rung, RungResult, ladder_state
 from hpo_nowcast.study.plan import StudyPlan
-from hpo_nowcast.study.storage import unshare
 from hpo_nowcast.study.workers import run_trials
 
 _logger = logging.getLogger(__name__)
@@ -60,7 +51,7 @@ def climb(
     started, done_before, seen = time.perf_counter(), rungs_done(study), None
     while True:
         state = ladder_progress(study, plan)
-        drop_unneeded_states(study, state)
+        drop_unneeded_states(study, state, plan)
         rung = state.current
         if rung is None:
             _logger.info("ladder: finished; finalists %s", list(state.rungs[-1].points))
@@ -129,7 +120,7 @@ def _enqueue_rung(study: optuna.Study, plan: StudyPlan, state: LadderState, rung
     leave less idle at its end (the rung's result does not depend on the order)."""
     trials = study.get_trials(deepcopy=False)
     seen = {point_of(t) for t in trials if visited(t)}
-    seconds = {t.number: float(t.user_attrs.get("train_seconds", 0.0)) for t in trials}
+    seconds = {t.number: float(t.user_attrs.get(TRAIN_SECONDS, 0.0)) for t in trials}
     grid = plan.definition.grid()
     count = 0
     cost = functools.partial(_cost, plan, state, rung, seconds)
@@ -156,7 +147,7 @@ def _cost(
     return float(params["num_layers"]) * float(params["hidden_units"]) ** 2
 
 
-def drop_unneeded_states(study: optuna.Study, state: LadderState) -> None:
+def drop_unneeded_states(study: optuna.Study, state: LadderState, plan: StudyPlan) -> None:
     """Delete the training states no later rung continues: a point's state goes once its next
     rung is done, or once its rung is complete without promoting it. Only done trials' states
     go: a running trial may be about to finish."""
@@ -164,5 +155,6 @@ def drop_unneeded_states(study: optuna.Study, state: LadderState) -> None:
     for trial in study.get_trials(deepcopy=False):
         path = trial.user_attrs.get(STATE)
         if path and trial.number not in needed and is_done(trial):
-            located(path).unlink(missing_ok=True)  # another process may have deleted it first
-            unshare(located(path))
+            # another process may have deleted it first
+            located(path, plan.store.root).unlink(missing_ok=True)
+            plan.store.drop(located(path, plan.store.root))

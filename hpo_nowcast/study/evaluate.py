@@ -1,11 +1,12 @@
 """MC-dropout evaluation of a study's best trials: what ``hpo-nowcast evaluate`` does.
 
 :func:`evaluate_study` takes each chosen trial's model (its refit model where there is one,
-:func:`model_source`), forecasts with ``samples`` MC-dropout realizations, fits the band's
-calibration on validation, writes the per-trial report and the study's ``report.md`` and
-``table2*.csv`` (:mod:`hpo_nowcast.evaluation.report`), saves the calibrated model, attaches
-the files to the trial in the artifact store, and records where all of it went in the study's
-user attributes. It returns what it computed; the command line only prints it.
+:func:`hpo_nowcast.study.lookups.model_source`), forecasts with ``samples`` MC-dropout
+realizations, fits the band's calibration on validation, writes the per-trial report and
+the study's ``report.md`` and ``table2*.csv`` (:mod:`hpo_nowcast.evaluation.report`), saves
+the calibrated model, attaches the files to the trial in the artifact store, and records
+where all of it went in the study's user attributes. It returns what it computed; the
+command line only prints it.
 """
 
 from __future__ import annotations
@@ -22,19 +23,10 @@ import pandas as pd
 from hpo_nowcast.config import CELLS
 from hpo_nowcast.errors import NowcastError
 from hpo_nowcast.evaluation.forecasts import TrialEvaluation, evaluate_model
-from hpo_nowcast.paths import (
-    ARTIFACT_STORE,
-    REPORT,
-    ReportPaths,
-    RunPaths,
-    located,
-    portable,
-    record,
-    record_calibrated,
-    recorded,
-    study_paths,
-)
-from hpo_nowcast.study.storage import fetch, share, trial_checkpoint
+from hpo_nowcast.paths import ReportPaths, RunPaths, portable
+from hpo_nowcast.study.artifacts import ArtifactStore
+from hpo_nowcast.study.attrs import REPORT, record, record_calibrated, recorded, study_paths
+from hpo_nowcast.study.lookups import model_source
 
 
 @dataclass(frozen=True)
@@ -59,91 +51,29 @@ class StudyEvaluation:
     calibrated: dict[int, Path]  # trial -> the calibrated model written
     table2: pd.DataFrame  # the trials and the other cells' evaluated studies side by side
     report: Path
-    store: Path
+    store: Path | str  # the artifact store's folder, or its s3:// URL
     seconds: float
     peak_mib: float
 
 
-def load_study(paths: RunPaths, name: str) -> tuple[optuna.Study, optuna.storages.BaseStorage]:
-    """The study ``name`` in the storage of ``paths``, and that storage."""
-    from hpo_nowcast.study.storage import open_storage
-
-    storage_url = paths.existing_storage()
-    storage = open_storage(storage_url)
-    try:
-        return optuna.load_study(study_name=name, storage=storage), storage
-    except KeyError:
-        names = ", ".join(s.study_name for s in optuna.get_all_study_summaries(storage)) or "none"
-        raise NowcastError(f"no study '{name}' in {storage_url} (studies there: {names})") from None
-
-
-def complete_trial(study: optuna.Study, number: int) -> optuna.trial.FrozenTrial:
-    """A complete trial of a study by number."""
-    matching = [t for t in study.get_trials(deepcopy=False) if t.number == number]
-    if not matching or matching[0].state != optuna.trial.TrialState.COMPLETE:
-        raise NowcastError(f"study '{study.study_name}': no complete trial {number}")
-    return matching[0]
-
-
-def final_trial(study: optuna.Study, number: int | None = None) -> optuna.trial.FrozenTrial:
-    """The trial a command takes: ``number``; else the best refit configuration's; else the
-    best trial."""
-    from hpo_nowcast.study.refit import best_trials, refit_record
-
-    if number is not None:
-        return complete_trial(study, number)
-    record_ = refit_record(study)
-    if record_ is not None and record_.runs:
-        return complete_trial(study, record_.choose().trial)
-    return best_trials(study, 1)[0]
-
-
-def model_source(
-    study: optuna.Study, trial: optuna.trial.FrozenTrial, seed: int | None = None
-) -> tuple[Path, str]:
-    """The model a command takes for a trial: its refit model where there is one (the seed
-    with the lowest validation loss, or ``seed``), else the trial's own checkpoint."""
-    from hpo_nowcast.study.refit import describe, refit_record
-
-    record_ = refit_record(study)
-    if record_ is not None and record_.of_trial(trial.number):
-        run = record_.choose(trial.number, seed)
-        return fetch(located(run.checkpoint)), describe(record_, run)
-    if seed is not None:
-        raise NowcastError(f"trial {trial.number} has no refit models (run hpo-nowcast refit)")
-    path = trial_checkpoint(trial)
-    if not path.is_file():
-        raise NowcastError(
-            f"study '{study.study_name}': no checkpoint file for trial {trial.number} (a study "
-            "keeps only its keep_best best checkpoints; ask for fewer with --top)"
-        )
-    return path, (
-        f"the trial's search-budget checkpoint {path} (no refit model; "
-        f"hpo-nowcast refit --study {study.study_name} trains the final one)"
-    )
-
-
-def evaluated_table2(storage: optuna.storages.BaseStorage, name: str) -> Path | None:
+def evaluated_table2(storage: optuna.storages.BaseStorage, name: str, root: Path) -> Path | None:
     """The Table 2 that ``evaluate`` wrote for study ``name`` of this storage, if any."""
     try:
         study = optuna.load_study(study_name=name, storage=storage)
     except KeyError:
         return None
-    folder = recorded(study, REPORT)
-    try:  # a study evaluated before the report was recorded: where evaluate wrote it
-        report = ReportPaths(folder) if folder else study_paths(study).report
-    except NowcastError:
-        return None
+    folder = recorded(study, REPORT, root)
+    report = ReportPaths(folder) if folder else study_paths(study, RunPaths(root)).report
     return report.table2 if report.table2.is_file() else None
 
 
-def sibling_tables(storage: optuna.storages.BaseStorage, name: str) -> dict[str, Path]:
+def sibling_tables(storage: optuna.storages.BaseStorage, name: str, root: Path) -> dict[str, Path]:
     """The evaluated Table 2 of the same study for the other cells (``gru-x`` -> ``rnn-x``)."""
     cell, _, rest = name.partition("-")
     siblings = {}
     if rest and cell in CELLS:
         for other in CELLS:
-            table = None if other == cell else evaluated_table2(storage, f"{other}-{rest}")
+            table = None if other == cell else evaluated_table2(storage, f"{other}-{rest}", root)
             if table is not None:
                 siblings[f"{other}-{rest}"] = table
     return siblings
@@ -157,6 +87,7 @@ def _evaluate_trial(
     report_paths: ReportPaths,
     prepared: dict,
     progress: bool,
+    store: ArtifactStore,
 ) -> tuple[TrialEvaluation, Path]:
     """One trial's MC forecasts, report files and calibrated model (recorded in the study)."""
     from tqdm import tqdm
@@ -212,7 +143,7 @@ def _evaluate_trial(
         "mc_samples": options.samples,
         "study": study.study_name,
         "trial": trial.number,
-        "source": portable(source),  # export takes this calibration only for this model
+        "source": portable(source, store.root),  # export takes this calibration for this model
     }
     calibrated = save_checkpoint(
         report_paths.calibrated(trial.number),
@@ -221,23 +152,9 @@ def _evaluate_trial(
         data=checkpoint.data,
         extra=extra,
     )
-    record_calibrated(study, trial.number, calibrated)  # where export takes it from
-    share(calibrated)  # for export on any host
+    record_calibrated(study, trial.number, calibrated, root=store.root)  # where export takes it
+    store.put(calibrated)  # for export on any host
     return evaluation, calibrated
-
-
-def _attach(storage, store, trial: optuna.trial.FrozenTrial, path: Path) -> None:
-    """Attach ``path`` to the trial in the artifact store, or replace the file attached."""
-    from optuna.artifacts import get_all_artifact_meta
-
-    from hpo_nowcast.study.storage import attach_to_trial
-
-    attached = {m.filename: m.artifact_id for m in get_all_artifact_meta(trial, storage=storage)}
-    if path.name in attached:
-        with path.open("rb") as content:
-            store.write(attached[path.name], content)
-    else:
-        attach_to_trial(storage, trial, store, path=path)
 
 
 def _summary(evaluation: TrialEvaluation, calibrated: Path) -> str:
@@ -270,22 +187,20 @@ def evaluate_study(
     command: str = "hpo-nowcast evaluate",
     progress: bool = True,
     announce: Callable[[str], None] = print,
+    store: ArtifactStore | None = None,
 ) -> StudyEvaluation:
     """Evaluate ``trials`` of ``study`` (see the module's docstring); ``out``: the report
-    folder (default: the study's ``report/``), recorded in the study."""
+    folder (default: the study's ``report/``), recorded in the study; ``store``: the
+    command's artifact store (default: that of ``paths``)."""
     import resource
 
-    from optuna.artifacts import FileSystemArtifactStore
-
     from hpo_nowcast.evaluation.report import table2, write_study_report
-    from hpo_nowcast.study.importance import attach_to_study, write_importances
+    from hpo_nowcast.study.importance import write_importances
 
     started = time.perf_counter()
-    sources = {t.number: model_source(study, t, refit_seed) for t in trials}
+    store = store or ArtifactStore.of(paths)
+    sources = {t.number: model_source(study, t, store, seed=refit_seed) for t in trials}
     report_paths = ReportPaths(Path(out).absolute()) if out else study_paths(study, paths).report
-    store_folder = paths.artifacts or recorded(study, ARTIFACT_STORE) or paths.artifact_store
-    store_folder.mkdir(parents=True, exist_ok=True)
-    store = FileSystemArtifactStore(store_folder)
     prepared: dict = {}
     evaluations, calibrated_models = [], {}
     for trial in trials:
@@ -299,19 +214,20 @@ def evaluate_study(
             report_paths=report_paths,
             prepared=prepared,
             progress=progress,
+            store=store,
         )
         for path in evaluation.files:  # evaluating again replaces a file, attaches it once
-            _attach(storage, store, trial, path=path)
+            store.put(path, attach_to=trial, storage=storage)
         calibrated_models[trial.number] = calibrated
         announce(_summary(evaluation, calibrated))
         evaluations.append(evaluation)
-    record(study, REPORT, report_paths.folder)
-    record(study, ARTIFACT_STORE, store_folder)
+    record(study, REPORT, report_paths.folder, root=store.root)
     importance, files = write_importances(
         study.get_trials(deepcopy=False), report_paths.folder, title=study.study_name
     )
-    attach_to_study(study, store, files)
-    siblings = sibling_tables(storage, study.study_name)
+    for path in files:
+        store.put(path, attach_to=study)
+    siblings = sibling_tables(storage, study.study_name, store.root)
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     report = write_study_report(
         study.study_name,
@@ -331,7 +247,7 @@ def evaluate_study(
         calibrated=calibrated_models,
         table2=table2(evaluations, siblings),
         report=report,
-        store=store_folder,
+        store=paths.artifact_store,
         seconds=time.perf_counter() - started,
         peak_mib=peak_mib,
     )

@@ -1,6 +1,6 @@
 """``hpo-nowcast export``: a study's final model as one file, and the model for a latency budget.
 
-Which model of the study (:func:`hpo_nowcast.study.evaluate.final_trial`), calibrated where
+Which model of the study (:func:`hpo_nowcast.study.lookups.final_trial`), calibrated where
 ``evaluate`` calibrated it; the file itself is written by :mod:`hpo_nowcast.onboard.export`.
 """
 
@@ -14,10 +14,11 @@ from hpo_nowcast.models.checkpoint import load_checkpoint
 from hpo_nowcast.onboard.export import export_model
 from hpo_nowcast.onboard.formats import FORMATS, format_of
 from hpo_nowcast.onboard.runtime import load_model
-from hpo_nowcast.paths import calibrated_model, portable, study_paths
-from hpo_nowcast.study.evaluate import final_trial, model_source
+from hpo_nowcast.paths import portable
+from hpo_nowcast.study.artifacts import ArtifactStore
+from hpo_nowcast.study.attrs import calibrated_model, study_paths
 from hpo_nowcast.study.front import CLEARLY_OVER, pareto_front, within_budget
-from hpo_nowcast.study.storage import fetch
+from hpo_nowcast.study.lookups import final_trial, model_source
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,7 @@ class StudyExport:
 def export_study_model(
     study,
     paths,
+    store: ArtifactStore,
     trial: int | None = None,
     seed: int | None = None,
     out: Path | None = None,
@@ -51,10 +53,10 @@ def export_study_model(
     if max_latency_ms is not None:
         if trial is not None:
             raise NowcastError("give --trial or --max-latency-ms, not both")
-        chosen = pick_for_latency(study, max_latency_ms, announce=announce)
+        chosen = pick_for_latency(study, store, max_latency_ms=max_latency_ms, announce=announce)
     else:
-        chosen = final_trial(study, trial)
-    source_path, taken = model_source(study, chosen, seed)
+        chosen = final_trial(study, store, trial)
+    source_path, taken = model_source(study, chosen, store, seed=seed)
     if out is None:
         out = study_paths(study, paths).export(chosen.number, FORMATS[kind or "ckpt"], seed)
     if kind is not None and not out.name.endswith(FORMATS[kind]):
@@ -63,12 +65,13 @@ def export_study_model(
     if out.exists() and not overwrite:
         raise NowcastError(f"{out}: exists; choose another --out or pass --overwrite")
     announce(f"exporting trial {chosen.number}: {taken}")
-    source = calibrated_model(study, chosen.number)  # where evaluate recorded it
-    source = None if source is None else fetch(source)  # evaluated on another host
+    source = calibrated_model(study, chosen.number, store.root)  # where evaluate recorded it
+    source = None if source is None else store.get(source)  # evaluated on another host
+    names = (str(source_path), portable(source_path, store.root))
     if not (
         source is not None
         and source.is_file()
-        and load_checkpoint(source).extra.get("source") in (str(source_path), portable(source_path))
+        and load_checkpoint(source).extra.get("source") in names
     ):
         source = source_path
         announce(
@@ -89,7 +92,7 @@ def export_study_model(
     return StudyExport(path, chosen.number, chosen.params, taken, bool(checkpoint.calibration))
 
 
-def pick_for_latency(study, max_latency_ms: float, announce=print):
+def pick_for_latency(study, store: ArtifactStore, max_latency_ms: float, announce=print):
     """The most accurate trial on ``study``'s front whose model (its refit model where there
     is one) runs one nowcast within ``max_latency_ms`` at the tail: its p99 latency, measured
     on this machine now with the runtime the nowcaster uses
@@ -99,7 +102,7 @@ def pick_for_latency(study, max_latency_ms: float, announce=print):
     from hpo_nowcast.onboard.latency import measure_latency  # torch and ONNX Runtime
 
     def measure(candidate) -> float:
-        model = load_checkpoint(model_source(study, candidate)[0]).model
+        model = load_checkpoint(model_source(study, candidate, store)[0]).model
         timing = measure_latency(model)
         verdict = "within" if timing.p99_ms <= max_latency_ms else "over"
         announce(

@@ -10,7 +10,6 @@ trial whose latency fits a budget. One-objective studies go through the same fun
 
 from __future__ import annotations
 
-import hashlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,11 +17,10 @@ from pathlib import Path
 import optuna
 import pandas as pd
 
+from hpo_nowcast.study.attrs import BASELINES, FRONT, LATENCY, LATENCY_GFLOP, VAL_NRMSE_MEAN
+
 COMPLETE = optuna.trial.TrialState.COMPLETE
-COST_MODEL = "latency_cost_model"  # study user attr: the cost model its trials were scored by
-OVER_LIMIT = "over_latency_limit"  # user attr of a trial pruned before training, and why
 CLEARLY_OVER = 2.0  # export measures no front trial predicted over this times the budget
-FRONT_ARTIFACT = "front_artifact"  # study user attr: the attached front figure, and its trials
 NEAR_BEST = 0.05  # the summary names the fastest trial within this share of the best loss
 
 
@@ -38,7 +36,7 @@ def latency_ms(trial: optuna.trial.FrozenTrial) -> float | None:
 
 def measured(trial: optuna.trial.FrozenTrial) -> dict:
     """The latency measured after training: median, p99, runtime (empty: none)."""
-    return dict(trial.user_attrs.get("latency", {}))
+    return dict(trial.user_attrs.get(LATENCY, {}))
 
 
 def is_multi_objective(study: optuna.Study) -> bool:
@@ -108,12 +106,12 @@ def front_table(study: optuna.Study) -> pd.DataFrame:
             {
                 "trial": t.number,
                 "val_loss": loss(t),
-                "val_nrmse_mean": t.user_attrs.get("val_nrmse_mean"),
+                "val_nrmse_mean": t.user_attrs.get(VAL_NRMSE_MEAN),
                 "latency_ms": latency_ms(t),
                 "measured_median_ms": timing.get("latency_median_ms"),
                 "measured_p99_ms": timing.get("latency_p99_ms"),
                 "runtime": timing.get("latency_runtime"),
-                "gflop": t.user_attrs.get("latency_gflop"),
+                "gflop": t.user_attrs.get(LATENCY_GFLOP),
                 **t.params,
             }
         )
@@ -151,7 +149,7 @@ def plot_front(study: optuna.Study, path: Path) -> Path:
             xytext=(3, 3),
             textcoords="offset points",
         )
-    linear = study.user_attrs.get("baselines", {}).get("linear")
+    linear = study.user_attrs.get(BASELINES, {}).get("linear")
     if linear is not None:  # the tuned linear map, on the same objective
         axis.axhline(linear, color="C0", linestyle="--", linewidth=1, label="tuned linear map")
     axis.set_xscale("log")
@@ -201,28 +199,20 @@ class FrontReport:
     table: pd.DataFrame
     csv: Path
     figure: Path
-    artifact: str | None  # the figure's Optuna artifact id on the study (the dashboard's)
+    artifact: str  # the figure's Optuna artifact id on the study (the dashboard's)
 
 
-def write_front(study: optuna.Study, paths, store: Path | None) -> FrontReport:
+def write_front(study: optuna.Study, paths, store) -> FrontReport:
     """Write the front's table and figure into the study's folder (``paths``: its
     :class:`~hpo_nowcast.paths.StudyPaths`) and attach the figure to the study in the
-    artifact store ``store``, once per figure (the same figure is not attached again)."""
+    artifact store ``store`` (:class:`~hpo_nowcast.study.artifacts.ArtifactStore`; the
+    figure written again replaces the one attached)."""
     table = front_table(study)
     paths.front_table.parent.mkdir(parents=True, exist_ok=True)
     table.to_csv(paths.front_table, index=False)
     figure = plot_front(study, paths.front_figure)
+    artifact = store.put(figure, attach_to=study)
     numbers = sorted(int(n) for n in table.trial) if len(table) else []
-    digest = hashlib.sha256(figure.read_bytes()).hexdigest()
-    attached = study.user_attrs.get(FRONT_ARTIFACT, {})
-    artifact = attached.get("id")
-    if store is not None and attached.get("sha256") != digest:
-        store.mkdir(parents=True, exist_ok=True)
-        artifact = optuna.artifacts.upload_artifact(
-            artifact_store=optuna.artifacts.FileSystemArtifactStore(str(store)),
-            file_path=str(figure),
-            study_or_trial=study,
-            mimetype="image/png",
-        )
-        study.set_user_attr(FRONT_ARTIFACT, {"id": artifact, "trials": numbers, "sha256": digest})
+    if study.user_attrs.get(FRONT, {}).get("trials") != numbers:
+        study.set_user_attr(FRONT, {"trials": numbers})
     return FrontReport(table, paths.front_table, figure, artifact)

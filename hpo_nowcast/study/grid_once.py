@@ -20,8 +20,8 @@ from typing import Any
 
 import optuna
 
+from hpo_nowcast.study.attrs import FAIL_REASON, INTERRUPTED, RUNG, SKIPPED
 from hpo_nowcast.study.definitions import StudyDefinition
-from hpo_nowcast.study.ladder import RUNG
 from hpo_nowcast.study.storage import STALE_RETRIES
 
 FINISHED = (
@@ -29,8 +29,6 @@ FINISHED = (
     optuna.trial.TrialState.PRUNED,
     optuna.trial.TrialState.FAIL,
 )
-
-SKIPPED = "skipped"  # user attr of a grid trial that ran nothing, and why
 
 LIVE = (optuna.trial.TrialState.RUNNING, optuna.trial.TrialState.WAITING)
 
@@ -69,10 +67,10 @@ def fail_reason(trial: optuna.trial.FrozenTrial) -> str | None:
     """
     if trial.state != optuna.trial.TrialState.FAIL:
         return None
-    if "fail_reason" in trial.user_attrs:
-        return trial.user_attrs["fail_reason"]
+    if FAIL_REASON in trial.user_attrs:
+        return trial.user_attrs[FAIL_REASON]
     retried = len(trial.system_attrs.get("retry_history", ()))
-    if retried >= STALE_RETRIES and not trial.user_attrs.get("interrupted"):
+    if retried >= STALE_RETRIES and not trial.user_attrs.get(INTERRUPTED):
         return f"stale {retried + 1} times: its worker died each time (given up)"
     return None
 
@@ -135,7 +133,7 @@ def _skip(trial: optuna.Trial, why: str) -> None:
 def counts_for_total(trial: optuna.trial.FrozenTrial) -> bool:
     """A trial that takes one of a study's ``--n-trials`` slots: done, or running; not a
     skipped one, nor one interrupted (it runs again) or stale before its retry."""
-    if SKIPPED in trial.user_attrs or trial.user_attrs.get("interrupted"):
+    if SKIPPED in trial.user_attrs or trial.user_attrs.get(INTERRUPTED):
         return False
     return is_done(trial) or trial.state == optuna.trial.TrialState.RUNNING
 

@@ -112,21 +112,3 @@ def write_importances(
     folder.mkdir(parents=True, exist_ok=True)
     table.to_csv(folder / f"{stem}.csv", index=False)
     return table, [folder / f"{stem}.csv", plot_importances(table, folder / f"{stem}.png", title)]
-
-
-def attach_to_study(
-    study: optuna.Study, store: optuna.artifacts.FileSystemArtifactStore, paths: list[Path]
-) -> None:
-    """Attach each file to the study (the dashboard lists a study's artifacts on its page);
-    a file attached before is replaced, not attached twice."""
-    from optuna.artifacts import get_all_artifact_meta
-
-    attached = {m.filename: m.artifact_id for m in get_all_artifact_meta(study)}
-    for path in paths:
-        if path.name in attached:
-            with path.open("rb") as content:
-                store.write(attached[path.name], content)
-        else:
-            optuna.artifacts.upload_artifact(
-                artifact_store=store, file_path=str(path), study_or_trial=study
-            )

@@ -19,10 +19,6 @@ from dataclasses import dataclass, field
 
 from hpo_nowcast.study.definitions import Ladder
 
-# User attrs of a ladder's trial: its rung (0 first), its point's place in the grid's order,
-# the trial of the rung before that it continues, and the training state it wrote.
-RUNG, POINT, CONTINUES, STATE = "rung", "point", "continues", "state"
-
 
 @dataclass(frozen=True)
 class RungResult:

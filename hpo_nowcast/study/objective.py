@@ -27,19 +27,34 @@ from hpo_nowcast.models.training_state import (
 )
 from hpo_nowcast.onboard.latency import CostModel, architecture, measure_latency, nowcast_work
 from hpo_nowcast.paths import located, portable
+from hpo_nowcast.study.attrs import (
+    CHECKPOINT,
+    CONTINUES,
+    COST_MODEL,
+    CPU_SECONDS,
+    EPOCHS,
+    FAIL_REASON,
+    INTERRUPTED,
+    LATENCY,
+    LATENCY_GFLOP,
+    LATENCY_MS,
+    OVER_LIMIT,
+    PARAMETERS,
+    POINT,
+    POINT_SECONDS,
+    RUNG,
+    STATE,
+    TRAIN_SECONDS,
+    VAL_NRMSE,
+    VAL_NRMSE_MEAN,
+)
 from hpo_nowcast.study.definitions import apply_params
-from hpo_nowcast.study.front import COST_MODEL, OVER_LIMIT
 from hpo_nowcast.study.grid_once import claim_grid_point, claim_slot
-from hpo_nowcast.study.ladder import CONTINUES, POINT, RUNG, STATE
 from hpo_nowcast.study.plan import StudyPlan, window_shape
-from hpo_nowcast.study.storage import fetch, share, unshare, upload_checkpoint
 
 _logger = logging.getLogger(__name__)
 
 FINALIST_SAVE_EVERY = 10  # epochs between a finalist's saves of its progress
-#: A ladder trial's attr: its point's training seconds so far, [wall, CPU], over every rung
-#: and every try; a trial's own ``train_seconds`` and ``cpu_seconds`` are its rung's share.
-POINT_SECONDS = "point_seconds"
 
 
 def train(config: RunConfig, data: PreparedData, **options):
@@ -104,37 +119,37 @@ def objective(
             config, data, progress=False, callbacks=callbacks, paused=paused, save_progress=saving
         )
     except optuna.TrialPruned:
-        trial.set_user_attr("cpu_seconds", round(time.process_time() - cpu_started, 2))
+        trial.set_user_attr(CPU_SECONDS, round(time.process_time() - cpu_started, 2))
         raise
     except (KeyboardInterrupt, SystemExit):  # Lightning turns Ctrl-C into sys.exit(1)
-        trial.set_user_attr("interrupted", True)  # run again on resume, not counted as done
-        _progress_done(saving, kept=True)
+        trial.set_user_attr(INTERRUPTED, True)  # run again on resume, not counted as done
+        _progress_done(plan, saving, kept=True)
         raise KeyboardInterrupt from None
-    trial.set_user_attr("epochs", result.epochs)
+    trial.set_user_attr(EPOCHS, result.epochs)
     if rung is None:
-        trial.set_user_attr("train_seconds", round(result.seconds, 2))
-        trial.set_user_attr("cpu_seconds", round(time.process_time() - cpu_started, 2))
+        trial.set_user_attr(TRAIN_SECONDS, round(result.seconds, 2))
+        trial.set_user_attr(CPU_SECONDS, round(time.process_time() - cpu_started, 2))
     else:  # this rung's seconds, with those of an earlier try that saved its progress
         state = result.state
         trial.set_user_attr(POINT_SECONDS, [round(state.seconds, 2), round(state.cpu_seconds, 2)])
-        trial.set_user_attr("train_seconds", round(state.seconds - before[0], 2))
-        trial.set_user_attr("cpu_seconds", round(state.cpu_seconds - before[1], 2))
-    trial.set_user_attr("parameters", parameter_count(result.model))
+        trial.set_user_attr(TRAIN_SECONDS, round(state.seconds - before[0], 2))
+        trial.set_user_attr(CPU_SECONDS, round(state.cpu_seconds - before[1], 2))
+    trial.set_user_attr(PARAMETERS, parameter_count(result.model))
     if not math.isfinite(result.best_val_loss):
-        trial.set_user_attr("fail_reason", "diverged: validation loss NaN or infinite")
+        trial.set_user_attr(FAIL_REASON, "diverged: validation loss NaN or infinite")
         raise TrialDiverged(f"trial {trial.number} diverged")
     x, y = data.validation.tensors()
     scores = nrmse(
         data.to_physical(y.numpy()), data.to_physical(predict(result.model, data.validation))
     )
-    trial.set_user_attr("val_nrmse", dict(zip(data.targets, map(float, scores), strict=True)))
-    trial.set_user_attr("val_nrmse_mean", float(np.nanmean(scores)))
+    trial.set_user_attr(VAL_NRMSE, dict(zip(data.targets, map(float, scores), strict=True)))
+    trial.set_user_attr(VAL_NRMSE_MEAN, float(np.nanmean(scores)))
     if rung is not None:
         trial.report(result.best_val_loss, step=result.epochs)  # the value if it ends PRUNED
         if not final:
             state = save_training_state(plan.paths.training_state(trial.number), result.state)
-            share(state)  # the next rung may run on another host
-            trial.set_user_attr(STATE, portable(state))
+            plan.store.put(state)  # the next rung may run on another host
+            trial.set_user_attr(STATE, portable(state, plan.store.root))
             raise optuna.TrialPruned(f"rung {rung}: {result.epochs} epochs in all")
     path = plan.paths.checkpoint(trial.number)
     save_checkpoint(
@@ -144,27 +159,27 @@ def objective(
         data=data.describe(),
         extra={"study": plan.name, "trial": trial.number, "params": params},
     )
-    trial.set_user_attr("checkpoint", portable(path))
-    if plan.artifacts is not None:  # for the hosts that did not train it
-        upload_checkpoint(trial, path, plan.artifacts)
-    _progress_done(saving, kept=False)
+    trial.set_user_attr(CHECKPOINT, portable(path, plan.store.root))
+    plan.store.put(path, attach_to=trial)  # for the hosts that did not train it
+    _progress_done(plan, saving, kept=False)
     if latency_ms is not None:
         # What the proxy stands for, measured with the runtime export would use.
-        trial.set_user_attr("latency", measure_latency(result.model).to_attrs())
+        trial.set_user_attr(LATENCY, measure_latency(result.model).to_attrs())
         return result.best_val_loss, latency_ms
     return result.best_val_loss
 
 
-def _progress_done(saving: tuple | None, kept: bool) -> None:
+def _progress_done(plan: StudyPlan, saving: tuple | None, kept: bool) -> None:
     """A finalist's saved progress once its training ended: shared, that any host may continue
     it (``kept``: it was stopped), or deleted with its shared copy (it completed)."""
     if saving is None:
         return
     if kept:
-        share(saving[0])
+        if saving[0].is_file():
+            plan.store.put(saving[0])
     else:
         saving[0].unlink(missing_ok=True)
-        unshare(saving[0])
+        plan.store.drop(saving[0])
 
 
 def _latency_before_training(
@@ -177,8 +192,8 @@ def _latency_before_training(
     model = CostModel.from_dict(trial.study.user_attrs[COST_MODEL])
     work = nowcast_work(architecture(config.model, window_shape(data)), samples=model.samples)
     latency_ms = model.predict_ms(work)
-    trial.set_user_attr("latency_gflop", round(work.gflop, 6))
-    trial.set_user_attr("latency_ms", round(latency_ms, 4))
+    trial.set_user_attr(LATENCY_GFLOP, round(work.gflop, 6))
+    trial.set_user_attr(LATENCY_MS, round(latency_ms, 4))
     if plan.max_latency_ms is not None and latency_ms > plan.max_latency_ms:
         why = f"latency {latency_ms:.2f} ms is over the limit {plan.max_latency_ms:g} ms"
         trial.set_user_attr(OVER_LIMIT, why)
@@ -204,16 +219,14 @@ def _rung_start(
         number = trial.user_attrs[CONTINUES]
         before = next(t for t in trial.study.get_trials(deepcopy=False) if t.number == number)
     paused = None
-    if final and fetch(progress).exists():  # an earlier try of this finalist was stopped
+    if final and plan.store.get(progress).exists():  # an earlier try of this finalist was stopped
         _logger.info("trial %d continues its point's progress %s", trial.number, progress)
         paused = load_training_state(progress, identity=identity)
     elif before is not None:
-        continued = fetch(located(before.user_attrs[STATE]))  # written here or on another host
+        # written here or on another host
+        continued = plan.store.get(located(before.user_attrs[STATE], plan.store.root))
         paused = load_training_state(continued, identity=identity)
     if before is None:
         return config, paused, final, (0.0, 0.0)
-    seconds = before.user_attrs.get(POINT_SECONDS)
-    if seconds is None:  # a trial run before the point's seconds were kept: its state's
-        state = paused if paused.epochs == before.user_attrs.get("epochs") else None
-        seconds = (0.0, 0.0) if state is None else (state.seconds, state.cpu_seconds)
+    seconds = before.user_attrs[POINT_SECONDS]
     return config, paused, final, (float(seconds[0]), float(seconds[1]))

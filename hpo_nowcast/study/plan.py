@@ -31,7 +31,22 @@ from hpo_nowcast.data.windows import PreparedData
 from hpo_nowcast.errors import ConfigError
 from hpo_nowcast.models.baselines import linear_baseline, persistence
 from hpo_nowcast.onboard.latency import CostModel, cost_model
-from hpo_nowcast.paths import COST_MODEL_FILE, RUN_FOLDER, RunPaths, StudyPaths, record
+from hpo_nowcast.paths import COST_MODEL_FILE, RunPaths, StudyPaths
+from hpo_nowcast.study.artifacts import ArtifactStore
+from hpo_nowcast.study.attrs import (
+    BASELINES,
+    BUDGET,
+    COST_MODEL,
+    DEFINITION,
+    FINGERPRINT,
+    JOINED,
+    LADDER,
+    RUN_FOLDER,
+    SAMPLER,
+    SCHEMA,
+    SCHEMA_KEY,
+    record,
+)
 from hpo_nowcast.study.definitions import (
     BUDGETS,
     Budget,
@@ -41,7 +56,6 @@ from hpo_nowcast.study.definitions import (
     make_pruner,
     make_sampler,
 )
-from hpo_nowcast.study.front import COST_MODEL
 from hpo_nowcast.study.storage import open_storage
 
 _logger = logging.getLogger(__name__)
@@ -55,10 +69,6 @@ DEFAULT_SPACES = {  # packaged study definitions, by name (search.packaged_defin
     "random": "hybrid-space",
     "nsga2": "wide-latency",
 }
-
-FINGERPRINT = "fingerprint"
-
-BASELINES = "baselines"  # study user attr: the baselines' value of the objective
 
 _READING = ("delimiter", "decimal", "skip_rows", "time_format", "limits")  # records' dialect
 
@@ -80,7 +90,11 @@ class StudyPlan:
     space: Path | None = None  # the study definition's file, where it came from one
     max_latency_ms: float | None = None  # two objectives: prune a trial over it before training
     cost_model_file: Path | None = None  # this machine's latency cost model (paths.RunPaths)
-    artifacts: Path | None = None  # the artifact store each trial's checkpoint is uploaded to
+    store: ArtifactStore | None = None  # where each trial's checkpoint goes, for every host
+
+    def __post_init__(self) -> None:
+        if self.store is None and self.folder is not None:  # that of the folder's runs root
+            object.__setattr__(self, "store", ArtifactStore.of(RunPaths(self.paths.folder.parent)))
 
     @property
     def paths(self) -> StudyPaths:
@@ -149,6 +163,7 @@ def plan_study(
     space_label: str = "",
     data_label: str = "",
     max_latency_ms: float | None = None,
+    store: ArtifactStore | None = None,
 ) -> StudyPlan:
     """The plan of one study as the command line describes it, with our defaults filled in.
 
@@ -197,7 +212,7 @@ def plan_study(
         space,
         max_latency_ms=max_latency_ms,
         cost_model_file=paths.cost_model,
-        artifacts=paths.artifact_store,
+        store=store or ArtifactStore.of(paths),
     )
 
 
@@ -209,12 +224,13 @@ def open_study(plan: StudyPlan, data: PreparedData) -> optuna.Study:
     if BASELINES not in study.user_attrs:
         study.set_user_attr(BASELINES, baseline_objectives(data, plan.config))
     if recorded is None:
+        study.set_user_attr(SCHEMA_KEY, SCHEMA)
         study.set_user_attr(FINGERPRINT, fingerprint)
-        study.set_user_attr("sampler", plan.sampler)
-        study.set_user_attr("budget", plan.budget.name)
-        study.set_user_attr("definition", plan.definition.to_dict())
+        study.set_user_attr(SAMPLER, plan.sampler)
+        study.set_user_attr(BUDGET, plan.budget.name)
+        study.set_user_attr(DEFINITION, plan.definition.to_dict())
         if plan.budget.ladder is not None:
-            study.set_user_attr("ladder", dataclasses.asdict(plan.budget.ladder))
+            study.set_user_attr(LADDER, dataclasses.asdict(plan.budget.ladder))
         if plan.definition.multi_objective:
             study.set_metric_names(["val_loss", "latency_ms"])
             study.set_user_attr(COST_MODEL, _cost_model(plan, data).to_dict())
@@ -224,7 +240,8 @@ def open_study(plan: StudyPlan, data: PreparedData) -> optuna.Study:
             "budget; its trials would not be comparable. Use another --study-name, or the "
             "settings it was started with"
         )
-    record(study, RUN_FOLDER, plan.folder)  # where refit, evaluate and export find its files
+    # where refit, evaluate and export find its files
+    record(study, RUN_FOLDER, plan.folder, root=plan.store.root)
     return study
 
 
@@ -259,7 +276,7 @@ def connect_study(plan: StudyPlan, worker: int, create: bool = False) -> optuna.
     seed = plan.seed + worker
     if entropy is not None:
         seed = int(np.random.SeedSequence([plan.seed, worker, entropy]).generate_state(1)[0])
-        key = f"sampler:{socket.gethostname()}:{os.getpid()}:{worker}"
+        key = JOINED.format(host=socket.gethostname(), pid=os.getpid(), worker=worker)
         study.set_user_attr(
             key, {"seed": plan.seed, "entropy": entropy, "joined_at_trial": len(study.trials)}
         )

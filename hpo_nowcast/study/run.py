@@ -32,7 +32,7 @@ def run_study(
     process, and each other command that joins, runs until no point is waiting, and a copy
     of a point that another trial holds is skipped (see the module's docstring).
     ``callbacks``: Optuna's, called after each trial in every process (picklable, for
-    workers), e.g. :class:`hpo_nowcast.study.compare.CPUBudget` or a stopping rule.
+    workers), e.g. :class:`hpo_nowcast.experiments.compare.CPUBudget` or a stopping rule.
     """
     study = open_study(plan, data)
     # Trials a dead worker left RUNNING fail as stale now, and the storage's retry callback

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import optuna
 
+from hpo_nowcast.study.attrs import STOPPED
+
 MIN_TRIALS = 10  # complete trials before the rule may stop a study (start-up trials: 8)
 
 
@@ -87,7 +89,7 @@ class StopBelowNoise:
             optuna.logging.get_logger(__name__).warning(
                 "stopping the study: the regret bound %.3g is below the noise %.3g", bound, noise
             )
-            study.set_user_attr("stopped_below_noise", {"regret_bound": bound, "noise": noise})
+            study.set_user_attr(STOPPED, {"regret_bound": bound, "noise": noise})
             study.stop()
 
 

@@ -1,4 +1,4 @@
-"""The study's storage: Optuna's RDB storage, safe for concurrent processes, and trial artifacts.
+"""The study's storage: Optuna's RDB storage, safe for concurrent processes.
 
 The embedded storage is one SQLite file for all studies (``studies.db`` in the runs root,
 :mod:`hpo_nowcast.paths`), which ``optuna-dashboard`` opens as it is. It runs in WAL mode
@@ -12,20 +12,16 @@ retried (Optuna's journal file storage has no heartbeat). A server URL
 from __future__ import annotations
 
 import functools
-import hashlib
 import logging
-import os
-import shutil
 import time
 from pathlib import Path
 from typing import Any
 
 import optuna
 import sqlalchemy
-from optuna.artifacts.exceptions import ArtifactNotFound
 
 from hpo_nowcast.errors import ConfigError
-from hpo_nowcast.paths import STORE_VARIABLE, RunPaths, located, portable, replace_atomically
+from hpo_nowcast.paths import RunPaths
 
 _logger = logging.getLogger(__name__)
 
@@ -107,132 +103,3 @@ def _begin_immediate(engine: sqlalchemy.Engine) -> None:
         connection.exec_driver_sql("BEGIN IMMEDIATE")
 
     engine.dispose()  # connections pooled while Optuna set up the storage had no hook
-
-
-def attach_to_trial(
-    storage: optuna.storages.BaseStorage,
-    trial: optuna.trial.FrozenTrial,
-    store: optuna.artifacts.FileSystemArtifactStore,
-    path: Path,
-) -> str:
-    """Upload ``path`` as an Optuna artifact of a *finished* trial; returns its id.
-
-    ``optuna.artifacts.upload_artifact`` records the artifact as a system attribute of the
-    trial, and storages refuse to change a finished trial. An evaluation comes after the
-    trial, so the check is lifted on this storage object for this one call; the record is
-    exactly the one ``upload_artifact`` writes, so the dashboard shows it on the trial's page.
-    """
-    storage.check_trial_is_updatable = lambda trial_id, state: None  # this instance only
-    try:
-        return optuna.artifacts.upload_artifact(
-            artifact_store=store, file_path=str(path), study_or_trial=trial, storage=storage
-        )
-    finally:
-        del storage.check_trial_is_updatable  # the class's check again
-
-
-#: A trial's user attr: the artifact id of its checkpoint in the study's artifact store.
-CHECKPOINT_ARTIFACT = "checkpoint_artifact"
-
-
-def upload_checkpoint(trial: optuna.Trial, path: Path, store: Path) -> str:
-    """Upload a running trial's checkpoint to the artifact store ``store`` (a folder every
-    host of a study may share) and record its id on the trial."""
-    store.mkdir(parents=True, exist_ok=True)
-    artifact = optuna.artifacts.upload_artifact(
-        artifact_store=optuna.artifacts.FileSystemArtifactStore(store),
-        file_path=str(path),
-        study_or_trial=trial,
-    )
-    trial.set_user_attr(CHECKPOINT_ARTIFACT, artifact)
-    return artifact
-
-
-def trial_checkpoint(trial: optuna.trial.FrozenTrial) -> Path:
-    """A trial's checkpoint file on this host: where the trial wrote it, if it is here (the
-    host that trained it, or a shared runs root); else its copy in the artifact store,
-    fetched once into ``<runs root>/cache/``. Where neither exists, the recorded path (the
-    caller says it is missing)."""
-    local = located(trial.user_attrs.get("checkpoint", ""))
-    artifact = trial.user_attrs.get(CHECKPOINT_ARTIFACT)
-    if not artifact and "checkpoint" in trial.user_attrs:
-        _logger.info(
-            "trial %d: its checkpoint is a file only (trained before checkpoints went to the "
-            "artifact store): %s",
-            trial.number,
-            local,
-        )
-    if local.is_file() or not artifact:
-        return local
-    paths = RunPaths.resolve()  # this command's runs root and store (for_this_command)
-    cached = paths.root / "cache" / f"{artifact}.safetensors"
-    if cached.is_file():
-        return cached
-    store = optuna.artifacts.FileSystemArtifactStore(paths.artifact_store)
-
-    def download(temporary: Path) -> None:
-        optuna.artifacts.download_artifact(
-            artifact_store=store, artifact_id=artifact, file_path=str(temporary)
-        )
-
-    try:
-        return replace_atomically(cached, download)
-    except (FileNotFoundError, ArtifactNotFound):
-        return local
-
-
-def drop_checkpoint_artifact(trial: optuna.trial.FrozenTrial, store: Path | None) -> None:
-    """Remove a trial's checkpoint from the artifact store (its checkpoint is not kept)."""
-    artifact = trial.user_attrs.get(CHECKPOINT_ARTIFACT)
-    if artifact and store is not None and store.is_dir():
-        try:
-            optuna.artifacts.FileSystemArtifactStore(store).remove(artifact)
-        except (FileNotFoundError, ArtifactNotFound):
-            pass  # another process removed it first
-
-
-def share(path: Path) -> None:
-    """Upload a file of the runs root (a refit record or model, a calibrated model, a
-    training state) to this command's artifact store, under an id its path relative to the
-    runs root names, so that :func:`fetch` on another host finds it. Nothing is shared where
-    no command set the store (``RunPaths.for_this_command``) or the file lies outside the
-    runs root."""
-    store, artifact = _shared(path)
-    if store is None or not Path(path).is_file():
-        return
-    store.mkdir(parents=True, exist_ok=True)
-    with Path(path).open("rb") as content:
-        optuna.artifacts.FileSystemArtifactStore(store).write(artifact, content)
-
-
-def fetch(path: Path) -> Path:
-    """``path``, fetched into place from the artifact store where this host lacks it (another
-    host wrote and shared it); as it is where neither has it."""
-    path = Path(path)
-    store, artifact = _shared(path)
-    if path.is_file() or store is None or not (store / artifact).is_file():
-        return path
-    source = optuna.artifacts.FileSystemArtifactStore(store)
-
-    def download(temporary: Path) -> None:
-        with source.open_reader(artifact) as reader, temporary.open("wb") as writer:
-            shutil.copyfileobj(reader, writer)
-
-    _logger.info("%s: fetched from the artifact store %s", path, store)
-    return replace_atomically(path, download)
-
-
-def _shared(path: Path) -> tuple[Path | None, str]:
-    """The store files of the runs root go to (None: none set), and ``path``'s id there."""
-    store = os.environ.get(STORE_VARIABLE)
-    relative = portable(path)
-    if not store or Path(relative).is_absolute():
-        return None, ""
-    return Path(store), "runs-" + hashlib.sha256(relative.encode()).hexdigest()[:40]
-
-
-def unshare(path: Path) -> None:
-    """Remove a file's copy from the artifact store (the file itself is no longer needed)."""
-    store, artifact = _shared(path)
-    if store is not None:
-        (store / artifact).unlink(missing_ok=True)

@@ -4,24 +4,33 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import optuna
 import pandas as pd
 
 from hpo_nowcast.paths import StudyPaths
+from hpo_nowcast.study.attrs import (
+    BASELINES,
+    EPOCHS,
+    LATENCY,
+    LATENCY_MS,
+    OVER_LIMIT,
+    POINT,
+    RUNG,
+    SKIPPED,
+    TRAIN_SECONDS,
+    VAL_NRMSE_MEAN,
+)
 from hpo_nowcast.study.front import (
     NEAR_BEST,
-    OVER_LIMIT,
     fastest_near_best,
     loss,
     pareto_front,
     proxy_check,
     write_front,
 )
-from hpo_nowcast.study.grid_once import FINISHED, SKIPPED, fail_reason, is_done
-from hpo_nowcast.study.ladder import POINT, RUNG
+from hpo_nowcast.study.grid_once import FINISHED, fail_reason, is_done
 from hpo_nowcast.tables import markdown_table
 
 
@@ -42,16 +51,16 @@ def trials_table(study: optuna.Study) -> pd.DataFrame:
     for t in trials:
         row = {"trial": t.number, "state": t.state.name, **t.params, "val_loss": loss(t)}
         if two:  # the latency objective, and what it stands for, measured after training
-            timing = t.user_attrs.get("latency", {})
-            row["latency_ms"] = t.user_attrs.get("latency_ms")
+            timing = t.user_attrs.get(LATENCY, {})
+            row["latency_ms"] = t.user_attrs.get(LATENCY_MS)
             row["measured_median_ms"] = timing.get("latency_median_ms")
             row["measured_p99_ms"] = timing.get("latency_p99_ms")
         rows.append(
             {
                 **row,
-                "val_nrmse_mean": t.user_attrs.get("val_nrmse_mean"),
-                "epochs": t.user_attrs.get("epochs"),
-                "seconds": t.user_attrs.get("train_seconds"),
+                "val_nrmse_mean": t.user_attrs.get(VAL_NRMSE_MEAN),
+                "epochs": t.user_attrs.get(EPOCHS),
+                "seconds": t.user_attrs.get(TRAIN_SECONDS),
                 "reason": fail_reason(t) or t.user_attrs.get(OVER_LIMIT),
             }
         )
@@ -70,7 +79,7 @@ def _grid_table(trials: list[optuna.trial.FrozenTrial]) -> pd.DataFrame:
     for t in trials:
         point, done = t.user_attrs[POINT], is_done(t)
         if done:
-            seconds[point] = seconds.get(point, 0.0) + t.user_attrs.get("train_seconds", 0.0)
+            seconds[point] = seconds.get(point, 0.0) + t.user_attrs.get(TRAIN_SECONDS, 0.0)
         rank = (t.user_attrs[RUNG], done, t.state == optuna.trial.TrialState.RUNNING, t.number)
         if point not in last or rank > last[point][0]:
             last[point] = (rank, t)
@@ -84,8 +93,8 @@ def _grid_table(trials: list[optuna.trial.FrozenTrial]) -> pd.DataFrame:
                 **t.params,
                 "rung": t.user_attrs[RUNG],
                 "val_loss": loss(t),
-                "val_nrmse_mean": t.user_attrs.get("val_nrmse_mean"),
-                "epochs": t.user_attrs.get("epochs"),
+                "val_nrmse_mean": t.user_attrs.get(VAL_NRMSE_MEAN),
+                "epochs": t.user_attrs.get(EPOCHS),
                 "seconds": round(seconds.get(point, 0.0), 2),
                 "reason": fail_reason(t),
             }
@@ -104,7 +113,7 @@ class StudySummary:
     fastest_near_best: optuna.trial.FrozenTrial | None = None  # two objectives: within 5 %
     study: optuna.Study | None = None
 
-    def describe(self, paths: StudyPaths, store: Path | None) -> list[str]:
+    def describe(self, paths: StudyPaths, store) -> list[str]:
         """The lines ``study`` ends with; two objectives: the front, written and attached."""
         best = self.best
         if best is None:
@@ -131,7 +140,7 @@ def summarize(study: optuna.Study) -> StudySummary:
     return StudySummary(
         trials_table(study),
         front[0] if front else None,
-        dict(study.user_attrs.get("baselines", {})),
+        dict(study.user_attrs.get(BASELINES, {})),
         front=front,
         fastest_near_best=fastest_near_best(study),
         study=study,

@@ -14,7 +14,6 @@ import signal
 import threading
 import time
 import warnings
-from pathlib import Path
 
 import optuna
 import torch
@@ -22,12 +21,12 @@ import torch
 from hpo_nowcast.data.windows import PreparedData
 from hpo_nowcast.errors import interrupt_on_stop_signals
 from hpo_nowcast.paths import located
+from hpo_nowcast.study.artifacts import ArtifactStore
+from hpo_nowcast.study.attrs import CHECKPOINT, EPOCHS, RUNG, SKIPPED
 from hpo_nowcast.study.front import loss, pareto_front
-from hpo_nowcast.study.grid_once import SKIPPED
-from hpo_nowcast.study.ladder import RUNG
 from hpo_nowcast.study.objective import TrialDiverged, run_trial
 from hpo_nowcast.study.plan import StudyPlan, connect_study
-from hpo_nowcast.study.storage import drop_checkpoint_artifact, open_storage
+from hpo_nowcast.study.storage import open_storage
 
 _logger = logging.getLogger(__name__)
 
@@ -183,14 +182,14 @@ def optimize(
             _logger.info("trial %d skipped: %s", trial.number, trial.user_attrs[SKIPPED])
         else:
             ran += 1
-            keep_best_checkpoints(study, plan.definition.keep_best, store=plan.artifacts)
+            keep_best_checkpoints(study, plan.definition.keep_best, store=plan.store)
             best = min((loss(t) for t in pareto_front(study)), default=None)
             rung = trial.user_attrs.get(RUNG)
             _logger.info(
                 "trial %d %s%s values=%s params=%s (best loss so far %s, %.0f s in this process)",
                 trial.number,
                 trial.state.name,
-                "" if rung is None else f" (rung {rung}, {trial.user_attrs.get('epochs')} epochs)",
+                "" if rung is None else f" (rung {rung}, {trial.user_attrs.get(EPOCHS)} epochs)",
                 trial.values,
                 trial.params,
                 "none yet" if best is None else f"{best:.5f}",
@@ -214,14 +213,14 @@ def any_waiting(study: optuna.Study) -> bool:
     return bool(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.WAITING,)))
 
 
-def keep_best_checkpoints(study: optuna.Study, keep: int, store: Path | None = None) -> None:
+def keep_best_checkpoints(study: optuna.Study, keep: int, store: ArtifactStore) -> None:
     """Delete the checkpoints of all but the ``keep`` best finished trials; with two
     objectives, of all but the trials on the Pareto front."""
     done = [t for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))]
     kept = {t.number for t in pareto_front(study)} if len(study.directions) > 1 else set()
     done.sort(key=loss)
     for trial in done[keep:] if not kept else [t for t in done if t.number not in kept]:
-        path = trial.user_attrs.get("checkpoint")
-        if path and located(path).exists():
-            located(path).unlink()
-        drop_checkpoint_artifact(trial, store)
+        path = trial.user_attrs.get(CHECKPOINT)
+        if path:
+            located(path, store.root).unlink(missing_ok=True)
+            store.drop(located(path, store.root))

@@ -14,7 +14,7 @@ writes, under ``<runs root>/reproduce-<horizon>/``:
 - ``fig3-residual-stats.png``, ``fig4-residual-pdfs.png``, ``fig5-examples.png``: the
   paper's Figs. 3 to 5, the cells together;
 - ``reproduce.md``, which ties them together, with the wall time of every part
-  (:mod:`hpo_nowcast.study.reproduce_report`);
+  (:mod:`hpo_nowcast.experiments.reproduce_report`);
 
 and copies them to ``benchmarks/results/reproduce-<horizon>/`` for committing. Every part
 resumes: the grid from its trials in the storage, the refit from its record, and
@@ -39,20 +39,22 @@ import optuna
 from tqdm import tqdm
 
 from hpo_nowcast.errors import NowcastError
-from hpo_nowcast.paths import RESULTS, ReportPaths, RunPaths
-from hpo_nowcast.study.evaluate import evaluate_study, final_trial, model_source
-from hpo_nowcast.study.reproduce_plan import (
+from hpo_nowcast.experiments.reproduce_plan import (
     Reproduction,
     ReproductionPlan,
     ReproductionRecord,
 )
-from hpo_nowcast.study.reproduce_report import (
+from hpo_nowcast.experiments.reproduce_report import (
     cell_part_folder,
     local_cell,
     read_cell_part,
     write_cell_part,
     write_reproduction,
 )
+from hpo_nowcast.paths import RESULTS, ReportPaths, RunPaths
+from hpo_nowcast.study.artifacts import ArtifactStore
+from hpo_nowcast.study.evaluate import evaluate_study
+from hpo_nowcast.study.lookups import final_trial, model_source
 
 
 @dataclass
@@ -61,6 +63,7 @@ class _Run:
 
     plan: ReproductionPlan
     paths: RunPaths
+    store: ArtifactStore
     storage: optuna.storages.BaseStorage
     record: ReproductionRecord
     record_path: Path
@@ -85,21 +88,24 @@ def reproduce(
     results: Path | None = RESULTS,
     progress: bool = True,
     announce: Callable[[str], None] = print,
+    store: ArtifactStore | None = None,
 ) -> Reproduction:
     """Run (or resume) the reproduction of ``plan``; ``results``: where the tables and figures
-    are copied for committing (None: no copy)."""
+    are copied for committing (None: no copy); ``store``: the command's artifact store
+    (default: that of ``paths``)."""
     from hpo_nowcast.study.storage import open_storage
 
     paths = paths or RunPaths.resolve()
+    store = store or ArtifactStore.of(paths)
     folder = paths.reproduction(plan.horizon)
     record = ReproductionRecord.load(folder / "reproduce.json", plan.horizon)
     storage = open_storage(paths.create_storage())
     total = plan.steps() * len(plan.cells)
     cells = {}
     with tqdm(total=total, desc=f"reproduce {plan.horizon}", disable=not progress) as bar:
-        run = _Run(plan, paths, storage, record, folder / "reproduce.json", bar)
+        run = _Run(plan, paths, store, storage, record, folder / "reproduce.json", bar)
         for cell in plan.cells:
-            study_plan = plan.study_plan(cell, paths)
+            study_plan = plan.study_plan(cell, paths, store)
             part = cell_part_folder(results, plan.horizon, cell) if results else None
             committed = read_cell_part(part, study_plan.name) if part else None
             if committed is not None and _existing(study_plan.name, storage) is None:
@@ -117,7 +123,7 @@ def reproduce(
             _refit(run, cell, study_plan, study=study)
             trial = _evaluate(run, cell, study_plan)
             run.show(cell, study_plan, "done")
-            cells[cell] = local_cell(record.cells[cell], storage)
+            cells[cell] = local_cell(record.cells[cell], storage, store)
             if part is not None:
                 write_cell_part(cells[cell], part)
             announce(
@@ -172,6 +178,7 @@ def _refit(run: _Run, cell: str, study_plan, study: optuna.Study) -> None:
         with _Watch(run.bar, count):
             refit = refit_study(
                 study,
+                run.store,
                 top=1,
                 seeds=run.plan.seeds,
                 budget=run.plan.refit_budget,
@@ -192,8 +199,8 @@ def _refit(run: _Run, cell: str, study_plan, study: optuna.Study) -> None:
 def _evaluate(run: _Run, cell: str, study_plan) -> optuna.trial.FrozenTrial:
     """The refit model evaluated with the plan's MC realizations, unless already done."""
     study = optuna.load_study(study_name=study_plan.name, storage=run.storage)
-    trial = final_trial(study)
-    source, _ = model_source(study, trial)
+    trial = final_trial(study, run.store)
+    source, _ = model_source(study, trial, run.store)
     entry = run.record.cells[cell]
     done = {"source": str(source), "samples": run.plan.evaluation.samples}
     previous = entry.get("evaluated", {})
@@ -205,6 +212,7 @@ def _evaluate(run: _Run, cell: str, study_plan) -> optuna.trial.FrozenTrial:
         study=study,
         storage=run.storage,
         paths=run.paths,
+        store=run.store,
         trials=[trial],
         options=run.plan.evaluation,
         command=f"hpo-nowcast reproduce --horizon {run.plan.horizon}",
@@ -240,14 +248,14 @@ def _existing(name: str, storage) -> optuna.Study | None:
 def _done_steps(plan, study_plan, storage, record: ReproductionRecord, upto: str) -> int:
     """Steps done: all of the cells before ``upto``, and what ``upto`` has done so far."""
     from hpo_nowcast.study.climb import rungs_done
-    from hpo_nowcast.study.refit import refit_record
+    from hpo_nowcast.study.lookups import refit_record
 
     per_cell = plan.steps()
     before = plan.cells.index(upto) * per_cell
     study = _existing(study_plan.name, storage)
     if study is None:
         return before
-    refits = refit_record(study)
+    refits = refit_record(study, study_plan.store)
     done = min(rungs_done(study), per_cell - plan.seeds - 1)
     done += min(len(refits.runs), plan.seeds) if refits else 0
     done += "evaluated" in record.cells.get(upto, {})

@@ -1,4 +1,4 @@
-"""The comparison's table and figure, from its runs' histories (:mod:`hpo_nowcast.study.compare`).
+"""The comparison's table and figure, from its runs' histories (:mod:`.compare`).
 
 Per space and method, over the seeds: the final best at the space's CPU budget (median and
 range), the CPU seconds to reach the grid's seed-median best (median, range, and in how many
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from hpo_nowcast.study.compare import METHODS, NOT_REACHED, RunHistory
+from hpo_nowcast.experiments.compare import METHODS, NOT_REACHED, RunHistory
 from hpo_nowcast.tables import markdown_table
 
 COLORS = {

@@ -10,7 +10,7 @@ trials, and ends at the first trial that finishes past them; that trial counts
 
 Each finished run is one small JSON file (:func:`save_part`), so a comparison that spans
 sessions commits its finished runs, never the storage, and a fresh clone takes them from
-there. :mod:`hpo_nowcast.study.compare_report` turns the histories into the table and figure.
+there. :mod:`hpo_nowcast.experiments.compare_report` turns the histories into the table and figure.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from hpo_nowcast.config import RunConfig
 from hpo_nowcast.data.windows import PreparedData, prepare_data
 from hpo_nowcast.errors import ConfigError, NowcastError
 from hpo_nowcast.paths import RunPaths, write_atomically
+from hpo_nowcast.study.attrs import BASELINES, CPU_SECONDS, INTERRUPTED
 from hpo_nowcast.study.grid_once import is_done
 from hpo_nowcast.study.plan import StudyPlan, plan_study
 from hpo_nowcast.study.run import run_study
@@ -97,11 +98,11 @@ class CPUBudget:
 
 def counts(trial: optuna.trial.FrozenTrial) -> bool:
     """A trial that is part of a run's result: done, neither skipped nor interrupted."""
-    return is_done(trial) and "interrupted" not in trial.user_attrs
+    return is_done(trial) and INTERRUPTED not in trial.user_attrs
 
 
 def trial_cpu_seconds(trial: optuna.trial.FrozenTrial) -> float:
-    return float(trial.user_attrs.get("cpu_seconds", 0.0))
+    return float(trial.user_attrs.get(CPU_SECONDS, 0.0))
 
 
 @dataclass(frozen=True)
@@ -137,7 +138,7 @@ class RunHistory:
             cpu_seconds=tuple(trial_cpu_seconds(t) for t in trials),
             params=tuple(dict(t.params) for t in trials),
             distributions=distributions,
-            linear=study.user_attrs.get("baselines", {}).get("linear"),
+            linear=study.user_attrs.get(BASELINES, {}).get("linear"),
         )
 
     def in_order(self) -> RunHistory:

@@ -1,6 +1,6 @@
 """The paper's experiment, written up: Table 2 of the cells side by side, the grid, the refit,
 Figs. 3 to 5 and ``reproduce.md`` (:func:`write_reproduction`), from what
-:func:`hpo_nowcast.study.reproduce.reproduce` ran (:mod:`~.reproduce_plan`).
+:func:`hpo_nowcast.experiments.reproduce.reproduce` ran (:mod:`~.reproduce_plan`).
 """
 
 from __future__ import annotations
@@ -17,9 +17,7 @@ import optuna
 import pandas as pd
 
 from hpo_nowcast.errors import NowcastError
-from hpo_nowcast.metrics import normalized_residuals, nrmse, residual_moments
-from hpo_nowcast.paths import write_atomically
-from hpo_nowcast.study.reproduce_plan import (
+from hpo_nowcast.experiments.reproduce_plan import (
     HORIZONS,
     PAPER_BEST,
     PAPER_TABLE2,
@@ -28,6 +26,8 @@ from hpo_nowcast.study.reproduce_plan import (
     ReproductionPlan,
     ReproductionRecord,
 )
+from hpo_nowcast.metrics import normalized_residuals, nrmse, residual_moments
+from hpo_nowcast.paths import write_atomically
 
 
 @dataclass(frozen=True)
@@ -51,9 +51,11 @@ def cell_part_folder(results: Path, horizon: str, cell: str) -> Path:
     return Path(results) / f"reproduce-{horizon}" / "cells" / cell
 
 
-def local_cell(entry: dict, storage) -> CellResults:
-    """A cell's results from the runs root: its grid study and its evaluation's report."""
-    from hpo_nowcast.study.refit import refit_record, refit_rows
+def local_cell(entry: dict, storage, store) -> CellResults:
+    """A cell's results from the runs root: its grid study and its evaluation's report
+    (``store``: the command's artifact store, where its refit record is)."""
+    from hpo_nowcast.study.lookups import refit_record
+    from hpo_nowcast.study.refit_record import refit_rows
     from hpo_nowcast.study.tables import trials_table
 
     study = optuna.load_study(study_name=entry["study"], storage=storage)
@@ -61,7 +63,7 @@ def local_cell(entry: dict, storage) -> CellResults:
     return CellResults(
         record=entry,
         grid=trials_table(study),
-        refit=refit_rows(refit_record(study)),
+        refit=refit_rows(refit_record(study, store)),
         nrmse=report / "nrmse.csv",
         forecasts=np.load(report / "forecasts.npz"),
     )

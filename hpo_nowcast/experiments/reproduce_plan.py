@@ -1,5 +1,5 @@
 """The paper's experiment, planned: its horizons, the paper's published Table 2, what one
-:func:`~hpo_nowcast.study.reproduce.reproduce` call runs (:class:`ReproductionPlan`), and
+:func:`~hpo_nowcast.experiments.reproduce.reproduce` call runs (:class:`ReproductionPlan`), and
 ``reproduce.json``, the record that lets it resume (:class:`ReproductionRecord`).
 """
 
@@ -105,7 +105,7 @@ class ReproductionPlan:
             self.budget, ladder=None, name=self.budget.name.split("-ladder")[0]
         )
 
-    def study_plan(self, cell: str, paths: RunPaths):
+    def study_plan(self, cell: str, paths: RunPaths, store=None):
         from hpo_nowcast.study.plan import plan_study
 
         return plan_study(
@@ -115,6 +115,7 @@ class ReproductionPlan:
             budget=self.budget,
             space=self.grid,
             paths=paths,
+            store=store,
             data_label=self.label,
         )
 
