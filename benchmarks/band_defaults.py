@@ -41,9 +41,11 @@ persistence's band, and its MC spread is 0).
         [--gains 0 0.003 0.01 0.03 0.1 0.3] [--samples 50] [--out benchmarks/results]
 
 Writes ``band-defaults.csv`` (per evaluation set and choice: coverage per variable in %, the
-worst deviation from 95, the mean interval score and CRPS), ``band-defaults-guard.csv`` (per
-variable: both gains and their fresh-sea ratios to the linear part), ``band-defaults.json``
-(the decisions, the model's digest and the data) and ``band-defaults-versions.json``.
+worst deviation from 95, the mean interval score and CRPS, the interval score per variable),
+``band-defaults-summary.csv`` (the same, the coverage as its range over the variables),
+``band-defaults-guard.csv`` (per variable: both gains and their fresh-sea ratios to the
+linear part), ``band-defaults.json`` (the decisions, the model's digest and the data) and
+``band-defaults-versions.json``.
 """
 
 from __future__ import annotations
@@ -206,6 +208,22 @@ def guard_table(checkpoint, data, fresh_all: WindowSet) -> pd.DataFrame:
     )
 
 
+def summary(table: pd.DataFrame, targets: list[str]) -> pd.DataFrame:
+    """The docs' view of ``band-defaults.csv``: per set and band, the coverage's range over
+    the variables, its worst deviation from 95 and the mean scores, at 4 digits."""
+    shares = table[targets]
+    return pd.DataFrame(
+        {
+            "set and band": table["set and band"],
+            "coverage % (lowest)": shares.min(axis=1).map("{:.2f}".format),
+            "coverage % (highest)": shares.max(axis=1).map("{:.2f}".format),
+            "worst |x - 95| (judged)": table["worst |x - 95|"].map("{:.2f}".format),
+            "interval score (judged)": table["interval score"].map("{:.4g}".format),
+            "CRPS (judged)": table["crps"].map("{:.4g}".format),
+        }
+    )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--model", required=True, help="a checkpoint (.safetensors)")
@@ -288,6 +306,7 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     table = pd.DataFrame(rows)
     table.to_csv(args.out / "band-defaults.csv", index=False, float_format="%.4g")
+    summary(table, targets).to_csv(args.out / "band-defaults-summary.csv", index=False)
     guard.index.name = "variable"
     guard.to_csv(args.out / "band-defaults-guard.csv", float_format="%.4g")
     decision = {
