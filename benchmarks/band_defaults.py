@@ -27,8 +27,12 @@ The rules, fixed before the run:
 - **gain**: among ``--gains``, the one with the lowest mean interval score of the adaptive
   band (the Winkler score of mean +- 2 sigma at alpha 0.05: its width plus 40 times each miss,
   over 2 sigma_i like the NRMSE; a proper score, so a band cannot win by being wide or by
-  chasing the target), on the fresh sea, applied to the chosen calibration, compared on the
-  variables where every gain's band stays finite.
+  chasing the target), applied to the chosen calibration, compared on the variables where
+  every gain's band stays finite; where the fresh sea and the cross-fitted validation prefer
+  different gains, the default ``ADAPTIVE_GAIN`` stays. (The first run, on the main job's
+  trial 4, decided on the fresh sea alone; it preferred 0.01 by 0.2 % where validation
+  preferred 0.03 by 1.7 %, and the default was kept by judgement: this rule says so in
+  advance for the next run.)
 
 Both band rules leave out a target the model's safety hands to persistence (it is served with
 persistence's band, and its MC spread is 0).
@@ -278,7 +282,7 @@ def main() -> int:
         rows.append(row(f"fresh sea: static {kind}", fresh, static[kind], targets, judged))
         worst[kind] = rows[-1]["worst |x - 95|"]
     kind = min(CALIBRATIONS, key=lambda k: worst[k])
-    scores = {}
+    scores = {"validation": {}, "fresh sea": {}}
     for gain in args.gains:
         scored, std = cross_fitted(validation, kind, gain)
         name = f"validation, cross-fitted: {kind}, gain {gain:g}"
@@ -291,10 +295,19 @@ def main() -> int:
             judged,
         )
         rows.append(fresh_row)
-        scores[gain] = np.array([fresh_row[f"interval score {t}"] for t in targets])
+        for part, scored_row in zip(scores, rows[-2:], strict=True):
+            scores[part][gain] = np.array([scored_row[f"interval score {t}"] for t in targets])
     # Compared on the judged variables where every gain's band stays finite.
-    common = judged & np.all([np.isfinite(v) for v in scores.values()], axis=0)
-    gain = min(args.gains, key=lambda g: float(scores[g][common].mean()))
+    common = judged & np.all(
+        [np.isfinite(v) for part in scores.values() for v in part.values()], axis=0
+    )
+    means = {
+        part: {g: float(v[common].mean()) for g, v in found.items()}
+        for part, found in scores.items()
+    }
+    best = {part: min(found, key=found.get) for part, found in means.items()}
+    # The default changes only where both sets prefer the same other gain.
+    gain = best["fresh sea"] if len(set(best.values())) == 1 else ADAPTIVE_GAIN
     guard = guard_table(checkpoint, data, fresh_all)
     loss = (
         "NRMSE"
@@ -326,7 +339,10 @@ def main() -> int:
         "adaptive_gain": {
             "chosen": gain,
             "default": ADAPTIVE_GAIN,
-            "fresh_interval_score": {f"{g:g}": float(scores[g][common].mean()) for g in args.gains},
+            "best": {part: found for part, found in best.items()},
+            "interval_score": {
+                part: {f"{g:g}": v for g, v in found.items()} for part, found in means.items()
+            },
             "compared_on": [t for t, c in zip(targets, common, strict=True) if c],
         },
         "guard_loss": {
