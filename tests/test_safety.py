@@ -184,3 +184,27 @@ def test_the_sensor_noise_is_configuration(hybrid):
     model = load_checkpoint(path).model
     spec = fit_safety(model, off)
     assert spec["robust_map"] is None and spec["validation_nrmse"]["robust_map"] is None
+
+
+def test_a_target_is_still_only_when_still_for_longer_than_ever_in_training(hybrid):
+    """A target that has not moved is served by persistence only once it has been still
+    longer than its longest still stretch in training (the spec's still_s): a probe dry for a
+    while, as in training, stays the model's."""
+    from hpo_nowcast.models.safety import _longest_within
+
+    assert _longest_within(np.array([0.0, 5, 5.01, 5.0, 4.99, 9, 9.0]), width=0.02) == 4
+    path, data, _ = hybrid
+    spec = dict(load_model(path).metadata["safety"])
+    assert len(spec["still_s"]) == len(data.targets)
+    spec["still_s"] = [2.0] * len(data.targets)  # 20 samples at 10 Hz
+    health = Health(spec, data.inputs, data.targets, 8, 5, 10.0)
+    window = data.validation.tensors()[0][0].numpy().astype(float)
+    zeros, ones = np.zeros((5, len(data.targets))), np.ones((5, len(data.targets)))
+    handed = {k for k, _ in spec["persistence"]}
+    free = next(k for k in range(len(data.targets)) if k not in handed)
+    reasons = []
+    for _ in range(30):
+        health.verify(np.full(len(data.targets), 0.3))
+        reasons.append(health.serve(window, zeros, ones)[2].reasons[free])
+    assert all(reason != "still" for reason in reasons[:19])
+    assert all(reason == "still" for reason in reasons[20:])

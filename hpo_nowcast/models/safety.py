@@ -48,6 +48,9 @@ BLEND = 4.0
 NOISE_PATH: tuple[float, ...] = tuple(10.0 ** (e / 2) for e in range(-4, 5))
 #: The fallbacks' bands: the 95 % quantile of |error| per lead step, as 2 sigma.
 BAND_QUANTILE = 0.95
+#: A target is still while it keeps within this share of its training spread (sigma), as
+#: the on-board checks' floor (onboard/health.py SCALE_FLOOR).
+STILL_SHARE = 0.01
 
 
 class Safety(nn.Module):
@@ -160,6 +163,7 @@ def fit_safety(model: nn.Module, data: PreparedData) -> dict[str, Any]:
         "persistence": [],
         "target_scale": scale.tolist(),
         "target_mean": flat_targets.mean(axis=0).tolist(),
+        "still_s": still_seconds(data, scale),
     }
     std = noise_std(data, noise)
     noisy = xv + torch.from_numpy(np.random.default_rng(0).normal(size=xv.shape) * std).to(xv.dtype)
@@ -223,6 +227,45 @@ def _robust_map(
         weights[:, columns] = path.weights(multiple)[:, columns]
     weights[:-1] /= per_feature[:, None]  # back to the unscaled features; the intercept stays
     return weights, chosen.tolist()
+
+
+def still_seconds(data: PreparedData, scale: np.ndarray) -> list[float]:
+    """Per target, the longest stretch of the training and validation runs over which it kept
+    within :data:`STILL_SHARE` of its training spread (a probe dry for a while), in seconds:
+    a target still for longer on board is out of what training showed."""
+    width = STILL_SHARE * scale  # 2 sigma, scaled: a range of 2 x the share of sigma
+    columns = [data.variables.index(t) for t in data.targets]
+    target_scaler = data.scaler.subset(data.targets)
+    longest = np.zeros(len(columns))
+    for segment in (*data.train.segments, *data.validation.segments):
+        values = target_scaler.transform(segment.values[:, columns])
+        for k in range(len(columns)):
+            longest[k] = max(longest[k], _longest_within(values[:, k], width[k]))
+    return (longest / data.config.rate_hz).tolist()
+
+
+def _longest_within(series: np.ndarray, width: float) -> int:
+    """The most consecutive samples of ``series`` whose range is at most ``width``."""
+    from collections import deque
+
+    low: deque[int] = deque()
+    high: deque[int] = deque()
+    best = start = 0
+    for i, value in enumerate(series):
+        while low and series[low[-1]] >= value:
+            low.pop()
+        low.append(i)
+        while high and series[high[-1]] <= value:
+            high.pop()
+        high.append(i)
+        while series[high[0]] - series[low[0]] > width:
+            start += 1
+            if low[0] < start:
+                low.popleft()
+            if high[0] < start:
+                high.popleft()
+        best = max(best, i - start + 1)
+    return best
 
 
 def _band(error: np.ndarray) -> np.ndarray:

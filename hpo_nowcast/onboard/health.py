@@ -77,6 +77,15 @@ HOLD_S = 10.0
 CONFIRM_S = 1.0
 #: Forecasts over which a change of predictor is blended.
 BLEND_STEPS = 9
+#: Novelty trips where the window is this many times over the threshold (the model's own
+#: switch is complete at the safety's blend, 4).
+TRIP_AT = 1.0
+#: A target the slow check tripped stays tripped until the model's slow NRMSE is under this
+#: many times the fallback's (hysteresis: RIVAL_FACTOR trips it).
+RIVAL_CLEAR = 6.0
+#: A serving fallback gives way to another only where that one's running NRMSE is under this
+#: share of its own.
+CHOICE_MARGIN = 1.0
 
 MODEL, PERSISTENCE, ROBUST, ONLINE = "model", "persistence", "robust map", "on-line map"
 
@@ -123,6 +132,9 @@ class Health:
         self._truth_mean = np.zeros(len(targets))
         self._truth_var = np.zeros(len(targets))
         self._truths_seen = 0
+        # a target still for longer than it ever was in training (a probe never wet on this
+        # sea) is served by persistence, exact there
+        self._still_after = np.asarray(safety.get("still_s", [0.0] * len(targets))) * rate_hz
         count = len(targets)
         handed = {k for k, _ in safety["persistence"]}
         self._handed = np.array([k in handed for k in range(count)])
@@ -164,6 +176,7 @@ class Health:
         self._confirm = max(1, int(round(CONFIRM_S * rate_hz)))
         self._novel_for = 0  # forecasts in a row whose window was novel
         self._clear_for = np.full(count, self._hold)  # forecasts since a target last tripped
+        self._rival_tripped = np.zeros(count, dtype=bool)  # the slow check, with hysteresis
 
         self._serving = [MODEL] * count
         self._previous = [MODEL] * count
@@ -205,7 +218,7 @@ class Health:
             self._pending.append((window, scored, []))
         count = len(self.targets)
         reasons = [""] * count
-        self._novel_for = self._novel_for + 1 if novelty > 1 else 0
+        self._novel_for = self._novel_for + 1 if novelty > TRIP_AT else 0
         novel = self._novel_for >= self._confirm
 
         for k in range(count):
@@ -251,19 +264,25 @@ class Health:
         best = min(self._running[name][k] for name in self.fallbacks)
         fast = model > best and model > ERROR_FACTOR * self._reference[k]
         rival = min(self._slow[name][k] for name in self.fallbacks)
-        return fast or bool(self._slow[MODEL][k] > RIVAL_FACTOR * rival)
+        factor = RIVAL_CLEAR if self._rival_tripped[k] else RIVAL_FACTOR
+        self._rival_tripped[k] = bool(self._slow[MODEL][k] > factor * rival)
+        return fast or self._rival_tripped[k]
 
     def _still(self, k: int) -> bool:
         """Whether target k has not moved since the stream began (a probe dry so far), and
         persistence, exact so far, can serve it."""
         return (
             self._columns is not None
-            and self._truths_seen >= self.decoder_steps
+            and self._truths_seen >= max(self.decoder_steps, self._still_after[k])
             and self._truth_var[k] <= self._floor[k]
         )
 
     def _best_fallback(self, k: int) -> str:
-        return min(self.fallbacks, key=lambda name: self._running[name][k])
+        best = min(self.fallbacks, key=lambda name: self._running[name][k])
+        now = self._serving[k]
+        if now in self.fallbacks and self._running[best][k] > CHOICE_MARGIN * self._running[now][k]:
+            return now
+        return best
 
     def verify(self, truth_row: np.ndarray) -> None:
         """A new model-rate sample (scaled targets): the oldest pending forecast is complete
