@@ -158,9 +158,9 @@ def fit_calibration(
 
     ``per-variable``: one scale per variable, pooled over the predicted steps; ``per-step``:
     one per step and variable. Both are stored as (T', K), so users of a calibration need not
-    know which was fitted. On the quick study's best GRU, per-variable generalized better to
-    the test windows (largest deviation from 95 %: 3.7 points against 4.9), so it is the
-    default.
+    know which was fitted. Per-variable is the default: decided on cross-fitted validation
+    windows and a fresh sea, never test (``benchmarks/band_defaults.py``, its largest distance
+    from 95 % 0.59 points against per-step's 1.60 on the fresh sea, ``band-defaults.json``).
     """
     if kind not in CALIBRATIONS:
         raise ValueError(f"calibration: {kind!r} is not one of {', '.join(CALIBRATIONS)}")

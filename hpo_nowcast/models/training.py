@@ -319,8 +319,9 @@ def fit_residual_gain(model: Seq2Seq, data: PreparedData) -> dict[str, dict[str,
 
     The gain is fitted on the NRMSE, not the MSE that training minimizes: the closed-form MSE
     gain kept residuals that lower a few large errors and add small ones to many windows,
-    which the MSE rewards and the NRMSE does not (on the main job's refit models: up to 1.085
-    times the map's test NRMSE on the rudder with it, at most 1.003 on any variable with this).
+    which the MSE rewards and the NRMSE does not. Judged again without test, on a fresh sea
+    (``benchmarks/band_defaults.py``, ``band-defaults-guard.csv``): worst variable 1.000 times
+    the map with the NRMSE gain, 1.001 with the MSE gain.
     """
     from scipy.optimize import minimize_scalar
 
