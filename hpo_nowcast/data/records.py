@@ -118,12 +118,19 @@ def used_variables(data: DataConfig, available: tuple[str, ...]) -> tuple[str, .
     return tuple(v for v in available if v in keep)
 
 
+def _by_name(path: Path) -> str:
+    """What a missing record named relative to the working folder (records by name) needs."""
+    if path.is_absolute():
+        return ""
+    return f" under {Path.cwd()} (a model names its records relative to the folder it ran in)"
+
+
 def record_paths(records: RecordsConfig) -> list[Path]:
     """The files a records config names, in run order."""
     if records.folder is not None:
         folder = Path(records.folder)
         if not folder.is_dir():
-            raise RecordError(f"{folder}: no such folder")
+            raise RecordError(f"{folder}: no such folder{_by_name(folder)}")
         paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".csv", ".parquet"))
         if not paths:
             raise RecordError(f"{folder}: no .csv or .parquet files")
@@ -223,7 +230,7 @@ def _parse_columns(
 def _read_table(path: Path, records: RecordsConfig) -> tuple[pd.DataFrame, str | None]:
     """A run file's cells under its header, indexed by file row, and its CSV delimiter."""
     if not path.is_file():
-        raise RecordError(f"{path}: no such file")
+        raise RecordError(f"{path}: no such file{_by_name(path)}")
     if path.stat().st_size == 0:
         raise RecordError(f"{path}: empty file")
     suffix = path.suffix.lower()
