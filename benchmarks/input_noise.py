@@ -60,8 +60,8 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     refit = json.loads((args.runs / args.study / "refit" / "refit.json").read_text())
     trial = min(refit["runs"], key=lambda r: r["val_loss"])["trial"]
-    clean = {
-        r["seed"]: Path(r["checkpoint"])
+    clean = {  # the record names them relative to the runs root
+        r["seed"]: args.runs / r["checkpoint"]
         for r in refit["runs"]
         if r["trial"] == trial and r["seed"] < args.seeds
     }

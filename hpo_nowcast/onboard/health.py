@@ -27,10 +27,13 @@ robust map, the on-line map), and says per target which one is served and why:
   does not hold the fallback after it has passed. The factors were chosen on fresh seas of the
   paper's condition (seeds 2 and 3: no more than 1 % of forecasts on a fallback) and of sea
   state 5 (seed 2: the model several times worse than persistence on the immersion probes);
-- a tripped target is served by the fallback whose running NRMSE is lowest, until both checks
-  have been clear for :data:`HOLD_S` seconds;
+- a tripped target is served by the fallback whose running NRMSE is lowest (a serving one
+  gives way only to one under :data:`CHOICE_MARGIN` times its own), until both checks have
+  been clear for :data:`HOLD_S` seconds;
 - a target that has not moved since the stream began (its spread under the floor: a probe dry
-  so far) is served by persistence, exact so far, with the reason ``still``;
+  so far) for longer than its longest still stretch in training (the safety's ``still_s``: a
+  probe dry for a while, as in training, stays the model's) is served by persistence, exact
+  so far, with the reason ``still``;
 - every change of what serves a target is blended linearly over :data:`BLEND_STEPS` forecasts,
   so the served stream has no jump a controller would act on;
 - the band of a fallback is its own: persistence's and the robust map's error quantiles per
@@ -77,15 +80,10 @@ HOLD_S = 10.0
 CONFIRM_S = 1.0
 #: Forecasts over which a change of predictor is blended.
 BLEND_STEPS = 9
-#: Novelty trips where the window is this many times over the threshold (the model's own
-#: switch is complete at the safety's blend, 4).
-TRIP_AT = 1.0
-#: A target the slow check tripped stays tripped until the model's slow NRMSE is under this
-#: many times the fallback's (hysteresis: RIVAL_FACTOR trips it).
-RIVAL_CLEAR = 6.0
 #: A serving fallback gives way to another only where that one's running NRMSE is under this
-#: share of its own.
-CHOICE_MARGIN = 1.0
+#: share of its own (no flicker between fallbacks that score alike: chosen on the fresh seas
+#: of seed 2, where it took the short-crested sea's IP5 from 1.07 to 1.03 times persistence).
+CHOICE_MARGIN = 0.8
 
 MODEL, PERSISTENCE, ROBUST, ONLINE = "model", "persistence", "robust map", "on-line map"
 
@@ -176,7 +174,6 @@ class Health:
         self._confirm = max(1, int(round(CONFIRM_S * rate_hz)))
         self._novel_for = 0  # forecasts in a row whose window was novel
         self._clear_for = np.full(count, self._hold)  # forecasts since a target last tripped
-        self._rival_tripped = np.zeros(count, dtype=bool)  # the slow check, with hysteresis
 
         self._serving = [MODEL] * count
         self._previous = [MODEL] * count
@@ -218,7 +215,7 @@ class Health:
             self._pending.append((window, scored, []))
         count = len(self.targets)
         reasons = [""] * count
-        self._novel_for = self._novel_for + 1 if novelty > TRIP_AT else 0
+        self._novel_for = self._novel_for + 1 if novelty > 1 else 0
         novel = self._novel_for >= self._confirm
 
         for k in range(count):
@@ -264,9 +261,7 @@ class Health:
         best = min(self._running[name][k] for name in self.fallbacks)
         fast = model > best and model > ERROR_FACTOR * self._reference[k]
         rival = min(self._slow[name][k] for name in self.fallbacks)
-        factor = RIVAL_CLEAR if self._rival_tripped[k] else RIVAL_FACTOR
-        self._rival_tripped[k] = bool(self._slow[MODEL][k] > factor * rival)
-        return fast or self._rival_tripped[k]
+        return fast or bool(self._slow[MODEL][k] > RIVAL_FACTOR * rival)
 
     def _still(self, k: int) -> bool:
         """Whether target k has not moved since the stream began (a probe dry so far), and
