@@ -28,7 +28,11 @@ def main() -> None:
         checkpoint.model,
         checkpoint.config,
         data=checkpoint.data,
-        extra={**checkpoint.extra, "safety_fitted_again": True},
+        # the old safety is replaced by the new one (save_checkpoint takes it from the model)
+        extra={
+            **{k: v for k, v in checkpoint.extra.items() if k != "safety"},
+            "safety_fitted_again": True,
+        },
     )
 
 
