@@ -442,7 +442,7 @@ def test_where_a_study_trains_is_not_part_of_its_fingerprint(tmp_path, tiny_conf
 
 ORPHAN = """
 import multiprocessing, sys, time
-from hpo_nowcast.study.workers import exit_with_parent
+from hpo_nowcast.study.processes import exit_with_parent
 
 def worker(path):
     exit_with_parent(every_s=0.2)

@@ -29,7 +29,6 @@ checkpoints or storage.
 from __future__ import annotations
 
 import functools
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -55,6 +54,7 @@ from hpo_nowcast.paths import RESULTS, ReportPaths, RunPaths
 from hpo_nowcast.study.artifacts import ArtifactStore
 from hpo_nowcast.study.evaluate import evaluate_study
 from hpo_nowcast.study.lookups import final_trial, model_source
+from hpo_nowcast.study.progress import Channel
 
 
 @dataclass
@@ -76,6 +76,11 @@ class _Run:
     def timed(self, cell: str, part: str, started: float) -> None:
         self.record.add_seconds(cell, part, time.perf_counter() - started)
         self.save()
+
+    def move(self, count: Callable[[], int]) -> None:
+        """The bar at ``count()`` steps done."""
+        self.bar.n = count()
+        self.bar.refresh()
 
     def show(self, cell: str, study_plan, what: str) -> None:
         self.bar.n = _done_steps(self.plan, study_plan, self.storage, record=self.record, upto=cell)
@@ -146,8 +151,8 @@ def _grid(run: _Run, cell: str, study_plan) -> optuna.Study:
     run.data = run.data or prepare_data(study_plan.config.data)
     started = time.perf_counter()
     count = functools.partial(_done_steps, run.plan, study_plan, run.storage, run.record, cell)
-    try:
-        with _Watch(run.bar, count):
+    try:  # the grid's workers report each trial; the bar moves to what the storage holds
+        with Channel(lambda _: run.move(count)) as trials:
             run_study(
                 study_plan,
                 run.data,
@@ -155,6 +160,7 @@ def _grid(run: _Run, cell: str, study_plan) -> optuna.Study:
                 timeout=None,
                 progress=False,
                 jobs=run.plan.jobs,
+                callbacks=[trials],
             )
     finally:  # an interrupted call's seconds count too: the run is the sum of its calls
         run.timed(cell, "grid", started)
@@ -175,7 +181,7 @@ def _refit(run: _Run, cell: str, study_plan, study: optuna.Study) -> None:
     started = time.perf_counter()
     count = functools.partial(_done_steps, run.plan, study_plan, run.storage, run.record, cell)
     try:
-        with _Watch(run.bar, count):
+        with Channel(lambda _: run.move(count)) as models:
             refit = refit_study(
                 study,
                 run.store,
@@ -186,6 +192,7 @@ def _refit(run: _Run, cell: str, study_plan, study: optuna.Study) -> None:
                 paths=study_plan.paths,
                 accelerator=run.plan.config.training.accelerator,
                 jobs=run.plan.jobs,
+                channel=models,
             )
     except BaseException:  # an interrupted call's seconds count too, as the grid's do
         run.timed(cell, "refit", started)
@@ -260,29 +267,3 @@ def _done_steps(plan, study_plan, storage, record: ReproductionRecord, upto: str
     done += min(len(refits.runs), plan.seeds) if refits else 0
     done += "evaluated" in record.cells.get(upto, {})
     return before + done
-
-
-class _Watch:
-    """Moves the bar to ``count()`` every few seconds while a block runs (the grid's trials
-    may run in worker processes, which cannot move it themselves)."""
-
-    def __init__(self, bar: tqdm, count: Callable[[], int], every_s: float = 5.0) -> None:
-        self.bar, self.count, self.every_s = bar, count, every_s
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self) -> None:
-        while not self.stop.wait(self.every_s):
-            try:
-                self.bar.n = self.count()
-                self.bar.refresh()
-            except Exception:  # a busy storage: try again at the next tick
-                pass
-
-    def __enter__(self) -> _Watch:
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop.set()
-        self.thread.join()

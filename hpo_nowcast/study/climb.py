@@ -39,9 +39,11 @@ def climb(
     timeout: float | None,
     progress: bool,
     jobs: int,
+    callbacks: list | None = None,
 ) -> optuna.Study:
     """Run a ladder rung by rung: enqueue the current rung's missing (point, rung) trials, run
-    them, and only then decide the next rung; ``n_trials``: at most that many trials here.
+    them, and only then decide the next rung; ``n_trials``: at most that many trials here;
+    ``callbacks``: Optuna's, after each trial, in every process.
 
     A process whose rung's last trials run elsewhere returns: whoever finishes the rung goes
     on to the next. Killed and run again, it reads the rungs from the storage and goes on.
@@ -86,6 +88,7 @@ def climb(
             timeout=left,
             progress=progress,
             jobs=jobs,
+            callbacks=callbacks,
         )
 
 

@@ -19,11 +19,8 @@ the next run continues it from there (the same model as one uninterrupted traini
 from __future__ import annotations
 
 import logging
-import multiprocessing
-import os
-import threading
+import queue
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,6 +40,8 @@ from hpo_nowcast.study.artifacts import ArtifactStore
 from hpo_nowcast.study.attrs import EPOCHS, REFIT, TRAIN_SECONDS, study_paths
 from hpo_nowcast.study.definitions import BUDGETS, REFIT_BUDGET, Budget
 from hpo_nowcast.study.lookups import best_trials, trial_checkpoint
+from hpo_nowcast.study.processes import SPAWN, setup_worker, start, stop, wait
+from hpo_nowcast.study.progress import Channel
 from hpo_nowcast.study.refit_progress import EpochBoard, EpochReport, ReportEpochs
 from hpo_nowcast.study.refit_record import RefitRecord, RefitRun
 
@@ -83,6 +82,7 @@ def refit_study(
     accelerator: str | None = None,
     trials: list[optuna.trial.FrozenTrial] | None = None,
     jobs: int = 1,
+    channel: Channel | None = None,
 ) -> RefitResult:
     """Retrain the best ``top`` configurations (or the given ``trials``) at ``budget`` (a name of
     :data:`~hpo_nowcast.study.definitions.BUDGETS`, or a budget) with seeds 0 .. ``seeds`` - 1.
@@ -92,6 +92,8 @@ def refit_study(
     folder (default: the one the study recorded, :func:`hpo_nowcast.study.attrs.study_paths`).
     ``jobs``: models trained at once, each in a worker process of one torch thread (a seed's
     training does not depend on where it runs: the same seed gives the same model).
+    ``channel``: a progress channel (:mod:`hpo_nowcast.study.progress`) told of each model
+    as it is done.
     """
     paths = paths or study_paths(study, RunPaths(store.root))
     path = paths.refit_record
@@ -128,6 +130,8 @@ def refit_study(
             record.linear = table.attrs["linear"]
             record.save(path, store.root)
             store.put(path)
+            if channel is not None:
+                channel.send("model")
             trained += 1
             bar.update()
     tables = {}
@@ -167,50 +171,64 @@ def _run_tasks(tasks: list[_RefitTask], bar: tqdm, jobs: int):
     if not remote:
         board.close()
         return
-    context = multiprocessing.get_context("spawn")
     workers = min(jobs, len(remote))
     bar.set_description(f"refit: {len(remote)} models in {workers} processes")
-    epochs = context.Queue()  # the workers' epoch reports, shown here as they come
-    listening = threading.Thread(target=board.listen, args=(epochs,), daemon=True)
-    listening.start()
-    with ProcessPoolExecutor(
-        workers, mp_context=context, initializer=_setup_refit_worker, initargs=(epochs,)
-    ) as pool:
+    finished: queue.SimpleQueue = queue.SimpleQueue()  # the workers' results, as they come
+
+    def handle(message) -> None:  # in this process: epochs shown, results kept
+        if isinstance(message, EpochReport):
+            board.show(message)
+        else:
+            finished.put(message)
+
+    todo = SPAWN.Queue()
+    for task in [*remote, *[None] * workers]:  # None: a worker's end
+        todo.put(task)
+    with Channel(handle) as channel:
+        processes = start(_refit_worker, [(todo, channel)] * workers)
         try:
-            for future in as_completed([pool.submit(_refit_in_worker, t) for t in remote]):
-                yield board.finish(future.result())
+            for _ in remote:
+                yield board.finish(_next_result(finished, processes))
         except BaseException:  # Ctrl-C or `kill PID`: end the trainings, not wait for them
-            processes = list(pool._processes.values())  # shutdown forgets them
-            pool.shutdown(wait=False, cancel_futures=True)
-            for process in processes:  # a seed cut off is trained again by the next run
-                process.terminate()
-                process.join()
+            stop(processes)  # a seed cut off is trained again by the next run
             raise
         finally:
-            epochs.put(None)  # the listener's end
-            listening.join(timeout=5)
             board.close()
+        wait(processes)
 
 
-_worker_epochs = None  # a refit worker's queue of epoch reports (set by its initializer)
+def _next_result(finished: queue.SimpleQueue, processes: list):
+    """The next model a worker finished; a worker's error is raised here."""
+    while True:
+        try:
+            kind, value = finished.get(timeout=1.0)
+        except queue.Empty:
+            if any(process.is_alive() for process in processes):
+                continue
+            try:
+                kind, value = finished.get(timeout=5.0)  # the last messages on their way
+            except queue.Empty:
+                codes = [process.exitcode for process in processes]
+                raise RuntimeError(f"the refit workers ended early (exit codes {codes})") from None
+        if kind == "failed":
+            raise value
+        return value
 
 
-def _setup_refit_worker(epochs) -> None:
-    from hpo_nowcast.study.workers import setup_worker
-
-    global _worker_epochs
+def _refit_worker(todo, channel: Channel) -> None:
+    """A refit worker process: trains the models it takes until none is left."""
     setup_worker()
-    _worker_epochs = epochs
-
-
-def _refit_in_worker(task: _RefitTask) -> tuple[RefitRun, pd.DataFrame]:
-    report = None if _worker_epochs is None else _worker_epochs.put
-    try:
-        return _refit_one(task, prepare_data(task.config.data), report=report)
-    except (KeyboardInterrupt, SystemExit):  # stopped (Lightning exits on an interrupt)
-        # End the process: a pool worker that returned would take the next seed and train
-        # on. This seed continues from its last saved progress next time.
-        os._exit(130)
+    while (task := todo.get()) is not None:
+        try:
+            done = _refit_one(task, prepare_data(task.config.data), report=channel.send)
+        except (KeyboardInterrupt, SystemExit):  # stopped (Lightning exits on an interrupt)
+            # End the process, not take the next seed: this one continues from its last
+            # saved progress next time.
+            raise SystemExit(130) from None
+        except Exception as error:
+            channel.send(("failed", error))
+            raise
+        channel.send(("done", done))
 
 
 def _refit_one(

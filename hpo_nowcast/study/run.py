@@ -40,7 +40,14 @@ def run_study(
     optuna.storages.fail_stale_trials(study)
     if plan.budget.ladder is not None:
         return climb(
-            study, plan, data, n_trials=n_trials, timeout=timeout, progress=progress, jobs=jobs
+            study,
+            plan,
+            data,
+            n_trials=n_trials,
+            timeout=timeout,
+            progress=progress,
+            jobs=jobs,
+            callbacks=callbacks,
         )
     count = trials_to_run(study, plan, n_trials)
     if count == 0 or _rule_holds(callbacks or [], study):

@@ -1,31 +1,25 @@
 """Running trials: here, or in worker processes of one torch thread each on the same storage.
 
-Each worker is a spawned process that opens the study with a sampler of its own
-(:func:`hpo_nowcast.study.plan.connect_study`), ends with its parent, and is interrupted
-cleanly by SIGINT (:func:`stop_workers`).
+Each worker is a spawned process (:mod:`hpo_nowcast.study.processes`) that opens the study
+with a sampler of its own (:func:`hpo_nowcast.study.plan.connect_study`), ends with its
+parent, and is interrupted cleanly by SIGINT.
 """
 
 from __future__ import annotations
 
 import logging
-import multiprocessing
-import os
-import signal
-import threading
 import time
-import warnings
 
 import optuna
-import torch
 
 from hpo_nowcast.data.windows import PreparedData
-from hpo_nowcast.errors import interrupt_on_stop_signals
 from hpo_nowcast.paths import located
 from hpo_nowcast.study.artifacts import ArtifactStore
 from hpo_nowcast.study.attrs import CHECKPOINT, EPOCHS, RUNG, SKIPPED
 from hpo_nowcast.study.front import loss, pareto_front
 from hpo_nowcast.study.objective import TrialDiverged, run_trial
 from hpo_nowcast.study.plan import StudyPlan, connect_study
+from hpo_nowcast.study.processes import setup_worker, start, wait
 from hpo_nowcast.study.storage import open_storage
 
 _logger = logging.getLogger(__name__)
@@ -64,20 +58,10 @@ def run_trials(
         shares = [None] * jobs
     else:
         shares = [limit // jobs + (1 if i < limit % jobs else 0) for i in range(jobs)]
-    context = multiprocessing.get_context("spawn")
-    workers = [
-        context.Process(target=_worker, args=(plan, data, share, timeout, index, callbacks, total))
-        for index, share in enumerate(shares)
+    arguments = [
+        (plan, data, n, timeout, index, callbacks, total) for index, n in enumerate(shares)
     ]
-    for worker in workers:
-        worker.start()
-    try:
-        for worker in workers:
-            worker.join()
-    except BaseException:  # Ctrl-C or `kill PID` here: the workers stop too, not train on
-        stop_workers(workers)
-        raise
-    failed = [w.exitcode for w in workers if w.exitcode != 0]
+    failed = [code for code in wait(start(_worker, arguments)) if code != 0]
     if failed:
         raise RuntimeError(f"{len(failed)} study worker(s) failed (exit codes {failed})")
     return optuna.load_study(study_name=plan.name, storage=open_storage(plan.storage_url))
@@ -109,52 +93,6 @@ def _worker(
         )
     except KeyboardInterrupt:  # its trial is marked interrupted; exit 130, no traceback
         raise SystemExit(130) from None
-
-
-def stop_workers(workers: list, grace_s: float = 3.0, wait_s: float = 60.0) -> None:
-    """Stop the study's workers once their parent is interrupted. A Ctrl-C reached them too:
-    ``grace_s`` lets them end their trials as interrupted. Those still running (the parent
-    alone got `kill PID`) get SIGINT, which does the same; any not ended ``wait_s`` later is
-    terminated, its trial then failed as stale by the next run."""
-    deadline = time.monotonic() + grace_s
-    for worker in workers:
-        worker.join(max(0.0, deadline - time.monotonic()))
-    for worker in workers:
-        if worker.is_alive():
-            os.kill(worker.pid, signal.SIGINT)
-    deadline = time.monotonic() + wait_s
-    for worker in workers:
-        worker.join(max(0.0, deadline - time.monotonic()))
-        if worker.is_alive():
-            worker.terminate()
-            worker.join()
-
-
-def setup_worker() -> None:
-    """A spawned training worker: one torch thread, gone with its parent, interrupted by
-    SIGINT and SIGTERM alike (a scheduler stops a job's whole process group with SIGTERM;
-    Lightning's own SIGTERM handler would only end the training at the epoch's end, and
-    calls ours too), Lightning quiet."""
-    exit_with_parent()
-    interrupt_on_stop_signals()  # stop_workers interrupts with SIGINT
-    torch.set_num_threads(1)
-    for noisy in ("lightning.pytorch", "lightning.fabric", "lightning"):
-        logging.getLogger(noisy).setLevel(logging.WARNING)
-    warnings.filterwarnings("ignore")  # a fresh (spawned) process: the CLI's filters are gone
-
-
-def exit_with_parent(every_s: float = 1.0) -> None:
-    """End this worker process as soon as the process that started it is gone (killed, say,
-    with SIGTERM, which runs no clean-up): an orphan would train on unseen. Its running trial
-    is then failed as stale by the next run, and run again."""
-    parent = os.getppid()
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(every_s)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def optimize(
