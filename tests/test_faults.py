@@ -441,7 +441,11 @@ def assert_consistent(paths, name, result):
     for meta in metas:
         assert (result.store / meta.artifact_id).read_bytes() == by_name[meta.filename].read_bytes()
     stored = {p.name for p in result.store.iterdir()} - checkpoints
-    assert sorted(stored) == sorted(m.artifact_id for m in metas)  # no half-written one left
+    # the trial's files, and the calibrated model, shared for other hosts under its path
+    shared = {m.artifact_id for m in metas} | {
+        store.key(calibrated_model(study, trial.number, paths.root))
+    }
+    assert sorted(stored) == sorted(shared)  # no half-written one left
     assert not list(paths.root.rglob("*.tmp"))
 
 
