@@ -326,3 +326,15 @@ def test_evaluate_command_reports_calibrates_and_attaches_artifacts(tmp_path, mo
     assert "## Refit at the full budget" in (report / "report.md").read_text()
     assert main(["evaluate", "--study", "nope"]) == 2
     assert "no study 'nope'" in capsys.readouterr().err
+
+
+def test_the_adaptive_factor_stays_finite_for_a_band_of_zero_width():
+    """A zero-width band misses every truth; its factor stops at the limit, never inf (an
+    infinite factor on a zero width would make the band NaN)."""
+    from hpo_nowcast.evaluation.band import ADAPTIVE_LIMIT, AdaptiveBand
+
+    band = AdaptiveBand(2)
+    for _ in range(100_000):
+        band.update(np.ones((30, 2), dtype=bool))
+    assert np.all(np.isfinite(band.factor * 0.0))
+    np.testing.assert_allclose(band.factor, ADAPTIVE_LIMIT)

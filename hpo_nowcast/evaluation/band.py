@@ -15,6 +15,9 @@ import numpy as np
 COVERAGE_TARGET = 0.95
 #: Step of the adaptive band's log width per model-rate step, per unit of coverage error.
 ADAPTIVE_GAIN = 0.03
+#: The adaptive factor stays within 1/1000 and 1000 times the band: a band of zero width (a
+#: target served by persistence, exact so far) misses every truth and would widen forever.
+ADAPTIVE_LIMIT = 1000.0
 CALIBRATIONS = ("per-variable", "per-step")  # a variance scale per variable, or per step too
 
 
@@ -80,3 +83,5 @@ class AdaptiveBand:
         if len(outside):
             share = np.asarray(outside, dtype=float).mean(axis=0)
             self.log_factor += self.gain * steps * (share - (1 - self.target))
+            limit = np.log(ADAPTIVE_LIMIT)
+            np.clip(self.log_factor, -limit, limit, out=self.log_factor)
