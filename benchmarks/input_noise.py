@@ -38,6 +38,7 @@ from hpo_nowcast.data.windows import prepare_data  # noqa: E402
 from hpo_nowcast.evaluation.scoring import score_model  # noqa: E402
 from hpo_nowcast.models.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
 from hpo_nowcast.models.training import train  # noqa: E402
+from hpo_nowcast.paths import RunPaths  # noqa: E402
 from hpo_nowcast.tables import markdown_table  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,7 +59,7 @@ def main() -> None:
     torch.set_num_threads(1)
     args.work.mkdir(parents=True, exist_ok=True)
     args.out.mkdir(parents=True, exist_ok=True)
-    refit = json.loads((args.runs / args.study / "refit" / "refit.json").read_text())
+    refit = json.loads(RunPaths.resolve(runs=args.runs).study(args.study).refit_record.read_text())
     trial = min(refit["runs"], key=lambda r: r["val_loss"])["trial"]
     clean = {  # the record names them relative to the runs root
         r["seed"]: args.runs / r["checkpoint"]

@@ -116,5 +116,6 @@ def test_an_s3_store_without_boto3_says_how_to_install_it(tmp_path, monkeypatch)
     from hpo_nowcast.study.artifacts import ArtifactStore
 
     monkeypatch.setitem(sys.modules, "boto3", None)  # an import of it fails
+    (tmp_path / "any.bin").write_bytes(b"x")
     with pytest.raises(NowcastError, match=r"pip install 'hpo-nowcast\[s3\]'"):
         ArtifactStore("s3://bucket/prefix", tmp_path).put(tmp_path / "any.bin")

@@ -416,7 +416,7 @@ def test_a_killed_worker_leaves_a_stale_trial_that_runs_again(tmp_path, monkeypa
             child.kill()
     monkeypatch.setattr(storage_module, "HEARTBEAT_SECONDS", 1)
     monkeypatch.setattr(storage_module, "GRACE_SECONDS", 1)
-    time.sleep(2)
+    time.sleep(4)  # past the heartbeat and its grace (2 s) since the child's last beat
     config = RunConfig(
         data=DataConfig(rate_hz=10.0, encoder_steps=8, decoder_steps=5),
         model=ModelConfig(hidden_units=8, dropout=0.1),
