@@ -117,3 +117,15 @@ def postgres_or_skip() -> str:
     except Exception as error:  # no server, or it refuses us
         pytest.skip(f"no PostgreSQL server answers at {POSTGRES} ({type(error).__name__})")
     return POSTGRES
+
+
+def make_host(folder: Path, space: str) -> Path:
+    """A host of the multi-host tests: its own working folder with a copy of the records, a
+    run config naming them by a relative path, and the search space ``tiny.yaml``."""
+    folder.mkdir()
+    write_runs(folder / "records")
+    write_records_config(
+        folder / "run.yaml", folder="records", training="{batch_size: 64, threads: 1}"
+    )
+    (folder / "tiny.yaml").write_text(space)
+    return folder

@@ -12,7 +12,7 @@ import uuid
 
 import optuna
 import pytest
-from helpers import postgres_or_skip, write_records_config, write_runs
+from helpers import make_host, postgres_or_skip
 from optuna.artifacts import get_all_artifact_meta
 
 from hpo_nowcast.study.grid_once import counts_for_total
@@ -25,12 +25,7 @@ SPACE = (
 
 def host(folder):
     """A host: its own working folder, runs root and copy of the records."""
-    folder.mkdir()
-    write_runs(folder / "records")
-    write_records_config(
-        folder / "run.yaml", folder="records", training="{batch_size: 64, threads: 1}"
-    )
-    (folder / "tiny.yaml").write_text(SPACE)
+    make_host(folder, SPACE)
     return {**os.environ, "HPO_NOWCAST_RUNS": str(folder / "runs")}
 
 

@@ -8,7 +8,7 @@ import socket
 import sys
 
 import pytest
-from helpers import write_records_config, write_runs
+from helpers import make_host
 
 moto_server = pytest.importorskip("moto.server", reason="moto[server] is not installed")
 boto3 = pytest.importorskip("boto3")
@@ -49,13 +49,7 @@ CREDENTIALS = {
 
 def host(folder):
     """A host: its own working folder, runs root and copy of the records."""
-    folder.mkdir()
-    write_runs(folder / "records")
-    write_records_config(
-        folder / "run.yaml", folder="records", training="{batch_size: 64, threads: 1}"
-    )
-    (folder / "tiny.yaml").write_text(SPACE)
-    return folder
+    return make_host(folder, SPACE)
 
 
 def run(folder, monkeypatch, capsys, *arguments) -> str:
