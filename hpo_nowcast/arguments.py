@@ -3,7 +3,8 @@
 Shared options come from parent parsers (the paths of :mod:`hpo_nowcast.paths`, the
 accelerator, the progress bar, the study); every set of choices comes from the module that
 owns it. :func:`run_paths` is where the environment's two variables become paths: no module
-of the library reads them.
+of the library reads them. :func:`parse_command_line` does the same for the surrogate's
+cache folder.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from hpo_nowcast.paths import ARTIFACTS, DEFAULT_RUNS, RESULTS, STORAGE_FILE, Ru
 RUNS_VARIABLE = "HPO_NOWCAST_RUNS"
 #: The environment variable that names the artifact store, as --artifacts does.
 STORE_VARIABLE = "HPO_NOWCAST_ARTIFACTS"
+#: The environment variable that moves the surrogate's cache of generated seas.
+CACHE_VARIABLE = "HPO_NOWCAST_CACHE"
 
 PRECEDENCE = (
     f"Paths: an explicit --storage or --artifacts wins, then --runs, then ${RUNS_VARIABLE}, "
@@ -43,6 +46,16 @@ def run_paths(args: argparse.Namespace, environment=os.environ) -> RunPaths:
         artifacts=given["artifacts"] or environment.get(STORE_VARIABLE),
         s3_endpoint=given["s3_endpoint"],
     )
+
+
+def parse_command_line(argv: list[str] | None, environment=os.environ) -> argparse.Namespace:
+    """The command's arguments; and generated seas cached where ``$HPO_NOWCAST_CACHE`` says,
+    if it is set (the library reads no environment variable)."""
+    from hpo_nowcast.data.seakeeping import use_cache_folder
+
+    if folder := environment.get(CACHE_VARIABLE):
+        use_cache_folder(folder)
+    return build_parser().parse_args(argv)
 
 
 def artifact_store(paths: RunPaths):

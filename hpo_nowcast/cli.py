@@ -17,8 +17,8 @@ from pathlib import Path
 
 from hpo_nowcast.arguments import (
     artifact_store,
-    build_parser,
     options_from,
+    parse_command_line,
     run_config,
     run_paths,
 )
@@ -419,7 +419,7 @@ _IGNORED_WARNINGS = (
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``hpo-nowcast`` script."""
-    args = build_parser().parse_args(argv)
+    args = parse_command_line(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",

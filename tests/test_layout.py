@@ -222,3 +222,20 @@ def test_git_ignores_run_state_and_archives(name):
         ["git", "check-ignore", "--no-index", "-q", f"benchmarks/results/{name}"], cwd=ROOT
     )
     assert ignored.returncode == 0, f"{name} is not ignored by .gitignore"
+
+
+def test_only_the_entry_layer_reads_the_environment():
+    """The runs root, the artifact store and the surrogate's cache reach the library as
+    arguments: no module below the entry layer reads ``os.environ`` or ``getenv``."""
+    entry = LAYERS[-1][1]
+    readers = []
+    for name, path in modules().items():
+        if name in entry:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Attribute) and node.attr in {"environ", "getenv", "environb"}:
+                readers.append(f"{name}:{node.lineno}")
+            elif isinstance(node, ast.ImportFrom) and node.module == "os":
+                if {a.name for a in node.names} & {"environ", "getenv"}:
+                    readers.append(f"{name}:{node.lineno}")
+    assert not readers, f"modules outside the entry layer read the environment: {readers}"

@@ -97,6 +97,33 @@ def test_cache_hit_and_miss(runs: list[np.ndarray], cache_dir: Path) -> None:
     assert len(small) == 2 and len(sorted(cache_dir.glob("*.npz"))) == 2
 
 
+def _cache_folder_of_a_worker(queue) -> None:
+    queue.put(str(sk.cache_folder()))
+
+
+def test_hpo_nowcast_cache_moves_the_cache_through_the_entry_layer_and_into_workers(
+    tmp_path: Path,
+) -> None:
+    """Only the entry layer reads $HPO_NOWCAST_CACHE; generate() and spawned workers (the
+    study's and refit's) then cache there."""
+    from hpo_nowcast.arguments import parse_command_line
+    from hpo_nowcast.study.processes import SPAWN, start, wait
+
+    folder = tmp_path / "cache"
+    try:
+        parse_command_line(["data", "stats"], environment={})
+        assert sk.cache_folder() == sk.DEFAULT_CACHE
+        parse_command_line(["data", "stats"], environment={"HPO_NOWCAST_CACHE": str(folder)})
+        assert sk.cache_folder() == folder
+        sk.generate(dataclasses.replace(CONFIG, n_runs=1, total_duration_s=5.0))
+        assert len(list(folder.glob("*.npz"))) == 1
+        queue = SPAWN.Queue()
+        assert wait(start(_cache_folder_of_a_worker, [(queue,)])) == [0]
+        assert queue.get(timeout=60) == str(folder)
+    finally:
+        sk.use_cache_folder(None)
+
+
 def test_roll_near_resonance_not_wave_peak(table) -> None:
     t_roll = sk.natural_roll_period_s(CONFIG.hull)
     assert 11.0 < t_roll < 14.0

@@ -79,7 +79,6 @@ import hashlib
 import json
 import logging
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -560,9 +559,22 @@ def add_sensor_noise(true: np.ndarray, config: SurrogateConfig, run_index: int) 
     return recorded
 
 
-def _default_cache_dir() -> Path:
-    env = os.environ.get("HPO_NOWCAST_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "hpo-nowcast"
+#: Where generated seas are cached unless :func:`use_cache_folder` says otherwise (the CLI
+#: does, from ``$HPO_NOWCAST_CACHE``; the library reads no environment variable).
+DEFAULT_CACHE = Path.home() / ".cache" / "hpo-nowcast"
+_cache_folder: Path | None = None
+
+
+def use_cache_folder(folder: Path | str | None) -> None:
+    """Cache generated seas in ``folder`` from now on in this process (None: the default);
+    spawned workers inherit it (:mod:`hpo_nowcast.study.processes`)."""
+    global _cache_folder
+    _cache_folder = None if folder is None else Path(folder)
+
+
+def cache_folder() -> Path:
+    """The folder generated seas are cached in."""
+    return DEFAULT_CACHE if _cache_folder is None else _cache_folder
 
 
 def config_hash(config: SurrogateConfig) -> str:
@@ -584,12 +596,12 @@ def generate(
 
     Args:
         config: Surrogate definition.
-        cache_dir: Cache folder; default ``$HPO_NOWCAST_CACHE`` or ``~/.cache/hpo-nowcast``.
+        cache_dir: Cache folder; default :func:`cache_folder`.
 
     Returns:
         ``config.n_runs`` arrays of shape ``(samples_per_run, 10)``.
     """
-    folder = Path(cache_dir) if cache_dir is not None else _default_cache_dir()
+    folder = Path(cache_dir) if cache_dir is not None else cache_folder()
     path = folder / f"surrogate_v{SURROGATE_VERSION}_{config_hash(config)[:16]}.npz"
     if path.exists():
         try:

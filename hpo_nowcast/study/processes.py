@@ -24,8 +24,14 @@ SPAWN = multiprocessing.get_context("spawn")
 
 
 def start(target: Callable, arguments: list[tuple]) -> list:
-    """One spawned process of ``target`` per tuple of ``arguments``, started."""
-    processes = [SPAWN.Process(target=target, args=args) for args in arguments]
+    """One spawned process of ``target`` per tuple of ``arguments``, started, with this
+    process's settings (the surrogate's cache folder)."""
+    from hpo_nowcast.data.seakeeping import cache_folder
+
+    folder = cache_folder()
+    processes = [
+        SPAWN.Process(target=_run_with_settings, args=(folder, target, args)) for args in arguments
+    ]
     for process in processes:
         process.start()
     return processes
@@ -61,6 +67,14 @@ def stop(processes: list, grace_s: float = 3.0, wait_s: float = 60.0) -> None:
         if process.is_alive():
             process.terminate()
             process.join()
+
+
+def _run_with_settings(folder, target: Callable, args: tuple) -> None:
+    """A spawned process's start: the parent's settings, then ``target(*args)``."""
+    from hpo_nowcast.data.seakeeping import use_cache_folder
+
+    use_cache_folder(folder)
+    target(*args)
 
 
 def setup_worker() -> None:
