@@ -49,13 +49,18 @@ def run_paths(args: argparse.Namespace, environment=os.environ) -> RunPaths:
 
 
 def parse_command_line(argv: list[str] | None, environment=os.environ) -> argparse.Namespace:
-    """The command's arguments; and generated seas cached where ``$HPO_NOWCAST_CACHE`` says,
-    if it is set (the library reads no environment variable)."""
+    """The command's arguments, with ``command_line``, the command as typed; and generated
+    seas cached where ``$HPO_NOWCAST_CACHE`` says, if it is set (the library reads no
+    environment variable)."""
+    import shlex
+
     from hpo_nowcast.data.seakeeping import use_cache_folder
 
     if folder := environment.get(CACHE_VARIABLE):
         use_cache_folder(folder)
-    return build_parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
+    args.command_line = shlex.join(["hpo-nowcast", *(sys.argv[1:] if argv is None else argv)])
+    return args
 
 
 def artifact_store(paths: RunPaths):
@@ -82,6 +87,36 @@ def run_config(path: str | None) -> RunConfig:
     files = tuple(named(f) for f in records.files)
     folder = None if records.folder is None else named(records.folder)
     return config.replace("data", records=dataclasses.replace(records, files=files, folder=folder))
+
+
+_OVERRIDES = {  # train's options that replace a config key, by section
+    "model": ("cell", "skip", "skip_training", "skip_ridge"),
+    "training": ("max_epochs", "seed", "patience", "threads"),
+    "baselines": ("linear_ridge",),
+}
+
+
+def command_config(args: argparse.Namespace) -> RunConfig:
+    """The run config of ``--config`` with the command's ``--accelerator``, if it has one."""
+    config = run_config(args.config)
+    accelerator = getattr(args, "accelerator", None)
+    return config if accelerator is None else config.replace("training", accelerator=accelerator)
+
+
+def train_config(args: argparse.Namespace) -> RunConfig:
+    """``train``'s run config: :func:`command_config` with the options that replace keys."""
+    config = command_config(args)
+    for section, keys in _OVERRIDES.items():
+        given = {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
+        config = config.replace(section, **given) if given else config
+    return config
+
+
+def write_versions(result: Path | str, args: argparse.Namespace) -> Path:
+    """Record beside a result file the command that wrote it and the package versions."""
+    from hpo_nowcast.paths import write_versions as write
+
+    return write(result, args.command_line)
 
 
 RIDGE_HELP = (

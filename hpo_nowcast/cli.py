@@ -17,29 +17,17 @@ from pathlib import Path
 
 from hpo_nowcast.arguments import (
     artifact_store,
+    command_config,
     options_from,
     parse_command_line,
     run_config,
     run_paths,
+    train_config,
+    write_versions,
 )
-from hpo_nowcast.config import RunConfig
 from hpo_nowcast.errors import NowcastError, interrupt_on_stop_signals, storage_lost
 from hpo_nowcast.paths import RunPaths
 from hpo_nowcast.tables import markdown_table
-
-_OVERRIDES = {  # train's options that replace a config key, by section
-    "model": ("cell", "skip", "skip_training", "skip_ridge"),
-    "training": ("max_epochs", "seed", "patience", "threads"),
-    "baselines": ("linear_ridge",),
-}
-
-
-def _run_config(args: argparse.Namespace) -> RunConfig:
-    config = _with_accelerator(run_config(args.config), args)
-    for section, keys in _OVERRIDES.items():
-        given = {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
-        config = config.replace(section, **given) if given else config
-    return config
 
 
 def cmd_data_generate(args: argparse.Namespace) -> int:
@@ -67,13 +55,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     """Train one network and report its NRMSE next to persistence and the linear map."""
     from hpo_nowcast.models.train_run import format_table, train_run
 
-    config = _run_config(args)
+    config = train_config(args)
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     out = Path(args.out) if args.out else run_paths(args).train(config.model.cell, stamp)
     run = train_run(config, out, not args.no_plain, progress=not args.no_progress, stamp=stamp)
     print("NRMSE (the paper's definition; dropout off):")
     print(format_table(run.table))
-    print(f"checkpoint: {run.checkpoint}")
+    print(f"checkpoint: {run.checkpoint}; versions: {write_versions(out / 'nrmse.csv', args)}")
     return 0
 
 
@@ -85,7 +73,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     from hpo_nowcast.study.stopping import StopBelowNoise
     from hpo_nowcast.study.tables import summarize
 
-    config = _with_accelerator(run_config(args.config), args)
+    config = command_config(args)
     paths = run_paths(args)
     store = artifact_store(paths)
     plan = plan_study(
@@ -154,7 +142,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     started = time.perf_counter()
     paths = run_paths(args)
-    config = _with_accelerator(run_config(args.config), args)
+    config = command_config(args)
     out = Path(args.out) if args.out else paths.comparison(args.cell, args.budget)
     parts, progress, only = paths.comparison_parts(out), not args.no_progress, args.report_only
     histories, budgets = run_comparison(
@@ -162,6 +150,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     )
     noise = read_noise(Path(args.noise)) if args.noise else None
     files = write_comparison(histories, budgets, out, noise=noise)
+    files.append(write_versions(files[0], args))
     print(f"{len(histories)} runs in {time.perf_counter() - started:.0f} s (this call)")
     print(files[1].read_text().strip() + f"\nwrote {', '.join(map(str, files))}")
     return 0
@@ -202,7 +191,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         best_trials(study, args.top) if args.trial is None else [complete_trial(study, args.trial)]
     )
     options = options_from(EvaluationOptions, args)
-    command = "hpo-nowcast " + " ".join(sys.argv[1:]) if sys.argv[1:] else "hpo-nowcast evaluate"
     result = evaluate_study(
         study=study,
         storage=storage,
@@ -212,7 +200,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         refit_seed=args.refit_seed,
         out=Path(args.out) if args.out else None,
         reseed=reseed,
-        command=command,
+        command=args.command_line,
         progress=not args.no_progress,
         store=store,
     )
@@ -221,8 +209,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if reseed is not None:
         print(markdown_table(reseed, ".5f", index=False))
     print(
-        f"report: {result.report} ({result.seconds:.0f} s, peak memory "
-        f"{result.peak_mib:.0f} MiB); artifacts in {result.store}"
+        f"report: {result.report}, {write_versions(result.report, args).name} "
+        f"({result.seconds:.0f} s, peak {result.peak_mib:.0f} MiB); artifacts in {result.store}"
     )
     print(f"dashboard: hpo-nowcast dashboard --study {args.study}")
     return 0
@@ -250,6 +238,7 @@ def cmd_refit(args: argparse.Namespace) -> int:
         accelerator=args.accelerator,
         jobs=args.jobs,
     )
+    write_versions(result.path, args)
     print(f"refit of {args.study}: {result.trained} model(s) trained now; record {result.path}")
     for trial, table in result.tables.items():
         seeds = table.attrs["seeds"]
@@ -279,6 +268,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         plan, paths, Path(args.results), progress=not args.no_progress, store=artifact_store(paths)
     )
     print(markdown_table(result.table2))
+    for folder in filter(None, (result.report.parent, result.results)):
+        write_versions(folder / "reproduce.md", args)
     print(f"report: {result.report}; copied to {result.results}")
     print(f"{result.record.seconds() / 3600:.2f} h in all, summed over resumed calls")
     return 0
@@ -306,7 +297,7 @@ def cmd_score(args: argparse.Namespace) -> int:
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         result.table.to_csv(args.out, float_format="%.6g")
-        print(f"wrote {args.out}")
+        print(f"wrote {args.out} and {write_versions(args.out, args)}")
     return 0
 
 
@@ -369,6 +360,7 @@ def cmd_nowcast(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     frame = forecast_frame(forecasts, replay.nowcaster.targets)
     frame.to_csv(out, index=False, float_format="%.6g")
+    write_versions(out, args)
     print(
         f"wrote {out}: {len(forecasts)} forecasts of {steps} steps ({replay.seconds:.1f} s, "
         f"{1000 * replay.seconds / len(forecasts):.1f} ms per forecast)"
@@ -380,11 +372,6 @@ def cmd_nowcast(args: argparse.Namespace) -> int:
     if args.plot:
         print(f"plot: {plot_replay(replay, Path(args.plot), args.plot_step)}")
     return 0
-
-
-def _with_accelerator(config: RunConfig, args: argparse.Namespace) -> RunConfig:
-    accelerator = getattr(args, "accelerator", None)
-    return config if accelerator is None else config.replace("training", accelerator=accelerator)
 
 
 _COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {

@@ -307,3 +307,57 @@ def _alive(pid: str) -> bool:
 def write_atomically(path: Path, text: str) -> Path:
     """Write ``text`` to ``path`` atomically (:func:`replace_atomically`)."""
     return replace_atomically(path, lambda temporary: temporary.write_text(text))
+
+
+#: Listed first in a versions file: the packages the results depend on most.
+KEY_PACKAGES = ("hpo-nowcast", "torch", "numpy", "scipy", "optuna", "lightning", "pandas")
+
+
+def package_versions() -> dict[str, str]:
+    """The Python and package versions a result is computed with: the key packages, then
+    every dependency of hpo-nowcast (its extras' included) that is installed."""
+    import platform
+    import re
+    from importlib import metadata
+
+    try:
+        requires = metadata.requires("hpo-nowcast") or []
+    except metadata.PackageNotFoundError:
+        requires = []
+    names = {re.match(r"[A-Za-z0-9._-]+", line).group(0).lower() for line in requires}
+    found = {"python": platform.python_version()}
+    for name in dict.fromkeys([*KEY_PACKAGES, *sorted(names - {"hpo-nowcast"})]):
+        try:
+            found[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            if name in KEY_PACKAGES:
+                found[name] = "not installed"
+    return found
+
+
+def checkout_commit() -> str:
+    """The commit of the checkout this ``hpo_nowcast`` is imported from, ``+changes`` where
+    its tracked files differ from it; ``unknown`` for an installed wheel."""
+    import subprocess
+
+    checkout = Path(__file__).resolve().parents[1]
+    if not (checkout / "pyproject.toml").is_file():  # site-packages, perhaps inside a checkout
+        return "unknown"
+    try:
+        run = {"cwd": checkout, "capture_output": True, "text": True, "check": True}
+        head = subprocess.run(["git", "rev-parse", "HEAD"], **run).stdout.strip()
+        changed = subprocess.run(["git", "status", "--porcelain", "-uno"], **run).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+changes" if changed else "")
+
+
+def write_versions(result: Path | str, command: str, extra: dict | None = None) -> Path:
+    """Write ``<result stem>-versions.json`` beside ``result``: the command that wrote it,
+    ``extra`` facts, the commit and :func:`package_versions`; return its path."""
+    import json
+
+    result = Path(result)
+    side = result.with_name(result.stem + "-versions.json")
+    record = {"command": command, **(extra or {}), "commit": checkout_commit()}
+    return write_atomically(side, json.dumps({**record, **package_versions()}, indent=1) + "\n")

@@ -1,5 +1,6 @@
 """score: a saved model on other records, every window, next to its own baselines."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,11 @@ def test_a_model_is_scored_on_every_window_of_other_records(tmp_path, capsys):
     assert main(["score", *arguments, "--out", str(csv)]) == 0
     printed = capsys.readouterr().out
     assert "every one scored" in printed and csv.is_file()
+    # the result's command and the package versions it ran with, beside it; train's too
+    for result, command in ((csv, "score"), (out / "nrmse.csv", "train")):
+        versions = json.loads(result.with_name(f"{result.stem}-versions.json").read_text())
+        assert versions["command"].startswith(f"hpo-nowcast {command} --")
+        assert {"commit", "python", "torch", "optuna", "numpy"} <= set(versions)
     assert "on board: each run streamed in time order through the Nowcaster" in printed
     table = pd.read_csv(csv, index_col=0)
     assert list(table.columns) == ["model", "on board", "linear", "persistence"]
