@@ -160,7 +160,7 @@ def fit_calibration(
     one per step and variable. Both are stored as (T', K), so users of a calibration need not
     know which was fitted. Per-variable is the default: decided on cross-fitted validation
     windows and a fresh sea, never test (``benchmarks/band_defaults.py``, its largest distance
-    from 95 % 0.59 points against per-step's 1.60 on the fresh sea, ``band-defaults.json``).
+    from 95 % 1.08 points against per-step's 2.17 on the fresh sea, ``band-defaults.json``).
     """
     if kind not in CALIBRATIONS:
         raise ValueError(f"calibration: {kind!r} is not one of {', '.join(CALIBRATIONS)}")

@@ -321,7 +321,7 @@ def fit_residual_gain(model: Seq2Seq, data: PreparedData) -> dict[str, dict[str,
     gain kept residuals that lower a few large errors and add small ones to many windows,
     which the MSE rewards and the NRMSE does not. Judged again without test, on a fresh sea
     (``benchmarks/band_defaults.py``, ``band-defaults-guard.csv``): worst variable 1.000 times
-    the map with the NRMSE gain, 1.001 with the MSE gain.
+    the map with the NRMSE gain, 1.008 with the MSE gain (on the final model).
     """
     from scipy.optimize import minimize_scalar
 
