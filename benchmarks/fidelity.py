@@ -110,12 +110,8 @@ def run(out: Path, part: int, parts: int) -> None:
     out.mkdir(parents=True, exist_ok=True)
     file = out / f"runs-{part}.csv"
     done = set(map(tuple, done_runs(out)[["configuration", "budget", "seed"]].values.tolist()))
-    todo = [
-        (name, budget_name, seed)
-        for budget_name, seed in BUDGET_SEEDS
-        for name in configurations()
-        if (name, budget_name, seed) not in done
-    ][part::parts]
+    every = [(name, b, seed) for b, seed in BUDGET_SEEDS for name in configurations()]
+    todo = [run for run in every[part::parts] if run not in done]  # parts split all, stably
     prepared: dict[str, object] = {}
     for number, (name, budget_name, seed) in enumerate(todo):
         params = configurations()[name] | {"skip": "linear"}
