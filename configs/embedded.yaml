@@ -18,6 +18,9 @@ data:
     # train_runs: [1, 2, 3, 4, 5, 6]
     # validation_runs: [7]
     # test_runs: [8]
+  lower_bounds: {}          # target: value its forecasts, samples and band never go below
+                            # (unit of the target; baselines too): {ip3: 0.0, ip5: 0.0}
+                            # holds the probes at their dry level (docs/model.md)
 model:
   cell: gru                 # rnn | gru | lstm
   num_layers: 1

@@ -8,6 +8,7 @@ out of range raise :class:`ConfigError` naming the file and the dotted key
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -160,8 +161,14 @@ class DataConfig:
     validation_stride: int = 1  # step between validation windows (the test set: always 1)
     split: SplitConfig = field(default_factory=SplitConfig)
     sensor_noise: SensorNoiseConfig = field(default_factory=SensorNoiseConfig)
+    # target -> the value its forecasts, samples and band never go below, physical unit (an
+    # immersion probe's dry level, 0 m); the baselines are held to it too. None by default.
+    lower_bounds: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        for name, bound in self.lower_bounds.items():
+            if not math.isfinite(bound):
+                raise ConfigError(f"data.lower_bounds.{name}: must be a finite number")
         if self.source == "records" and self.records is None:
             raise ConfigError("data.records: required when data.source is 'records'")
         if self.source == "embedded" and self.records is not None:
@@ -290,9 +297,9 @@ class RunConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready form (tuples become lists); :func:`config_from_dict` reverses it.
-        The paper's condition (``data.condition`` unset), the default sensor noise and clean
-        training inputs are left out, so that every config, checkpoint and study fingerprint
-        from before they existed reads the same."""
+        The paper's condition (``data.condition`` unset), the default sensor noise, clean
+        training inputs and no lower bounds are left out, so that every config, checkpoint
+        and study fingerprint from before they existed reads the same."""
         plain = _plain(dataclasses.asdict(self))
         if plain["data"]["condition"] is None:
             del plain["data"]["condition"]
@@ -300,6 +307,8 @@ class RunConfig:
             del plain["data"]["sensor_noise"]
         if not self.training.input_noise:
             del plain["training"]["input_noise"]
+        if not self.data.lower_bounds:
+            del plain["data"]["lower_bounds"]
         return plain
 
 

@@ -359,3 +359,49 @@ def test_the_nowcaster_band_adapts_as_the_evaluation_replays_it(tmp_path):
     expected = adaptive_std(replay, std, gain=0.05)
     online = np.stack([f.std for f in adaptive[1][:count]])
     np.testing.assert_allclose(online, expected, rtol=1e-9)
+
+
+@pytest.mark.parametrize("suffix", [".safetensors", ".pt2", ".onnx"])
+def test_a_lower_bound_holds_the_forecast_its_samples_and_its_band_in_every_format(
+    tmp_path, suffix
+):
+    """data.lower_bounds (a probe's dry level): the deterministic output, every Monte Carlo
+    realization and the nowcaster's band stay at or above it, through every export; the
+    network trains unclipped (a clipped output would learn nothing there)."""
+    from hpo_nowcast.data.scaling import MinMaxScaler
+    from hpo_nowcast.data.windows import scaled_lower_bound
+
+    checkpoint = tiny_checkpoint("gru", "linear")
+    bounds = {"b": 0.5}  # in b's unit: scaled, (0.5 + 2) / 4 * 2 - 1 = 0.25
+    scaler = MinMaxScaler.from_dict(checkpoint.data["scaler"])
+    bound = scaled_lower_bound(bounds, ("a", "b"), scaler)
+    np.testing.assert_allclose(bound, [-np.inf, 0.25])
+    model = checkpoint.model
+    x = torch.randn(1, 8, 3) * 3
+    model.mc_dropout = True
+    with torch.no_grad():
+        free = model.sample(x, 64, generator=torch.Generator().manual_seed(1))
+    model.set_lower_bound(bound)
+    data = {**checkpoint.data, "lower_bounds": bounds}
+    bounded = Checkpoint(model, checkpoint.config, data, {})
+    with torch.no_grad():
+        held = model.sample(x, 64, generator=torch.Generator().manual_seed(1))
+        model.train()
+        trained = model.sample(x, 64, generator=torch.Generator().manual_seed(1))
+        model.eval()
+    model.mc_dropout = False
+    assert float(free[..., 1].min()) < 0.25 <= float(held[..., 1].min())  # it bites
+    torch.testing.assert_close(held, torch.maximum(free, torch.tensor([-np.inf, 0.25])))
+    assert float(trained[..., 1].min()) < 0.25  # training sees the unclipped output
+    exported = load_model(export_model(bounded, tmp_path / f"model{suffix}"))
+    masks = model.draw_masks(64, torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        expected = model.sample(x, 64, masks=masks)[:, 0].numpy()
+    got = exported.run(x.numpy(), {k: v.numpy() for k, v in masks.items()})
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+    assert got[..., 1].min() >= 0.25 - 1e-6
+    nowcaster = Nowcaster(exported, samples=50, checks=False)
+    stream = np.random.default_rng(0).normal(size=(40, 3)) * [1.0, 3.0, 1.0]
+    forecasts = nowcaster.push(stream, np.arange(40) / 10.0)
+    assert forecasts and all(f.lower[:, 1].min() >= 0.5 - 1e-9 for f in forecasts)
+    assert all(f.mean[:, 1].min() >= 0.5 - 1e-9 for f in forecasts)

@@ -195,3 +195,32 @@ def test_a_training_state_refuses_a_foreign_file(tmp_path):
     save_file({"w": torch.zeros(2)}, str(foreign))
     with pytest.raises(CheckpointError, match="not an hpo-nowcast training state"):
         load_training_state(foreign)
+
+
+def test_a_bounded_target_is_held_at_its_bound_and_so_are_its_baselines(
+    runs, tiny_config, tmp_path
+):
+    """data.lower_bounds on the wet/dry channel: the trained model's forecasts never go
+    below it, the checkpoint keeps the bound, and the tables hold the baselines to it too; a
+    bound on no target is refused, and an unbounded config reads as before."""
+    from hpo_nowcast.config import RunConfig, config_from_dict
+    from hpo_nowcast.errors import ConfigError
+
+    config = tiny_config.replace("data", lower_bounds={"c": 0.05})
+    assert "lower_bounds" not in RunConfig().to_dict()["data"]  # fingerprints unchanged
+    assert config_from_dict(config.to_dict()) == config
+    data = prepare_data(config.data, runs)
+    floor = data.lower_bound()
+    assert np.isneginf(floor[:2]).all() and np.isfinite(floor[2])
+    result = train(config, data, progress=False)
+    guess = predict(result.model, data.test)
+    assert guess[..., 2].min() >= floor[2] - 1e-6
+    path = save_checkpoint(tmp_path / "m.safetensors", result.model, config, data=data.describe())
+    loaded = load_checkpoint(path)
+    np.testing.assert_allclose(predict(loaded.model, data.test), guess, atol=1e-6)
+    assert loaded.data["lower_bounds"] == {"c": 0.05}
+    table = nrmse_table(result.model, data, parts=("test",))
+    free = nrmse_table(result.model, prepare_data(tiny_config.data, runs), parts=("test",))
+    assert table.loc["c", ("test", "linear")] != free.loc["c", ("test", "linear")]
+    with pytest.raises(ConfigError, match="lower_bounds.z: not a target"):
+        prepare_data(tiny_config.replace("data", lower_bounds={"z": 0.0}).data, runs).lower_bound()

@@ -21,7 +21,7 @@ from torch.utils.data.sampler import BatchSampler
 from hpo_nowcast.config import DataConfig, SplitConfig
 from hpo_nowcast.data.records import Record, load_records
 from hpo_nowcast.data.scaling import MinMaxScaler
-from hpo_nowcast.errors import RecordError
+from hpo_nowcast.errors import ConfigError, RecordError
 
 _logger = logging.getLogger(__name__)
 
@@ -157,9 +157,17 @@ class PreparedData:
         """Scaled targets or predictions (..., K) back to physical units."""
         return self.scaler.subset(self.targets).inverse(scaled)
 
+    def lower_bound(self) -> np.ndarray | None:
+        """Per target, the scaled value forecasts never go below (-inf where unbounded;
+        ``data.lower_bounds``); None where no target is bounded."""
+        return scaled_lower_bound(self.config.lower_bounds, self.targets, self.scaler)
+
     def describe(self) -> dict:
         """What the checkpoint records about the data, so a model can be used without it."""
-        return {
+        bounds = (
+            {"lower_bounds": dict(self.config.lower_bounds)} if self.config.lower_bounds else {}
+        )
+        return bounds | {
             "variables": list(self.variables),
             "inputs": list(self.inputs),
             "targets": list(self.targets),
@@ -171,6 +179,19 @@ class PreparedData:
             "runs": list(self.runs),
             "windows": {name: len(self.part(name)) for name in PARTS},
         }
+
+
+def scaled_lower_bound(bounds: dict, targets, scaler) -> np.ndarray | None:
+    """``bounds`` (target -> physical value) as a scaled (K,) vector, -inf where a target is
+    unbounded; None where none is. A bound on no target is a ConfigError."""
+    if not bounds:
+        return None
+    unknown = sorted(set(bounds) - set(targets))
+    if unknown:
+        raise ConfigError(f"data.lower_bounds.{unknown[0]}: not a target ({', '.join(targets)})")
+    physical = np.array([[bounds.get(t, 0.0) for t in targets]])
+    scaled = scaler.subset(tuple(targets)).transform(physical)[0]
+    return np.where([t in bounds for t in targets], scaled, -np.inf)
 
 
 def split_runs(records: list[Record], split: SplitConfig) -> dict[str, list[Segment]]:

@@ -18,7 +18,7 @@ import pandas as pd
 
 from hpo_nowcast.config import DataConfig
 from hpo_nowcast.data.records import load_records
-from hpo_nowcast.data.windows import Segment, WindowSet, prepare_data
+from hpo_nowcast.data.windows import Segment, WindowSet, prepare_data, scaled_lower_bound
 from hpo_nowcast.errors import RecordError
 from hpo_nowcast.metrics import nrmse
 from hpo_nowcast.models.baselines import LinearBaseline, linear_baseline, persistence
@@ -101,6 +101,9 @@ def score_model(model_path: str | Path, records: DataConfig) -> ScoreResult:
         "persistence": persistence(x, inputs, targets, decoder_steps=windows.decoder_steps),
         "linear (these records)": _linear_of_these_records(runs, windows_of, linear.ridge),
     }
+    bound = scaled_lower_bound(described.get("lower_bounds", {}), targets, scaler)
+    if bound is not None:  # the baselines are held to the model's bounds too
+        guesses = {n: None if g is None else np.maximum(g, bound) for n, g in guesses.items()}
     table = pd.DataFrame(
         {
             name: nrmse(truth, unscale(guess)) if guess is not None else np.nan

@@ -93,6 +93,9 @@ class Seq2Seq(nn.Module):
         # The robust map, novelty switch and persistence hand-off (models/safety.py), fitted
         # after training; None until then, and for models saved before it existed.
         self.safety: Safety | None = None
+        # Per target, the scaled value no output goes below (-inf: unbounded), set from
+        # data.lower_bounds; None for a model without bounds.
+        self.register_buffer("lower_bound", None)
         self.mc_dropout = False  # the switch that keeps dropout on at inference
         # Training too runs the first decoder layer with z_T's input projection computed once
         # (a third fewer FLOPs for one layer; benchmarks/train_throughput.py measures it
@@ -112,11 +115,17 @@ class Seq2Seq(nn.Module):
         """Apply the safety described by ``spec`` (:func:`models.safety.fit_safety`'s)."""
         self.safety = None if spec is None else Safety(spec, self.input_size, self.output_size)
 
+    def set_lower_bound(self, bound) -> None:
+        """Hold every output at or above ``bound`` (K scaled values, -inf: none), or none."""
+        self.lower_bound = None if bound is None else torch.as_tensor(bound, dtype=torch.float32)
+
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
         # A hybrid saved before the guard existed has none: its gain stays 1 (no guard).
         key = prefix + "residual_gain"
         if self.skip is not None and key not in state_dict:
             state_dict[key] = torch.ones_like(self.residual_gain)
+        if self.lower_bound is None and prefix + "lower_bound" in state_dict:  # a bounded model
+            self.lower_bound = torch.empty_like(state_dict[prefix + "lower_bound"])
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @property
@@ -196,8 +205,12 @@ class Seq2Seq(nn.Module):
         return out.view(samples, batch, self.decoder_steps, self.output_size)
 
     def _safe(self, x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-        """The output as served: switched and handed over where the safety says so."""
-        return out if self.safety is None else self.safety(x, out)
+        """The output as served: switched and handed over where the safety says so, and held
+        at or above its lower bounds (not in training: a clipped output learns nothing)."""
+        out = out if self.safety is None else self.safety(x, out)
+        if self.lower_bound is None or self.training:
+            return out
+        return torch.maximum(out, self.lower_bound)
 
     def _linear(self, x: torch.Tensor) -> torch.Tensor | None:
         if self.skip is None:

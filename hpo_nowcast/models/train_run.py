@@ -54,7 +54,10 @@ def nrmse_table(
             x, data.inputs, data.targets, decoder_steps=windows.decoder_steps
         )
         guesses["linear"] = linear.predict(x)
+        bound = data.lower_bound()  # the baselines are held to the model's bounds too
         for label, guess in guesses.items():
+            if guess is not None and bound is not None:
+                guess = np.maximum(guess, bound)
             columns.append((part, label))
             if guess is None:
                 table.append(np.full(len(data.targets), np.nan))

@@ -279,14 +279,17 @@ def make_trainer(
 
 
 def build_model(config: ModelConfig, data: PreparedData) -> Seq2Seq:
-    """The (untrained) network for a model config and the shape of prepared data."""
-    return Seq2Seq(
+    """The (untrained) network for a model config and the shape of prepared data, held at
+    the data's lower bounds."""
+    model = Seq2Seq(
         len(data.inputs),
         len(data.targets),
         data.config.encoder_length,
         data.config.decoder_length,
         config,
     )
+    model.set_lower_bound(data.lower_bound())
+    return model
 
 
 def fit_linear_map(model: Seq2Seq, data: PreparedData) -> LinearBaseline:

@@ -78,6 +78,7 @@ class Forecast:
     served_by: tuple[str, ...] = ()
     reasons: tuple[str, ...] = ()
     novelty: float = 0.0  # the window's novelty over its threshold (above 1: novel)
+    floor: np.ndarray | None = None  # (K,) the targets' lower bounds (-inf: none), physical
 
     @property
     def horizon_s(self) -> float:
@@ -87,7 +88,9 @@ class Forecast:
 
     @property
     def lower(self) -> np.ndarray:
-        return self.mean - 2 * self.std
+        """The band's lower edge, never below a target's lower bound."""
+        lower = self.mean - 2 * self.std
+        return lower if self.floor is None else np.maximum(lower, self.floor)
 
     @property
     def upper(self) -> np.ndarray:
@@ -134,6 +137,12 @@ class Nowcaster:
         self._inputs_scaler = scaler.subset(self.inputs)
         self._targets_scaler = scaler.subset(self.targets)
         self._half_range = (self._targets_scaler.maximum - self._targets_scaler.minimum) / 2
+        bounds = data.get("lower_bounds", {})  # data.lower_bounds: mean, samples and band
+        self.floor = (
+            np.array([bounds.get(t, -np.inf) for t in self.targets], dtype=float)
+            if bounds
+            else None
+        )
         calibration = meta.get("calibration")
         self.calibrated = calibration is not None
         self._std_factor = (
@@ -401,8 +410,19 @@ class Nowcaster:
             centre, spread, verdict = self.health.serve(window, centre, spread)
             served_by, reasons, novelty = verdict.served_by, verdict.reasons, verdict.novelty
         mean = self._targets_scaler.inverse(centre)
+        if self.floor is not None:  # a fallback's forecast is held to the bounds too
+            mean = np.maximum(mean, self.floor)
         std = spread * self._half_range
         times = time_s + (np.arange(self.decoder_steps) + 1) / self.model_rate_hz
         return Forecast(
-            time_s, times, mean, std, self.targets, issued_s, served_by, reasons, novelty
+            time_s,
+            times,
+            mean,
+            std,
+            self.targets,
+            issued_s,
+            served_by,
+            reasons,
+            novelty,
+            self.floor,
         )
