@@ -182,16 +182,11 @@ def report(out: Path) -> None:
         x, y = both[a].to_numpy(), both[b].to_numpy()
         if len(both) < 4:
             continue
-        rows.append(
-            {
-                "budgets": f"{a} -> {b}",
-                "configurations": len(both),
-                "spearman": spearmanr(x, y)[0],
-                "spearman 95% low, high": _bootstrap(x, y, spearmanr),
-                "kendall": kendalltau(x, y)[0],
-                "kendall 95% low, high": _bootstrap(x, y, kendalltau),
-            }
-        )
+        row = {"budgets": f"{a} -> {b}", "configurations": len(both)}
+        for label, statistic in (("spearman", spearmanr), ("kendall", kendalltau)):
+            low, high = _bootstrap(x, y, statistic)
+            row |= {label: statistic(x, y)[0], f"{label} 95% low": low, f"{label} 95% high": high}
+        rows.append(row)
     pd.DataFrame(rows).to_csv(out / "correlations.csv", index=False, float_format="%.3g")
     both = table.dropna(subset=["quick", "refit mean"])
     if len(both) >= 4:

@@ -289,8 +289,11 @@ def baseline_objectives(data: PreparedData, config: RunConfig) -> dict[str, Any]
     tuned linear map and of persistence, so every study result stands next to them."""
     x, y = data.validation.tensors()
     linear = linear_baseline(data, config.baselines.linear_ridge)
-    values: dict[str, Any] = {"linear": float(np.mean((linear.predict(x) - y.numpy()) ** 2))}
+    bound = data.lower_bound()  # held to the model's bounds, as the model is
+    guess = linear.predict(x) if bound is None else np.maximum(linear.predict(x), bound)
+    values: dict[str, Any] = {"linear": float(np.mean((guess - y.numpy()) ** 2))}
     held = persistence(x, data.inputs, data.targets, decoder_steps=data.validation.decoder_steps)
+    held = held if held is None or bound is None else np.maximum(held, bound)
     values["persistence"] = None if held is None else float(np.mean((held - y.numpy()) ** 2))
     values["linear_ridge"] = linear.describe()
     return values
