@@ -217,8 +217,8 @@ def _figure(both: pd.DataFrame, path: Path) -> None:
     order = both["refit mean"].rank()
     # the seed range as bars, in rank units: where the range's ends would rank
     means = both["refit mean"].sort_values().to_numpy()
-    low = np.searchsorted(means, both["refit min"].to_numpy()) + 0.5
-    high = np.searchsorted(means, both["refit max"].to_numpy()) + 0.5
+    low = np.searchsorted(means, both["refit min"].to_numpy(), side="left") + 1.0
+    high = np.searchsorted(means, both["refit max"].to_numpy(), side="right") + 0.0
     figure, axes = plt.subplots(figsize=(5.5, 5))
     axes.errorbar(
         quick,
