@@ -23,8 +23,8 @@ run resumes where it stopped, and two processes fill two parts side by side:
 ``report`` writes ``correlations.csv`` (per pair of budgets: Spearman and Kendall over the
 configurations done at both, with 95 % bootstrap intervals over configurations, 2000
 resamples), ``configurations.csv`` (per configuration: its parameters, each budget's loss and
-rank, the refit seeds' mean and range), ``disagreement.csv`` (Spearman of each hyperparameter
-with the rank change quick -> refit: which one the budgets disagree on) and
+rank, the refit seeds' mean and range), ``disagreement.csv`` (per pair of budgets, Spearman of each
+hyperparameter with the rank change: which one the budgets disagree on) and
 ``quick-vs-refit.png`` (rank at the quick budget against rank at the refit budget, the seed
 range as bars).
 """
@@ -188,19 +188,24 @@ def report(out: Path) -> None:
             row |= {label: statistic(x, y)[0], f"{label} 95% low": low, f"{label} 95% high": high}
         rows.append(row)
     pd.DataFrame(rows).to_csv(out / "correlations.csv", index=False, float_format="%.3g")
-    both = table.dropna(subset=["quick", "refit mean"])
-    if len(both) >= 4:
-        change = both["refit mean rank"].rank() - both["quick rank"].rank()
-        disagreement = pd.DataFrame(
-            [
+    disagreement = []
+    for a, b in (("quick", "mid"), ("quick", "refit mean")):
+        both = table.dropna(subset=[a, b])
+        if len(both) < 4:
+            continue
+        change = both[b].rank() - both[a].rank()
+        for k in HYPERPARAMETERS:
+            disagreement.append(
                 {
+                    "budgets": f"{a} -> {b}",
+                    "configurations": len(both),
                     "hyperparameter": k,
                     "spearman with the rank change": spearmanr(both[k], change)[0],
                 }
-                for k in HYPERPARAMETERS
-            ]
-        )
-        disagreement.to_csv(out / "disagreement.csv", index=False, float_format="%.3g")
+            )
+    pd.DataFrame(disagreement).to_csv(out / "disagreement.csv", index=False, float_format="%.3g")
+    both = table.dropna(subset=["quick", "refit mean"])
+    if len(both) >= 4:
         _figure(both, out / "quick-vs-refit.png")
     write_versions(out / "configurations.csv")
     print(table.to_string(float_format=lambda v: f"{v:.5g}"))
