@@ -4,7 +4,8 @@ The model's deterministic outputs for every window of each fresh sea are compute
 :class:`hpo_nowcast.onboard.health.Health` is replayed on them, one stream per sea (runs end
 to end, a gap between runs), as the ``Nowcaster`` drives it, with the module's constants
 replaced by each variant's. Per sea: the served (on board) and the model's mean NRMSE, the
-share of forecasts with a fallback on some target, and IP3's and IP5's on board / persistence.
+share of forecasts with a fallback on some target (and with a novel window; per target the share
+with a realized-error trip or hold), and IP3's and IP5's on board / persistence.
 The choices of issue 41 were made on the paper's sea at seeds 2 and 3, sea state 5 and the
 short-crested sea at seed 2; seed 1 is the scoring sea and is not replayed here.
 
@@ -86,6 +87,7 @@ def replay(checkpoint, runs, constants: dict) -> dict:
             rate_hz=float(described["rate_hz"]),
         )
         served, models, truths, held, alarms = [], [], [], [], 0
+        novel, tripped = 0, np.zeros(len(targets))
         columns = [tuple(described["inputs"]).index(t) for t in targets]
         zeros = np.zeros((ahead, len(targets)))
         for xs, ys, outputs in runs:
@@ -103,6 +105,8 @@ def replay(checkpoint, runs, constants: dict) -> dict:
                     truths.append(ys[j + 1 : j + 1 + ahead])
                     held.append(np.repeat(xs[j, columns][None], ahead, 0))
                     alarms += any(r and r != "hand-off" for r in verdict.reasons)
+                    novel += "novel window" in verdict.reasons
+                    tripped += [r in ("realized error", "holding") for r in verdict.reasons]
         truth = np.stack(truths)
         board, persistence = nrmse(truth, np.stack(served)), nrmse(truth, np.stack(held))
         ratio = board / persistence
@@ -111,6 +115,12 @@ def replay(checkpoint, runs, constants: dict) -> dict:
             "model": nrmse(truth, np.stack(models)).mean(),
             "persistence": persistence.mean(),
             "fallback share (%)": 100 * alarms / len(served),
+            "novel share (%)": 100 * novel / len(served),
+            "error trips (% per target)": " ".join(
+                f"{t}:{100 * n / len(served):.2g}"
+                for t, n in zip(targets, tripped, strict=True)
+                if n
+            ),
             "ip3 on board / persistence": ratio[targets.index("ip3")],
             "ip5 on board / persistence": ratio[targets.index("ip5")],
         }

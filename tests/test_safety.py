@@ -208,3 +208,62 @@ def test_a_target_is_still_only_when_still_for_longer_than_ever_in_training(hybr
         reasons.append(health.serve(window, zeros, ones)[2].reasons[free])
     assert all(reason != "still" for reason in reasons[:19])
     assert all(reason == "still" for reason in reasons[20:])
+
+
+def test_a_still_window_is_held_at_its_last_value_with_each_samples_spread_kept(hybrid, tmp_path):
+    """The still gate: where the target kept still over the window (a dry probe), the output
+    is its last value, Monte Carlo samples keep their spread about it, in every format; a
+    window where it moves is the model's."""
+    path, data, _ = hybrid
+    checkpoint = load_checkpoint(path)
+    spec = dict(checkpoint.model.safety.spec, persistence=[])
+    x, _ = data.validation.tensors()
+    ranges = (x[:, :, 2].amax(1) - x[:, :, 2].amin(1)).numpy()
+    dry, wet = x[[int(np.flatnonzero(ranges == 0)[0])]], x[[int(np.flatnonzero(ranges > 0.1)[0])]]
+    masks = checkpoint.model.draw_masks(16, torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        checkpoint.model.set_safety(dict(spec, still_persistence=[]))
+        free = [checkpoint.model.sample(w, 16, masks=masks)[:, 0].numpy() for w in (dry, wet)]
+        checkpoint.model.set_safety(dict(spec, still_persistence=[[2, 2, 0.01]]))
+        gated = [checkpoint.model.sample(w, 16, masks=masks)[:, 0].numpy() for w in (dry, wet)]
+    np.testing.assert_allclose(gated[0][..., 2].mean(0), dry[0, -1, 2].item(), atol=1e-6)
+    np.testing.assert_allclose(gated[0][..., 2].std(0), free[0][..., 2].std(0), atol=1e-6)
+    np.testing.assert_allclose(gated[0][..., :2], free[0][..., :2], atol=1e-6)  # the others
+    np.testing.assert_allclose(gated[1], free[1], atol=1e-6)  # the wet window: the model's
+    checkpoint = Checkpoint(checkpoint.model, checkpoint.config, checkpoint.data, {})
+    numpy_masks = {k: v.numpy() for k, v in masks.items()}
+    for suffix in (".safetensors", ".pt2", ".onnx"):
+        exported = load_model(export_model(checkpoint, tmp_path / f"gate{suffix}"))
+        for window, expected in zip((dry, wet), gated, strict=True):
+            np.testing.assert_allclose(
+                exported.run(window.numpy(), numpy_masks), expected, atol=1e-5
+            )
+
+
+def test_the_still_gate_is_chosen_where_it_lowers_the_validation_error(hybrid):
+    """fit_safety keeps the gate for the targets whose validation NRMSE it lowers, and the
+    recorded validation NRMSE is the gated model's."""
+    path, data, _ = hybrid
+    model = load_checkpoint(path).model
+    spec = fit_safety(model, data)
+    chosen = {k for k, _, _ in spec["still_persistence"]}
+    assert chosen <= {k for k, t in enumerate(data.targets) if t in data.inputs}
+    assert all(width > 0 for _, _, width in spec["still_persistence"])
+    x, y = data.validation.with_stride(1).tensors()
+    scale = np.asarray(spec["target_scale"])
+
+    def nrmse_with(gate: list) -> np.ndarray:
+        model.set_safety(dict(spec, still_persistence=gate))
+        model.eval()
+        with torch.no_grad():
+            out = model(x).double().numpy()
+        return np.mean(np.sqrt(np.mean(((y.double().numpy() - out) / scale) ** 2, axis=1)), 0)
+
+    np.testing.assert_allclose(
+        nrmse_with(spec["still_persistence"]), spec["validation_nrmse"]["model"], rtol=1e-6
+    )
+    every = [[2, 2, spec["target_scale"][2] * 0.01]]
+    if 2 in chosen:
+        assert nrmse_with(every)[2] < nrmse_with([])[2]
+    else:
+        assert nrmse_with(every)[2] >= nrmse_with([])[2]

@@ -191,7 +191,10 @@ class Seq2Seq(nn.Module):
         if masks is None and self.dropout_active:
             masks = self.draw_masks(samples * batch, generator, device=x.device)
         if masks is not None and any(name.startswith("encoder_") for name in masks):
-            out = self.forward(x.repeat(samples, 1, 1), masks)  # realization-major
+            repeated = x.repeat(samples, 1, 1)  # realization-major
+            states, z_last = self._encode(repeated, masks)
+            out = self._decode(states, z_last, self._linear(repeated), masks=masks)
+            out = self._safe(x, out)  # the safety sees the realizations of each window
         else:
             states, z_last = self._encode(x, None)
             linear = self._linear(x)

@@ -1,8 +1,9 @@
-"""What keeps a model sound off its training sea: a robust map, a novelty switch, persistence.
+"""What keeps a model sound off its training sea: a robust map, a novelty switch, persistence
+(handed a target for good, or a still one).
 
 On the nearly deterministic training sea the tuned map's ridge is 0: the map leans on input
 directions that barely vary there, and sensor noise, another heading or spreading excites
-them (forecasts a thousand times the signal's size, docs/model.md). Three parts, fitted after
+them (forecasts a thousand times the signal's size, docs/model.md). Four parts, fitted after
 training on the training and validation parts only, and carried by the model into every
 export format:
 
@@ -17,6 +18,13 @@ export format:
   output moves continuously (in the log of the distance) from the model to the robust map.
 - **the persistence hand-off**: a target whose persistence beats the switched model on
   validation is served by persistence (the last observed value).
+- **the still gate**: a target that kept still over the whole window (its range within
+  :data:`STILL_SHARE` of its training spread: an immersion probe dry for the encoder's
+  steps) is served by persistence, for the targets where that beat the model on validation
+  windows. A dry probe stays dry more often than the network, which anticipates wetting
+  from the waves, allows; off the training sea (a calmer one, where the probe is dry nearly
+  always) the network's anticipations are what loses to persistence. Monte Carlo samples
+  keep their spread about the held value, so the band stays the model's.
 
 It also records what the on-board checks compare against (:mod:`hpo_nowcast.onboard.health`):
 per target the validation NRMSE of the model, the robust map and persistence, and per lead
@@ -80,6 +88,15 @@ class Safety(nn.Module):
         self.register_buffer("handed", handed, persistent=False)
         self.register_buffer("source", source, persistent=False)
         self.any_handed = bool(handed.any())
+        # the still gate: per target its input column and the widest range that is still
+        # (-1: never, for a target without the gate)
+        still_source = torch.zeros(output_size, dtype=torch.long)
+        still_width = torch.full((output_size,), -1.0)
+        for target, column, width in spec.get("still_persistence", []):
+            still_source[target], still_width[target] = column, width
+        self.register_buffer("still_source", still_source, persistent=False)
+        self.register_buffer("still_width", still_width, persistent=False)
+        self.any_still = bool((still_width >= 0).any())
 
     def novelty(self, x: torch.Tensor) -> torch.Tensor:
         """(batch,) squared Mahalanobis distance per feature of (batch, T, D) windows."""
@@ -101,6 +118,12 @@ class Safety(nn.Module):
             robust = (x.flatten(1).double() @ self.robust_weight + self.robust_bias).to(out.dtype)
             weight = self.switch_weight(x).to(out.dtype)[None, :, None, None]
             out = out + weight * (robust.view(1, batch, steps, count) - out)
+        if self.any_still:  # held at the last value, each sample's spread kept
+            window = x[:, :, self.still_source]  # (batch, T, K)
+            still = (window.amax(dim=1) - window.amin(dim=1)) <= self.still_width
+            held = window[:, -1, :][None, :, None, :].to(out.dtype)
+            spread = out - out.mean(dim=0, keepdim=True)
+            out = torch.where(still[None, :, None, :], held + spread, out)
         if self.any_handed:
             last = x[:, -1, :][:, self.source]  # (batch, K)
             out = torch.where(self.handed, last[None, :, None, :].to(out.dtype), out)
@@ -190,6 +213,10 @@ def fit_safety(model: nn.Module, data: PreparedData) -> dict[str, Any]:
         if spec["persistence"]:
             model.safety = Safety(spec, x.shape[2], y.shape[2])
             model_nrmse = nrmse(_predict(model, validation))
+        spec["still_persistence"] = _still_gate(model, spec, data, model_nrmse, nrmse)
+        model.safety = Safety(spec, x.shape[2], y.shape[2])  # the spec's later keys join it
+        if spec["still_persistence"]:
+            model_nrmse = nrmse(_predict(model, validation))
     spec["validation_nrmse"] = {
         "model": model_nrmse.tolist(),
         "robust_map": None if robust_nrmse is None else robust_nrmse.tolist(),
@@ -203,6 +230,28 @@ def fit_safety(model: nn.Module, data: PreparedData) -> dict[str, Any]:
         names = ", ".join(data.targets[k] for k, _ in spec["persistence"])
         _logger.info("persistence beats the model on validation for %s: handed over", names)
     return spec
+
+
+def _still_gate(model: nn.Module, spec: dict, data: PreparedData, before: np.ndarray, nrmse):
+    """The still gate's ``[target, column, width]`` for the targets (inputs too, not handed
+    over) whose validation NRMSE it lowers, each tried with the gate on every candidate."""
+    handed = {k for k, _ in spec["persistence"]}
+    scale = np.asarray(spec["target_scale"])
+    candidates = [
+        [k, data.inputs.index(target), float(STILL_SHARE * scale[k])]
+        for k, target in enumerate(data.targets)
+        if target in data.inputs and k not in handed
+    ]
+    if not candidates:
+        return []
+    trial = dict(spec, still_persistence=candidates)
+    model.safety = Safety(trial, len(data.inputs), len(data.targets))
+    gated = nrmse(_predict(model, data.validation.with_stride(1)))
+    chosen = [c for c in candidates if gated[c[0]] < before[c[0]]]
+    if chosen:
+        names = ", ".join(data.targets[c[0]] for c in chosen)
+        _logger.info("persistence beats the model on still validation windows of %s", names)
+    return chosen
 
 
 def _robust_map(
