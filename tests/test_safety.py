@@ -208,6 +208,13 @@ def test_a_target_is_still_only_when_still_for_longer_than_ever_in_training(hybr
         reasons.append(health.serve(window, zeros, ones)[2].reasons[free])
     assert all(reason != "still" for reason in reasons[:19])
     assert all(reason == "still" for reason in reasons[20:])
+    # a target of the model's still gate is the model's to hold: no fallback, no alarm
+    gated = Health(
+        dict(spec, still_persistence=[[free, free, 0.01]]), data.inputs, data.targets, 8, 5, 10.0
+    )
+    for _ in range(30):
+        gated.verify(np.full(len(data.targets), 0.3))
+        assert gated.serve(window, zeros, ones)[2].reasons[free] != "still"
 
 
 def test_a_still_window_is_held_at_its_last_value_with_each_samples_spread_kept(hybrid, tmp_path):

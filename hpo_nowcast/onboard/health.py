@@ -33,7 +33,8 @@ robust map, the on-line map), and says per target which one is served and why:
 - a target that has not moved since the stream began (its spread under the floor: a probe dry
   so far) for longer than its longest still stretch in training (the safety's ``still_s``: a
   probe dry for a while, as in training, stays the model's) is served by persistence, exact
-  so far, with the reason ``still``;
+  so far, with the reason ``still``; not a target of the model's still gate, which the model
+  itself holds at its last value while it keeps still (models/safety.py);
 - every change of what serves a target is blended linearly over :data:`BLEND_STEPS` forecasts,
   so the served stream has no jump a controller would act on;
 - the band of a fallback is its own: persistence's and the robust map's error quantiles per
@@ -133,6 +134,9 @@ class Health:
         # a target still for longer than it ever was in training (a probe never wet on this
         # sea) is served by persistence, exact there
         self._still_after = np.asarray(safety.get("still_s", [0.0] * len(targets))) * rate_hz
+        # a target the model's still gate serves is held by the model itself while still
+        for k, _, _ in safety.get("still_persistence", []):
+            self._still_after[k] = np.inf
         count = len(targets)
         handed = {k for k, _ in safety["persistence"]}
         self._handed = np.array([k in handed for k in range(count)])
