@@ -23,8 +23,9 @@ export format:
   steps) is served by persistence, for the targets where that beat the model on validation
   windows. A dry probe stays dry more often than the network, which anticipates wetting
   from the waves, allows; off the training sea (a calmer one, where the probe is dry nearly
-  always) the network's anticipations are what loses to persistence. Monte Carlo samples
-  keep their spread about the held value, so the band stays the model's.
+  always) the network's anticipations are what loses to persistence. Every Monte Carlo
+  realization is held too (a band of 0, as for the hand-off: the ``Nowcaster`` serves
+  persistence's band there, onboard/health.py).
 
 It also records what the on-board checks compare against (:mod:`hpo_nowcast.onboard.health`):
 per target the validation NRMSE of the model, the robust map and persistence, and per lead
@@ -118,12 +119,11 @@ class Safety(nn.Module):
             robust = (x.flatten(1).double() @ self.robust_weight + self.robust_bias).to(out.dtype)
             weight = self.switch_weight(x).to(out.dtype)[None, :, None, None]
             out = out + weight * (robust.view(1, batch, steps, count) - out)
-        if self.any_still:  # held at the last value, each sample's spread kept
+        if self.any_still:  # every realization held at the last value
             window = x[:, :, self.still_source]  # (batch, T, K)
             still = (window.amax(dim=1) - window.amin(dim=1)) <= self.still_width
             held = window[:, -1, :][None, :, None, :].to(out.dtype)
-            spread = out - out.mean(dim=0, keepdim=True)
-            out = torch.where(still[None, :, None, :], held + spread, out)
+            out = torch.where(still[None, :, None, :], held, out)
         if self.any_handed:
             last = x[:, -1, :][:, self.source]  # (batch, K)
             out = torch.where(self.handed, last[None, :, None, :].to(out.dtype), out)
