@@ -3,7 +3,7 @@
 A real ship's record carries its own noise, and its windows are not a nearly deterministic
 sea's. A hybrid of the README's HAKUSAN configuration (``configs/hakusan.yaml`` with
 ``model.skip: linear``) is trained with ``--seeds`` seeds; each is scored on the test part
-with its safety (the robust map, the switch and the persistence hand-off of
+with its safety (the robust map, the switch, the persistence hand-off and the still gate of
 ``models/safety.py``, at the default ``data.sensor_noise``) and without it, next to the
 clean-tuned map and persistence; and the share of test windows on which the switch moved
 the output toward the robust map.
@@ -49,7 +49,7 @@ def main() -> None:
     truth = data.to_physical(y.numpy())
     linear = nrmse(truth, data.to_physical(linear_baseline(data).predict(x)))
     held = persistence(x, data.inputs, data.targets, test.decoder_steps)
-    rows, ratios, switched, handed = [], [], [], []
+    rows, ratios, switched, handed, gated = [], [], [], [], []
     for seed in range(args.seeds):
         run = config.replace("training", seed=seed)
         model = train(run, data, progress=False).model
@@ -57,6 +57,7 @@ def main() -> None:
         with torch.no_grad():
             switched.append(float((model.safety.switch_weight(x) > 0).float().mean()))
         handed.append([data.targets[k] for k, _ in model.safety.spec["persistence"]])
+        gated.append([data.targets[k] for k, _, _ in model.safety.spec["still_persistence"]])
         spec = model.safety.spec
         model.set_safety(None)
         plain = nrmse(truth, data.to_physical(predict(model, test)))
@@ -84,6 +85,7 @@ def main() -> None:
     print(markdown_table(table, ".4g"))
     print(f"test windows switched toward the robust map, per seed: {switched}")
     print(f"targets handed to persistence, per seed: {handed}")
+    print(f"targets held by the still gate, per seed: {gated}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     table.to_csv(args.out, float_format="%.5g")
     side = write_versions(
@@ -91,6 +93,7 @@ def main() -> None:
         extra={
             "switched test windows per seed": switched,
             "handed to persistence per seed": handed,
+            "still gate per seed": gated,
         },
     )
     print(f"wrote {args.out} and {side}")
