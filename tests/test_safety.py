@@ -217,10 +217,11 @@ def test_a_target_is_still_only_when_still_for_longer_than_ever_in_training(hybr
         assert gated.serve(window, zeros, ones)[2].reasons[free] != "still"
 
 
-def test_a_still_window_is_held_at_its_last_value_in_every_realization(hybrid, tmp_path):
-    """The still gate: where the target kept still over the window (a dry probe), every
-    realization is its last value, in every format, and the Nowcaster serves persistence's
-    band there; a window where it moves is the model's."""
+def test_a_still_window_is_held_at_its_last_value_with_each_samples_spread_kept(hybrid, tmp_path):
+    """The still gate: where the target kept still over the window (a dry probe), the output
+    is its last value, Monte Carlo samples keep their spread about it, in every format, and
+    the Nowcaster's deterministic mean is the held value; a window where it moves is the
+    model's."""
     path, data, _ = hybrid
     checkpoint = load_checkpoint(path)
     spec = dict(checkpoint.model.safety.spec, persistence=[])
@@ -233,7 +234,9 @@ def test_a_still_window_is_held_at_its_last_value_in_every_realization(hybrid, t
         free = [checkpoint.model.sample(w, 16, masks=masks)[:, 0].numpy() for w in (dry, wet)]
         checkpoint.model.set_safety(dict(spec, still_persistence=[[2, 2, 0.01]]))
         gated = [checkpoint.model.sample(w, 16, masks=masks)[:, 0].numpy() for w in (dry, wet)]
-    np.testing.assert_allclose(gated[0][..., 2], dry[0, -1, 2].item(), atol=1e-6)
+    np.testing.assert_allclose(gated[0][..., 2].mean(0), dry[0, -1, 2].item(), atol=1e-6)
+    np.testing.assert_allclose(gated[0][..., 2].std(0), free[0][..., 2].std(0), atol=1e-6)
+    assert np.all(free[0][..., 2].std(0) > 0)
     np.testing.assert_allclose(gated[0][..., :2], free[0][..., :2], atol=1e-6)  # the others
     np.testing.assert_allclose(gated[1], free[1], atol=1e-6)  # the wet window: the model's
     checkpoint = Checkpoint(checkpoint.model, checkpoint.config, checkpoint.data, {})
@@ -244,13 +247,13 @@ def test_a_still_window_is_held_at_its_last_value_in_every_realization(hybrid, t
             np.testing.assert_allclose(
                 exported.run(window.numpy(), numpy_masks), expected, atol=1e-5
             )
-    spec = dict(checkpoint.model.safety.spec)
-    health = Health(spec, data.inputs, data.targets, 8, 5, 10.0)
-    ones = np.ones((5, len(data.targets)))
-    _, std, _ = health.serve(dry[0].numpy().astype(float), gated[0][0], 0 * ones)
-    band = health._band["persistence"][:, 2]
-    np.testing.assert_allclose(std[:, 2], band)  # the held target's band: persistence's
-    assert np.all(std[:, :2] == 0) and np.all(band > 0)
+    exported = export_model(checkpoint, tmp_path / "gate-nowcaster.onnx")
+    nowcaster = Nowcaster.load(exported, samples=8, deterministic_mean=True, checks=False)
+    raw = data.scaler.subset(data.inputs).inverse(dry[0].numpy())
+    forecast = nowcaster.push(raw)[-1]
+    held = data.scaler.subset(data.targets).inverse(dry[0, -1].numpy()[None])[0, 2]
+    np.testing.assert_allclose(forecast.mean[:, 2], held, atol=1e-5)
+    assert np.all(forecast.upper[:, 2] > forecast.lower[:, 2])  # the model's band, not 0
 
 
 def test_the_still_gate_is_chosen_where_it_lowers_the_validation_error(hybrid):

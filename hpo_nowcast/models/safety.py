@@ -23,9 +23,9 @@ export format:
   steps) is served by persistence, for the targets where that beat the model on validation
   windows. A dry probe stays dry more often than the network, which anticipates wetting
   from the waves, allows; off the training sea (a calmer one, where the probe is dry nearly
-  always) the network's anticipations are what loses to persistence. Every Monte Carlo
-  realization is held too (a band of 0, as for the hand-off: the ``Nowcaster`` serves
-  persistence's band there, onboard/health.py).
+  always) the network's anticipations are what loses to persistence. Monte Carlo
+  realizations keep their spread about the held value (their mean is it), so the band stays
+  the model's; one realization alone (the deterministic output) is the held value.
 
 It also records what the on-board checks compare against (:mod:`hpo_nowcast.onboard.health`):
 per target the validation NRMSE of the model, the robust map and persistence, and per lead
@@ -119,11 +119,12 @@ class Safety(nn.Module):
             robust = (x.flatten(1).double() @ self.robust_weight + self.robust_bias).to(out.dtype)
             weight = self.switch_weight(x).to(out.dtype)[None, :, None, None]
             out = out + weight * (robust.view(1, batch, steps, count) - out)
-        if self.any_still:  # every realization held at the last value
+        if self.any_still:  # held at the last value, each realization's spread kept
             window = x[:, :, self.still_source]  # (batch, T, K)
             still = (window.amax(dim=1) - window.amin(dim=1)) <= self.still_width
             held = window[:, -1, :][None, :, None, :].to(out.dtype)
-            out = torch.where(still[None, :, None, :], held, out)
+            spread = out - out.mean(dim=0, keepdim=True)  # 0 for one realization
+            out = torch.where(still[None, :, None, :], held + spread, out)
         if self.any_handed:
             last = x[:, -1, :][:, self.source]  # (batch, K)
             out = torch.where(self.handed, last[None, :, None, :].to(out.dtype), out)

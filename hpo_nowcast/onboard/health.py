@@ -34,8 +34,7 @@ robust map, the on-line map), and says per target which one is served and why:
   so far) for longer than its longest still stretch in training (the safety's ``still_s``: a
   probe dry for a while, as in training, stays the model's) is served by persistence, exact
   so far, with the reason ``still``; not a target of the model's still gate, which the model
-  itself holds at its last value while it keeps still (models/safety.py), with persistence's
-  band (the model's realizations are all held there);
+  itself holds at its last value while it keeps still (models/safety.py);
 - every change of what serves a target is blended linearly over :data:`BLEND_STEPS` forecasts,
   so the served stream has no jump a controller would act on;
 - the band of a fallback is its own: persistence's and the robust map's error quantiles per
@@ -136,8 +135,7 @@ class Health:
         # sea) is served by persistence, exact there
         self._still_after = np.asarray(safety.get("still_s", [0.0] * len(targets))) * rate_hz
         # a target the model's still gate serves is held by the model itself while still
-        self._gate = [tuple(g) for g in safety.get("still_persistence", [])]
-        for k, _, _ in self._gate:
+        for k, _, _ in safety.get("still_persistence", []):
             self._still_after[k] = np.inf
         count = len(targets)
         handed = {k for k, _ in safety["persistence"]}
@@ -241,11 +239,6 @@ class Health:
                 wanted, reasons[k] = PERSISTENCE, "still"
             if wanted != self._serving[k]:
                 self._previous[k], self._serving[k], self._ramp[k] = self._serving[k], wanted, 0
-        if self._gate and PERSISTENCE in self._band:  # a held target's band: persistence's
-            model_std = model_std.copy()
-            for k, column, width in self._gate:
-                if np.ptp(window[:, column]) <= width:
-                    model_std[:, k] = self._band[PERSISTENCE][:, k]
         mean = np.empty_like(model_mean)
         std = np.empty_like(model_std)
         for k in range(count):

@@ -394,13 +394,11 @@ class Nowcaster:
             / np.float32(self._keep)
             for name, size in self.model.mask_sizes.items()
         }
-        if self.deterministic_mean:  # a first realization with every unit kept
-            masks = {
-                n: np.vstack([np.ones((1, m.shape[1]), np.float32), m]) for n, m in masks.items()
-            }
         draws = self.model.run(x, masks)  # (S, T', K) scaled
-        if self.deterministic_mean:
-            centre, draws = draws[0], draws[1:]
+        if self.deterministic_mean:  # a realization of its own with every unit kept (the
+            # safety's still gate centres realizations run together on their mean)
+            kept = {n: np.ones((1, m.shape[1]), np.float32) for n, m in masks.items()}
+            centre = self.model.run(x, kept)[0]
         else:
             centre = draws.mean(axis=0)
         spread = draws.std(axis=0) * self._std_factor * self.band_factor
