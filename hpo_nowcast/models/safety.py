@@ -214,7 +214,7 @@ def fit_safety(model: nn.Module, data: PreparedData) -> dict[str, Any]:
         if spec["persistence"]:
             model.safety = Safety(spec, x.shape[2], y.shape[2])
             model_nrmse = nrmse(_predict(model, validation))
-        spec["still_persistence"] = _still_gate(model, spec, data, model_nrmse, nrmse)
+        spec["still_persistence"] = _still_gate(model, spec, data, before=model_nrmse, nrmse=nrmse)
         model.safety = Safety(spec, x.shape[2], y.shape[2])  # the spec's later keys join it
         if spec["still_persistence"]:
             model_nrmse = nrmse(_predict(model, validation))

@@ -131,12 +131,7 @@ class Health:
         self._truth_mean = np.zeros(len(targets))
         self._truth_var = np.zeros(len(targets))
         self._truths_seen = 0
-        # a target still for longer than it ever was in training (a probe never wet on this
-        # sea) is served by persistence, exact there
-        self._still_after = np.asarray(safety.get("still_s", [0.0] * len(targets))) * rate_hz
-        # a target the model's still gate serves is held by the model itself while still
-        for k, _, _ in safety.get("still_persistence", []):
-            self._still_after[k] = np.inf
+        self._still_after = _still_after(safety, len(targets), rate_hz)
         count = len(targets)
         handed = {k for k, _ in safety["persistence"]}
         self._handed = np.array([k in handed for k in range(count)])
@@ -321,3 +316,13 @@ class Health:
     def reset_stream(self) -> None:
         """A gap: the forecasts waiting for truths are dropped; everything else carries."""
         self._pending.clear()
+
+
+def _still_after(safety: dict, count: int, rate_hz: float) -> np.ndarray:
+    """Per target, the forecasts after which a target still since the stream began is
+    served by persistence: longer than it ever was in training (a probe never wet on this
+    sea); never for a target of the model's still gate, which the model holds itself."""
+    after = np.asarray(safety.get("still_s", [0.0] * count), dtype=float) * rate_hz
+    for k, _, _ in safety.get("still_persistence", []):
+        after[k] = np.inf
+    return after
