@@ -242,13 +242,13 @@ def test_a_still_window_is_held_at_its_last_value_with_each_samples_spread_kept(
     checkpoint = Checkpoint(checkpoint.model, checkpoint.config, checkpoint.data, {})
     numpy_masks = {k: v.numpy() for k, v in masks.items()}
     for suffix in (".safetensors", ".pt2", ".onnx"):
-        exported = load_model(export_model(checkpoint, tmp_path / f"gate{suffix}"))
+        path = export_model(checkpoint, tmp_path / f"gate{suffix}")
+        exported = load_model(path)
         for window, expected in zip((dry, wet), gated, strict=True):
             np.testing.assert_allclose(
                 exported.run(window.numpy(), numpy_masks), expected, atol=1e-5
             )
-    exported = export_model(checkpoint, tmp_path / "gate-nowcaster.onnx")
-    nowcaster = Nowcaster.load(exported, samples=8, deterministic_mean=True, checks=False)
+    nowcaster = Nowcaster.load(path, samples=8, deterministic_mean=True, checks=False)  # .onnx
     raw = data.scaler.subset(data.inputs).inverse(dry[0].numpy())
     forecast = nowcaster.push(raw)[-1]
     held = data.scaler.subset(data.targets).inverse(dry[0, -1].numpy()[None])[0, 2]
