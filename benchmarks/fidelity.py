@@ -14,7 +14,9 @@ three budgets:
 
 Each run's best validation loss (the study's objective at that budget) is what is ranked; no
 test window is scored. Runs are appended to ``runs-<part>.csv`` as they finish, so a killed
-run resumes where it stopped, and two processes fill two parts side by side:
+run resumes where it stopped; processes share the runs left by claiming each under
+``claims/`` (every configuration at one budget and seed before the next), so two fill two
+parts side by side:
 
     python benchmarks/fidelity.py run --part 0/2 [--out benchmarks/results/fidelity]
     python benchmarks/fidelity.py run --part 1/2
@@ -33,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -98,7 +101,8 @@ def budget(name: str):
 
 
 def run(out: Path, part: int, parts: int) -> None:
-    """Train this part's share of the (configuration, budget, seed) runs not yet done."""
+    """Train the (configuration, budget, seed) runs that no process has done or holds, one
+    after another, into ``runs-<part>.csv`` (``parts``: how many processes share them)."""
     import torch
 
     from hpo_nowcast.config import RunConfig
@@ -109,11 +113,11 @@ def run(out: Path, part: int, parts: int) -> None:
     torch.set_num_threads(1)
     out.mkdir(parents=True, exist_ok=True)
     file = out / f"runs-{part}.csv"
-    done = set(map(tuple, done_runs(out)[["configuration", "budget", "seed"]].values.tolist()))
-    every = [(name, b, seed) for b, seed in BUDGET_SEEDS for name in configurations()]
-    todo = [run for run in every[part::parts] if run not in done]  # parts split all, stably
     prepared: dict[str, object] = {}
-    for number, (name, budget_name, seed) in enumerate(todo):
+    number = 0
+    while (claimed := _claim_next(out)) is not None:
+        name, budget_name, seed = claimed
+        number += 1
         params = configurations()[name] | {"skip": "linear"}
         base = RunConfig().replace("model", cell="gru")
         config = budget(budget_name).apply(apply_params(base, params))
@@ -135,8 +139,65 @@ def run(out: Path, part: int, parts: int) -> None:
         }
         frame = pd.read_csv(file) if file.exists() else pd.DataFrame()
         pd.concat([frame, pd.DataFrame([row])], ignore_index=True).to_csv(file, index=False)
-        print(f"[{number + 1}/{len(todo)}] {json.dumps(row)}", flush=True)
+        _claim_path(out, claimed).unlink(missing_ok=True)
+        print(f"[{number}] {json.dumps(row)}", flush=True)
     write_versions(file)
+
+
+def _claim_path(out: Path, run: tuple) -> Path:
+    name, budget_name, seed = run
+    return out / "claims" / f"{name.replace('/', '_').replace(' ', '_')}-{budget_name}-{seed}"
+
+
+def _in_order(runs: pd.DataFrame) -> list[tuple]:
+    """Every (configuration, budget, seed) in BUDGET_SEEDS' order, every configuration at one
+    budget and seed before the next; the refit's later seeds go to the configurations in the
+    order of their refit seed 0 (best first), once every seed 0 is done: the best
+    configurations' seed ranges are what the issue's right pick is judged by."""
+    names = list(configurations())
+    seed0 = runs[(runs["budget"] == "refit") & (runs["seed"] == 0)]
+    if len(seed0) == len(names):
+        names_later = list(seed0.sort_values("validation_loss")["configuration"])
+    else:
+        names_later = names
+    order = []
+    for b, s in BUDGET_SEEDS:
+        later = b == "refit" and s > 0
+        order += [(n, b, s) for n in (names_later if later else names)]
+    if len(seed0) == len(names):  # seeds 1 and 2 of one configuration before the next's
+        head = [r for r in order if not (r[1] == "refit" and r[2] > 0)]
+        tail = [(n, "refit", s) for n in names_later for s in (1, 2)]
+        order = head + tail
+    return order
+
+
+def _claim_next(out: Path) -> tuple | None:
+    """The first (configuration, budget, seed) in :func:`_in_order` that no part has done or
+    holds, claimed for this process: a file under ``claims/`` with its pid, made exclusively;
+    a claim whose process is gone is taken over. So any number of processes share the runs."""
+    runs = done_runs(out)
+    done = set(map(tuple, runs[["configuration", "budget", "seed"]].values.tolist()))
+    (out / "claims").mkdir(exist_ok=True)
+    for run in _in_order(runs):
+        if run in done:
+            continue
+        path = _claim_path(out, run)
+        if path.exists():
+            try:
+                os.kill(int(path.read_text()), 0)
+                continue  # another live process runs it
+            except (ProcessLookupError, ValueError):
+                path.unlink(missing_ok=True)  # its process died: take it over
+        try:
+            with open(path, "x") as handle:
+                handle.write(str(os.getpid()))
+        except FileExistsError:
+            continue
+        if run in set(map(tuple, done_runs(out)[["configuration", "budget", "seed"]].values)):
+            path.unlink()  # finished by another process between the two looks
+            continue
+        return run
+    return None
 
 
 def done_runs(out: Path) -> pd.DataFrame:
@@ -204,12 +265,58 @@ def report(out: Path) -> None:
                 }
             )
     pd.DataFrame(disagreement).to_csv(out / "disagreement.csv", index=False, float_format="%.3g")
+    rung = final_rung_table(table, runs)
+    rung.to_csv(out / "final-rung.csv", index=False, float_format="%.6g")
     both = table.dropna(subset=["quick", "refit mean"])
     if len(both) >= 4:
         _figure(both, out / "quick-vs-refit.png")
     write_versions(out / "configurations.csv")
     print(table.to_string(float_format=lambda v: f"{v:.5g}"))
     print(pd.DataFrame(rows).to_string())
+
+
+def final_rung_table(table: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
+    """What a final rung of K would have handed over, had the search trained these
+    configurations: the K best at the search budget trained again at the refit's (with the
+    refit seed S, as a study of seed S would), the best of them by that seed's validation
+    loss picked. Per search budget, K and S: the pick, its 3-seed refit mean, whether that
+    lies inside the best configuration's seed range (the issue's right pick; the best: the
+    lowest 3-seed mean of the configurations with 3 seeds), and the rung's CPU seconds."""
+    refit = runs[runs["budget"] == "refit"]
+    loss = refit.pivot(index="configuration", columns="seed", values="validation_loss")
+    cpu = refit.pivot(index="configuration", columns="seed", values="cpu_seconds")
+    full = table[table["refit seeds"] == 3]
+    if full.empty:
+        return pd.DataFrame()
+    best = full["refit mean"].idxmin()
+    low, high = full.loc[best, "refit min"], full.loc[best, "refit max"]
+    rows = []
+    for search in ("quick", "mid"):
+        ranked = table[search].dropna().sort_values().index
+        for k in (1, 2, 3, 4, 5, 6, 8, 10):
+            top = list(ranked[:k])
+            for seed in loss.columns:
+                if loss.loc[top, seed].isna().any():
+                    continue
+                pick = loss.loc[top, seed].idxmin()
+                mean = (
+                    table.loc[pick, "refit mean"] if table.loc[pick, "refit seeds"] == 3 else None
+                )
+                rows.append(
+                    {
+                        "search budget": search,
+                        "final rung K": k,
+                        "seed": seed,
+                        "pick": pick,
+                        "pick's refit mean": mean,
+                        "best": best,
+                        "best's range low": low,
+                        "best's range high": high,
+                        "right pick": None if mean is None else bool(low <= mean <= high),
+                        "rung CPU s": float(cpu.loc[top, seed].sum()),
+                    }
+                )
+    return pd.DataFrame(rows)
 
 
 def _figure(both: pd.DataFrame, path: Path) -> None:

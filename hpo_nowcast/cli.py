@@ -92,8 +92,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     )
     storage = plan.storage_url
     print(
-        f"study {plan.name}: {plan.sampler} over {plan.space}, {plan.budget.describe()}; "
-        f"storage {storage}"
+        f"study {plan.name}: {plan.sampler} over {plan.space}, {plan.describe()}; storage {storage}"
     )
     data = prepare_data(plan.config.data)
     import optuna

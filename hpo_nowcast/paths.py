@@ -115,6 +115,11 @@ class StudyPaths:
         """A ladder finalist's training so far, which a rerun of its point continues."""
         return self.folder / "rungs" / f"point-{point}-progress.safetensors"
 
+    def final_rung_progress(self, search_trial: int) -> Path:
+        """A final-rung trial's training so far (of the configuration of ``search_trial``),
+        which a rerun of it continues."""
+        return self.folder / "rungs" / f"final-{search_trial}-progress.safetensors"
+
     @property
     def front_table(self) -> Path:
         """A two-objective study's Pareto front, one row per trial (front.front_table)."""

@@ -32,8 +32,10 @@ Trial user attributes (``trial.user_attrs``), all written by ``objective`` unles
 - ``latency``, ``latency_gflop``, ``latency_ms``, ``over_latency_limit``: two objectives
   (``front``, ``tables``);
 - ``rung``, ``point``, ``continues``, ``state``: a ladder's trial, by ``climb`` and ``objective``
-  (``climb``, ``tables``, ``objective``); ``skipped``: a grid trial that ran nothing
-  (``grid_once``, by ``grid_once``).
+  (``climb``, ``tables``, ``objective``); ``final_rung``: a trial of a study's final rung, the
+  number of the search trial whose configuration it trains at the refit's budget
+  (``final_rung``; read by ``objective``, ``grid_once``, ``front.rank``); ``skipped``: a grid
+  trial that ran nothing (``grid_once``, by ``grid_once``).
 
 Files go to the artifact store (:mod:`hpo_nowcast.study.artifacts`); the Optuna artifact
 records of the files attached to a study or trial are system attributes (``artifacts:<id>``),
@@ -89,6 +91,7 @@ LATENCY_GFLOP = "latency_gflop"
 LATENCY_MS = "latency_ms"
 OVER_LIMIT = "over_latency_limit"
 RUNG, POINT, CONTINUES, STATE = "rung", "point", "continues", "state"
+FINAL_RUNG = "final_rung"  # the search trial whose configuration a final-rung trial trains
 SKIPPED = "skipped"
 
 #: What a study of schema 1 (written before the artifact store keyed files by path) holds

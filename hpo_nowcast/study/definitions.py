@@ -169,6 +169,9 @@ class StudyDefinition:
     pruner: Literal["none", "median", "hyperband"] = "median"
     keep_best: int = 3  # checkpoints kept per study (two objectives: the front's); the rest go
     objectives: tuple[str, ...] = ("val_loss",)  # or (val_loss, latency): both minimized
+    # after the search trials, this many of the best configurations train again at the
+    # refit's budget, each a trial of the study's final rung (hpo_nowcast.study.final_rung)
+    final_rung: int = 0
 
     @property
     def multi_objective(self) -> bool:
@@ -256,6 +259,13 @@ def study_definition_from_dict(raw: dict[str, Any]) -> StudyDefinition:
         )
     if definition.multi_objective and definition.sampler in ("grid", "gp"):
         raise ConfigError(f"sampler {definition.sampler}: one objective only (use tpe or nsga2)")
+    if definition.final_rung < 0 or (
+        definition.final_rung and (definition.multi_objective or definition.sampler == "grid")
+    ):
+        raise ConfigError(
+            "final_rung: a count of at least 0, for a sampled one-objective study (the grid's "
+            "own rungs: --budget paper-ladder)"
+        )
     if definition.keep_best < 1 or definition.n_startup_trials < 0:
         raise ConfigError("keep_best must be at least 1 and n_startup_trials at least 0")
     return definition

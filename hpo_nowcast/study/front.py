@@ -5,7 +5,7 @@ minimizes both; its result is not one best trial but the front of trials no othe
 on both. This module reads the front (ordered by loss, as ``--top K`` takes it), tabulates and
 draws it, names the fastest trial within 5 % of the best loss, and picks the most accurate
 trial whose latency fits a budget. One-objective studies go through the same functions: their
-"front" is their best trial.
+"front" is their best trial (a study with a final rung: the best of that rung, :func:`rank`).
 """
 
 from __future__ import annotations
@@ -17,7 +17,14 @@ from pathlib import Path
 import optuna
 import pandas as pd
 
-from hpo_nowcast.study.attrs import BASELINES, FRONT, LATENCY, LATENCY_GFLOP, VAL_NRMSE_MEAN
+from hpo_nowcast.study.attrs import (
+    BASELINES,
+    FINAL_RUNG,
+    FRONT,
+    LATENCY,
+    LATENCY_GFLOP,
+    VAL_NRMSE_MEAN,
+)
 
 COMPLETE = optuna.trial.TrialState.COMPLETE
 CLEARLY_OVER = 2.0  # export measures no front trial predicted over this times the budget
@@ -27,6 +34,13 @@ NEAR_BEST = 0.05  # the summary names the fastest trial within this share of the
 def loss(trial: optuna.trial.FrozenTrial) -> float:
     """The trial's validation loss: its value, or the first of its values (NaN: none)."""
     return trial.values[0] if trial.values else math.nan
+
+
+def rank(trial: optuna.trial.FrozenTrial) -> tuple[bool, float]:
+    """How a one-objective study orders its complete trials, best first: the trials of its
+    final rung (trained at the final model's budget, :mod:`hpo_nowcast.study.final_rung`)
+    before its search trials, each by validation loss."""
+    return FINAL_RUNG not in trial.user_attrs, loss(trial)
 
 
 def latency_ms(trial: optuna.trial.FrozenTrial) -> float | None:
@@ -49,7 +63,7 @@ def pareto_front(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
     if not complete:
         return []
     if not is_multi_objective(study):
-        return [min(complete, key=loss)]
+        return [min(complete, key=rank)]
     return sorted(study.best_trials, key=lambda t: (loss(t), latency_ms(t)))
 
 

@@ -11,7 +11,9 @@ only after that run failed without counting (interrupted, or stale and so retrie
 
 A sampled study's total (``--n-trials N``) is kept the same way (:func:`claim_slot`): a trial
 runs only if fewer than N trials of lower number count, done or live; otherwise it ends at
-once, skipped, and its process stops.
+once, skipped, and its process stops. A final rung's trial (:mod:`hpo_nowcast.study.final_rung`)
+takes no slot, and runs only if no other trial of its configuration's rung holds it
+(:func:`claim_finalist`).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from typing import Any
 
 import optuna
 
-from hpo_nowcast.study.attrs import FAIL_REASON, INTERRUPTED, RUNG, SKIPPED
+from hpo_nowcast.study.attrs import FAIL_REASON, FINAL_RUNG, INTERRUPTED, RUNG, SKIPPED
 from hpo_nowcast.study.definitions import StudyDefinition
 from hpo_nowcast.study.storage import STALE_RETRIES
 
@@ -125,14 +127,36 @@ def claim_grid_point(trial: optuna.Trial) -> None:
             _skip(trial, f"a duplicate of trial {other.number}")
 
 
+def claim_finalist(trial: optuna.Trial) -> None:
+    """Let a final-rung trial go on only if no other trial of its configuration is done or
+    live with a lower number; else end it as skipped (PRUNED)."""
+    trials = trial.study.get_trials(deepcopy=False)
+    mine = next(t for t in trials if t.number == trial.number)
+    retried = set(mine.system_attrs.get("retry_history", ()))
+    for other in trials:
+        if other.number in (mine.number, *retried) or SKIPPED in other.user_attrs:
+            continue
+        if other.user_attrs.get(FINAL_RUNG) != mine.user_attrs[FINAL_RUNG]:
+            continue
+        if is_done(other) or (other.state in LIVE and other.number < mine.number):
+            _skip(trial, f"a duplicate of trial {other.number}")
+
+
 def _skip(trial: optuna.Trial, why: str) -> None:
     trial.set_user_attr(SKIPPED, why)
     raise optuna.TrialPruned(why)
 
 
+def is_search_trial(trial: optuna.trial.FrozenTrial) -> bool:
+    """A trial of the search, not of a final rung (:mod:`hpo_nowcast.study.final_rung`)."""
+    return FINAL_RUNG not in trial.user_attrs
+
+
 def counts_for_total(trial: optuna.trial.FrozenTrial) -> bool:
-    """A trial that takes one of a study's ``--n-trials`` slots: done, or running; not a
-    skipped one, nor one interrupted (it runs again) or stale before its retry."""
+    """A trial that takes one of a study's ``--n-trials`` slots: a search trial done, or
+    running; not a skipped one, nor one interrupted (it runs again) or stale before its retry."""
+    if not is_search_trial(trial):
+        return False
     if SKIPPED in trial.user_attrs or trial.user_attrs.get(INTERRUPTED):
         return False
     return is_done(trial) or trial.state == optuna.trial.TrialState.RUNNING

@@ -16,7 +16,7 @@ from hpo_nowcast.errors import NowcastError
 from hpo_nowcast.paths import RunPaths, located
 from hpo_nowcast.study.artifacts import ArtifactStore
 from hpo_nowcast.study.attrs import CHECKPOINT, REFIT, legacy_checkpoint_id
-from hpo_nowcast.study.front import is_multi_objective, loss, pareto_front
+from hpo_nowcast.study.front import is_multi_objective, pareto_front, rank
 from hpo_nowcast.study.refit_record import RefitRecord, describe
 from hpo_nowcast.study.storage import open_storage
 
@@ -41,14 +41,15 @@ def complete_trial(study: optuna.Study, number: int) -> optuna.trial.FrozenTrial
 
 
 def best_trials(study: optuna.Study, top: int) -> list[optuna.trial.FrozenTrial]:
-    """The ``top`` complete trials with the lowest validation loss; with two objectives, the
+    """The ``top`` complete trials with the lowest validation loss (a final rung's first,
+    :func:`~hpo_nowcast.study.front.rank`); with two objectives, the
     first ``top`` of the Pareto front by loss (a trial off the front is beaten on both)."""
     complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
     if not complete:
         raise NowcastError(f"study '{study.study_name}' has no complete trial yet")
     if is_multi_objective(study):
         return pareto_front(study)[:top]
-    return sorted(complete, key=loss)[:top]
+    return sorted(complete, key=rank)[:top]
 
 
 def refit_record(study: optuna.Study, store: ArtifactStore) -> RefitRecord | None:

@@ -34,6 +34,7 @@ from hpo_nowcast.study.attrs import (
     CPU_SECONDS,
     EPOCHS,
     FAIL_REASON,
+    FINAL_RUNG,
     INTERRUPTED,
     LATENCY,
     LATENCY_GFLOP,
@@ -49,7 +50,7 @@ from hpo_nowcast.study.attrs import (
     VAL_NRMSE_MEAN,
 )
 from hpo_nowcast.study.definitions import apply_params
-from hpo_nowcast.study.grid_once import claim_grid_point, claim_slot
+from hpo_nowcast.study.grid_once import claim_finalist, claim_grid_point, claim_slot
 from hpo_nowcast.study.plan import StudyPlan, window_shape
 
 _logger = logging.getLogger(__name__)
@@ -80,9 +81,12 @@ def run_trial(
     trial: optuna.Trial, plan: StudyPlan, data: PreparedData, total: int | None = None
 ) -> float:
     """One trial of the study: a grid trial first makes sure that its point is its to run,
-    a sampled one that the study's ``total`` leaves it a slot."""
+    a sampled one that the study's ``total`` leaves it a slot, a final rung's that no copy
+    holds its configuration."""
     if plan.sampler == "grid":
         claim_grid_point(trial)
+    elif FINAL_RUNG in trial.user_attrs:
+        claim_finalist(trial)
     elif total is not None and RUNG not in trial.user_attrs:
         claim_slot(trial, total)
     return objective(trial, plan, data)
@@ -95,24 +99,29 @@ def objective(
     the latency its nowcast costs, for two objectives).
 
     A ladder's trial continues its point from the rung before and trains to its rung's end;
-    below the finalists' rung it reports its loss and ends PRUNED. A trial whose latency is
-    over ``plan.max_latency_ms`` ends PRUNED before it trains.
+    below the finalists' rung it reports its loss and ends PRUNED. A final rung's trial trains
+    at the refit's budget, unpruned (:mod:`hpo_nowcast.study.final_rung`). A trial whose
+    latency is over ``plan.max_latency_ms`` ends PRUNED before it trains.
     """
     params = {d.name: d.suggest(trial) for d in plan.definition.space}
-    config = plan.budget.apply(apply_params(plan.config, params))
+    finalist = FINAL_RUNG in trial.user_attrs  # at the final budget (its own or the study's)
+    config = (plan.final_rung_budget if finalist else plan.budget).apply(
+        apply_params(plan.config, params)
+    )
     latency_ms = _latency_before_training(trial, plan, data, config=config)
     rung = trial.user_attrs.get(RUNG)
-    paused, final, before = None, True, (0.0, 0.0)
+    paused, final, before, saving = None, True, (0.0, 0.0), None
     if rung is not None:
         config, paused, final, before = _rung_start(trial, plan, config, data=data, rung=rung)
+    if rung is not None and final:  # a finalist may train for an hour: keep its progress
+        saving = (plan.paths.finalist_progress(trial.user_attrs[POINT]), FINALIST_SAVE_EVERY)
+    if finalist:
+        paused, saving = _final_rung_start(trial, plan, config, data=data)
     callbacks = []
-    if plan.sampler != "grid" and plan.definition.pruner != "none":
+    if plan.sampler != "grid" and plan.definition.pruner != "none" and not finalist:
         from optuna_integration import PyTorchLightningPruningCallback
 
         callbacks.append(PyTorchLightningPruningCallback(trial, monitor="val_loss"))
-    saving = None
-    if rung is not None and final:  # a finalist may train for an hour: keep its progress
-        saving = (plan.paths.finalist_progress(trial.user_attrs[POINT]), FINALIST_SAVE_EVERY)
     cpu_started = time.process_time()  # all threads of this process
     try:
         result = train(
@@ -125,16 +134,9 @@ def objective(
         trial.set_user_attr(INTERRUPTED, True)  # run again on resume, not counted as done
         _progress_done(plan, saving, kept=True)
         raise KeyboardInterrupt from None
-    trial.set_user_attr(EPOCHS, result.epochs)
-    if rung is None:
-        trial.set_user_attr(TRAIN_SECONDS, round(result.seconds, 2))
-        trial.set_user_attr(CPU_SECONDS, round(time.process_time() - cpu_started, 2))
-    else:  # this rung's seconds, with those of an earlier try that saved its progress
-        state = result.state
-        trial.set_user_attr(POINT_SECONDS, [round(state.seconds, 2), round(state.cpu_seconds, 2)])
-        trial.set_user_attr(TRAIN_SECONDS, round(state.seconds - before[0], 2))
-        trial.set_user_attr(CPU_SECONDS, round(state.cpu_seconds - before[1], 2))
-    trial.set_user_attr(PARAMETERS, parameter_count(result.model))
+    _record_training(
+        trial, result, cpu_started=cpu_started, before=before if rung is not None else None
+    )
     if not math.isfinite(result.best_val_loss):
         trial.set_user_attr(FAIL_REASON, "diverged: validation loss NaN or infinite")
         raise TrialDiverged(f"trial {trial.number} diverged")
@@ -169,6 +171,24 @@ def objective(
     return result.best_val_loss
 
 
+def _record_training(
+    trial: optuna.Trial, result, *, cpu_started: float, before: tuple[float, float] | None
+) -> None:
+    """A trained trial's epochs, seconds and parameter count; a ladder's trial (``before``:
+    its point's [wall, CPU] seconds before this rung) records this rung's seconds, with those
+    of an earlier try that saved its progress."""
+    trial.set_user_attr(EPOCHS, result.epochs)
+    if before is None:
+        trial.set_user_attr(TRAIN_SECONDS, round(result.seconds, 2))
+        trial.set_user_attr(CPU_SECONDS, round(time.process_time() - cpu_started, 2))
+    else:
+        state = result.state
+        trial.set_user_attr(POINT_SECONDS, [round(state.seconds, 2), round(state.cpu_seconds, 2)])
+        trial.set_user_attr(TRAIN_SECONDS, round(state.seconds - before[0], 2))
+        trial.set_user_attr(CPU_SECONDS, round(state.cpu_seconds - before[1], 2))
+    trial.set_user_attr(PARAMETERS, parameter_count(result.model))
+
+
 def _progress_done(plan: StudyPlan, saving: tuple | None, kept: bool) -> None:
     """A finalist's saved progress once its training ended: shared, that any host may continue
     it (``kept``: it was stopped), or deleted with its shared copy (it completed)."""
@@ -199,6 +219,19 @@ def _latency_before_training(
         trial.set_user_attr(OVER_LIMIT, why)
         raise optuna.TrialPruned(why)
     return latency_ms
+
+
+def _final_rung_start(
+    trial: optuna.Trial, plan: StudyPlan, config: RunConfig, data: PreparedData
+) -> tuple[TrainingState | None, tuple]:
+    """A final-rung trial's training so far (an earlier try of it was stopped; None: none)
+    and where it keeps its progress."""
+    progress = plan.paths.final_rung_progress(trial.user_attrs[FINAL_RUNG])
+    paused = None
+    if plan.store.get(progress).exists():
+        _logger.info("trial %d continues its configuration's progress %s", trial.number, progress)
+        paused = load_training_state(progress, identity=training_identity(config, data))
+    return paused, (progress, FINALIST_SAVE_EVERY)
 
 
 def _rung_start(

@@ -49,6 +49,7 @@ from hpo_nowcast.study.attrs import (
 )
 from hpo_nowcast.study.definitions import (
     BUDGETS,
+    REFIT_BUDGET,
     Budget,
     StudyDefinition,
     definition_file,
@@ -91,10 +92,25 @@ class StudyPlan:
     max_latency_ms: float | None = None  # two objectives: prune a trial over it before training
     cost_model_file: Path | None = None  # this machine's latency cost model (paths.RunPaths)
     store: ArtifactStore | None = None  # where each trial's checkpoint goes, for every host
+    final_budget: Budget | None = None  # the final rung's (None: refit's, REFIT_BUDGET)
 
     def __post_init__(self) -> None:
         if self.store is None and self.folder is not None:  # that of the folder's runs root
             object.__setattr__(self, "store", ArtifactStore.of(RunPaths(self.paths.folder.parent)))
+
+    def describe(self) -> str:
+        """The budget each trial trains at, in numbers (and the final rung's, if any)."""
+        if not self.definition.final_rung:
+            return self.budget.describe()
+        return (
+            f"{self.budget.describe()}; then the best {self.definition.final_rung} "
+            f"configurations again, as the final rung, at {self.final_rung_budget.describe()}"
+        )
+
+    @property
+    def final_rung_budget(self) -> Budget:
+        """The budget a final rung's trials train at (:mod:`hpo_nowcast.study.final_rung`)."""
+        return self.final_budget or BUDGETS[REFIT_BUDGET]
 
     @property
     def paths(self) -> StudyPaths:
@@ -121,6 +137,8 @@ class StudyPlan:
         del definition["keep_best"]
         if not self.definition.multi_objective:
             del definition["objectives"]  # one-objective studies hash as before objectives
+        if not self.definition.final_rung:
+            del definition["final_rung"]  # and those without a final rung as before it
         payload = {
             "data": digest.hexdigest(),
             "config": config,
@@ -128,6 +146,8 @@ class StudyPlan:
             "sampler": self.sampler,
             "budget": self.budget.fingerprint(),
         }
+        if self.definition.final_rung:
+            payload["final_budget"] = self.final_rung_budget.fingerprint()
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -186,6 +206,8 @@ def plan_study(
     if sampler == "grid" and definition.sampler != "grid":
         raise ConfigError(f"{space}: not a grid definition (sampler: {definition.sampler})")
     definition = dataclasses.replace(definition, sampler=sampler)
+    if definition.final_rung and sampler == "grid":
+        raise ConfigError(f"{space}: final_rung is for sampled studies (the grid: paper-ladder)")
     if max_latency_ms is not None and not definition.multi_objective:
         raise ConfigError(
             f"{space}: --max-latency-ms needs a study with the latency objective "

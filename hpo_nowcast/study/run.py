@@ -9,7 +9,8 @@ import optuna
 
 from hpo_nowcast.data.windows import PreparedData
 from hpo_nowcast.study.climb import climb
-from hpo_nowcast.study.grid_once import enqueue_missing_grid_points, is_done
+from hpo_nowcast.study.final_rung import run_final_rung
+from hpo_nowcast.study.grid_once import enqueue_missing_grid_points, is_done, is_search_trial
 from hpo_nowcast.study.plan import DEFAULT_TRIALS, StudyPlan, open_study
 from hpo_nowcast.study.workers import run_trials
 
@@ -25,7 +26,8 @@ def run_study(
     jobs: int = 1,
     callbacks: list[Callable[[optuna.Study, optuna.trial.FrozenTrial], None]] | None = None,
 ) -> optuna.Study:
-    """Run (or resume) a study: the grid's missing points, or ``n_trials`` sampled trials.
+    """Run (or resume) a study: the grid's missing points, or ``n_trials`` sampled trials
+    (then, where the definition has one, the final rung: :mod:`hpo_nowcast.study.final_rung`).
 
     With ``jobs`` > 1 the trials run in that many worker processes of one torch thread each,
     on the same storage. The grid's points are enqueued first; without ``n_trials`` each
@@ -50,23 +52,29 @@ def run_study(
             callbacks=callbacks,
         )
     count = trials_to_run(study, plan, n_trials)
-    if count == 0 or _rule_holds(callbacks or [], study):
+    if _rule_holds(callbacks or [], study):
         return study
     # None: until no grid point is waiting, as other processes may take some of them.
     limit = None if plan.sampler == "grid" and n_trials is None else count
     total = None if plan.sampler == "grid" else (n_trials or DEFAULT_TRIALS)
-    return run_trials(
-        study,
-        plan,
-        data,
-        count=count,
-        total=total,
-        limit=limit,
-        timeout=timeout,
-        progress=progress,
-        jobs=jobs,
-        callbacks=callbacks or [],
-    )
+    if count:
+        study = run_trials(
+            study,
+            plan,
+            data,
+            count=count,
+            total=total,
+            limit=limit,
+            timeout=timeout,
+            progress=progress,
+            jobs=jobs,
+            callbacks=callbacks or [],
+        )
+    if plan.definition.final_rung:
+        study = run_final_rung(
+            study, plan, data, total=total, progress=progress, jobs=jobs, callbacks=callbacks
+        )
+    return study
 
 
 def trials_to_run(study: optuna.Study, plan: StudyPlan, n_trials: int | None) -> int:
@@ -78,7 +86,8 @@ def trials_to_run(study: optuna.Study, plan: StudyPlan, n_trials: int | None) ->
         return waiting if n_trials is None else min(n_trials, waiting)
     # n_trials is the study's total, so running the same command again resumes it.
     target = DEFAULT_TRIALS if n_trials is None else n_trials
-    return max(0, target - sum(is_done(t) for t in study.get_trials(deepcopy=False)))
+    searched = sum(is_done(t) and is_search_trial(t) for t in study.get_trials(deepcopy=False))
+    return max(0, target - searched)
 
 
 def _rule_holds(callbacks: list, study: optuna.Study) -> bool:

@@ -13,6 +13,7 @@ from hpo_nowcast.paths import StudyPaths
 from hpo_nowcast.study.attrs import (
     BASELINES,
     EPOCHS,
+    FINAL_RUNG,
     LATENCY,
     LATENCY_MS,
     OVER_LIMIT,
@@ -37,7 +38,8 @@ from hpo_nowcast.tables import markdown_table
 def trials_table(study: optuna.Study) -> pd.DataFrame:
     """One row per trial: parameters, state, validation loss, mean NRMSE, epochs, seconds.
 
-    Skipped grid trials ran nothing and are left out; a FAIL trial that is done says why.
+    Skipped grid trials ran nothing and are left out; a FAIL trial that is done says why. A
+    final rung's trial names the search trial whose configuration it trained again.
     A ladder's table has one row per grid point instead, at the last rung it reached.
     """
     rows = []
@@ -48,8 +50,11 @@ def trials_table(study: optuna.Study) -> pd.DataFrame:
     if any(RUNG in t.user_attrs for t in trials):
         return _grid_table(trials)
     two = len(study.directions) > 1
+    final_rung = any(FINAL_RUNG in t.user_attrs for t in trials)
     for t in trials:
         row = {"trial": t.number, "state": t.state.name, **t.params, "val_loss": loss(t)}
+        if final_rung:  # the search trial whose configuration it trains at the final budget
+            row["final_rung_of"] = t.user_attrs.get(FINAL_RUNG)
         if two:  # the latency objective, and what it stands for, measured after training
             timing = t.user_attrs.get(LATENCY, {})
             row["latency_ms"] = t.user_attrs.get(LATENCY_MS)

@@ -16,7 +16,7 @@ from hpo_nowcast.data.windows import PreparedData
 from hpo_nowcast.paths import located
 from hpo_nowcast.study.artifacts import ArtifactStore
 from hpo_nowcast.study.attrs import CHECKPOINT, EPOCHS, RUNG, SKIPPED
-from hpo_nowcast.study.front import loss, pareto_front
+from hpo_nowcast.study.front import loss, pareto_front, rank
 from hpo_nowcast.study.objective import TrialDiverged, run_trial
 from hpo_nowcast.study.plan import StudyPlan, connect_study
 from hpo_nowcast.study.processes import setup_worker, start, wait
@@ -156,7 +156,7 @@ def keep_best_checkpoints(study: optuna.Study, keep: int, store: ArtifactStore) 
     objectives, of all but the trials on the Pareto front."""
     done = [t for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))]
     kept = {t.number for t in pareto_front(study)} if len(study.directions) > 1 else set()
-    done.sort(key=loss)
+    done.sort(key=rank)
     for trial in done[keep:] if not kept else [t for t in done if t.number not in kept]:
         path = trial.user_attrs.get(CHECKPOINT)
         if path:
