@@ -151,10 +151,16 @@ def _claim_path(out: Path, run: tuple) -> Path:
 
 def _in_order(runs: pd.DataFrame) -> list[tuple]:
     """Every (configuration, budget, seed) in BUDGET_SEEDS' order, every configuration at one
-    budget and seed before the next; the refit's later seeds go to the configurations in the
+    budget and seed before the next; the refit's seed 0 goes to the configurations by their
+    quick rank (what a final rung trains first), its later seeds to the configurations in the
     order of their refit seed 0 (best first), once every seed 0 is done: the best
     configurations' seed ranges are what the issue's right pick is judged by."""
     names = list(configurations())
+    quick = runs[runs["budget"] == "quick"].set_index("configuration")["validation_loss"]
+    if len(quick) == len(names):  # the refit's seed 0 by quick rank: a final rung's top first
+        first = list(quick.sort_values().index)
+    else:
+        first = names
     seed0 = runs[(runs["budget"] == "refit") & (runs["seed"] == 0)]
     if len(seed0) == len(names):
         names_later = list(seed0.sort_values("validation_loss")["configuration"])
@@ -163,7 +169,7 @@ def _in_order(runs: pd.DataFrame) -> list[tuple]:
     order = []
     for b, s in BUDGET_SEEDS:
         later = b == "refit" and s > 0
-        order += [(n, b, s) for n in (names_later if later else names)]
+        order += [(n, b, s) for n in (names_later if later else first if b == "refit" else names)]
     if len(seed0) == len(names):  # seeds 1 and 2 of one configuration before the next's
         head = [r for r in order if not (r[1] == "refit" and r[2] > 0)]
         tail = [(n, "refit", s) for n in names_later for s in (1, 2)]
