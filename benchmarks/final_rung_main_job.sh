@@ -4,9 +4,12 @@
 # the install and the study (its search, then its final rung at refit's budget), then refit's
 # 3 seeds (seed 0 is the final rung's own trial), both with two worker processes.
 #
-#   bash benchmarks/final_rung_main_job.sh CLONE_DIR COMMIT [RESULTS_DIR]
+#   bash benchmarks/final_rung_main_job.sh CLONE_DIR COMMIT [RESULTS_DIR] [SPACE]
 #
-# RESULTS_DIR (default this checkout's benchmarks/results/final-rung-main) gets times.csv (the
+# SPACE is a packaged space's name (default hybrid-rung-space) or a YAML path inside the clone
+# (benchmarks/studies/hybrid-rung-pruned-space.yaml: the same with the median pruner); the study
+# is named gru-tpe-quick-<SPACE less -space>. RESULTS_DIR (default this checkout's
+# benchmarks/results/final-rung-main) gets times.csv (the
 # two steps' seconds), trials.csv (the study's trials table) and refit.csv (the refit's
 # seeds: validation loss, epochs, seconds) and refit-test-nrmse.csv (the refit's test table;
 # test is looked at here once).
@@ -15,11 +18,13 @@ here=$(cd "$(dirname "$0")/.." && pwd)
 clone=$1
 commit=$2
 results=${3:-$here/benchmarks/results/final-rung-main}
-study=gru-tpe-quick-hybrid-rung
+space=${4:-hybrid-rung-space}
+label=$(basename "$space" .yaml)
+study=gru-tpe-quick-${label%-space}
 rm -rf "$clone" && git clone -q "$here" "$clone" && cd "$clone" && git checkout -q "$commit"
 mkdir -p "$results"
 start=$(date +%s)
-python3 -m venv .venv && .venv/bin/pip install -q -c constraints.txt -e . && .venv/bin/hpo-nowcast study --cell gru --space hybrid-rung-space --jobs 2 --no-progress
+python3 -m venv .venv && .venv/bin/pip install -q -c constraints.txt -e . && .venv/bin/hpo-nowcast study --cell gru --space "$space" --jobs 2 --no-progress
 study_seconds=$(( $(date +%s) - start ))
 .venv/bin/hpo-nowcast refit --study $study --seeds 3 --jobs 2 --no-progress
 total=$(( $(date +%s) - start ))
