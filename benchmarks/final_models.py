@@ -13,8 +13,8 @@ kill it and run it again.
     python benchmarks/final_models.py --case hakusan
 
 ``main`` is the README's walk-through, command for command, through the CLI: the main job
-(``hpo-nowcast study --cell gru``, the guarded hybrid of the ``hybrid-space`` definition, one
-process), ``refit --seeds 3 --jobs 2``, ``score`` on the fresh sea (``configs/fresh-sea.yaml``),
+(``hpo-nowcast study --cell gru``, the guarded hybrid of the ``hybrid-rung-space`` definition,
+one process), ``refit --seeds 3 --jobs 2``, ``score`` on the fresh sea (``configs/fresh-sea.yaml``),
 ``evaluate`` and the band's coverage (``benchmarks/band_coverage.py``), each step timed. With
 ``--config configs/hakusan.yaml`` the same study and refit on the HAKUSAN record
 (``final-main-hakusan*``; no fresh sea there).
@@ -69,13 +69,15 @@ def with_ratio(table: pd.DataFrame) -> pd.DataFrame:
 def walk_through(out: Path, config: str | None) -> None:
     """The README's main job and walk-through, through the CLI, each step timed."""
     from hpo_nowcast.models.checkpoint import load_checkpoint
-    from hpo_nowcast.study.plan import study_name
+    from hpo_nowcast.study.definitions import definition_file
+    from hpo_nowcast.study.plan import DEFAULT_SPACES, space_label_of, study_name
     from hpo_nowcast.study.refit_record import RefitRecord
 
     data = ["--config", config] if config else []
     label = Path(config).stem if config else ""
     case = "main" + (f"-{label}" if label else "")
-    name = study_name("gru", "tpe", "quick", space="hybrid", data=label)
+    space = space_label_of(definition_file(DEFAULT_SPACES["tpe"]))  # the default study's name
+    name = study_name("gru", "tpe", "quick", space=space, data=label)
     times = {}
 
     def step(what: str, argv: list[str]) -> None:

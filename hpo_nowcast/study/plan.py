@@ -65,9 +65,11 @@ DEFAULT_TRIALS = 24
 
 DEFAULT_SPACES = {  # packaged study definitions, by name (search.packaged_definitions)
     "grid": "paper-grid",
-    "tpe": "hybrid-space",  # the main job: the hybrid, never worse than the tuned map
-    "gp": "hybrid-space",
-    "random": "hybrid-space",
+    # the main job: the hybrid, never worse than the tuned map, searched at the quick budget,
+    # its best 3 trained again at refit's budget (the final rung)
+    "tpe": "hybrid-rung-space",
+    "gp": "hybrid-rung-space",
+    "random": "hybrid-rung-space",
     "nsga2": "wide-latency",
 }
 
