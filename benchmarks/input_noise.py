@@ -9,7 +9,7 @@ included) on fresh seas of the paper's condition (clean) and of ``noisy-sensors`
 The choice is made on fresh seas of seed 2 (``--seeds-of-sea 2``); seed 1, the sea of every
 other committed figure, is scored once at the end (``--seeds-of-sea 2 1``).
 
-    python benchmarks/input_noise.py --runs STUDY_RUNS_ROOT --study gru-tpe-quick-hybrid \\
+    python benchmarks/input_noise.py --runs STUDY_RUNS_ROOT --study gru-tpe-quick-hybrid-rung \\
         [--seeds 3] [--seeds-of-sea 2 1] [--work DIR] [--out benchmarks/results/input-noise]
 
 Writes ``models.csv`` (one row per training inputs, seed and sea), ``summary.csv`` (per
@@ -48,7 +48,7 @@ SEAS = ("paper", "noisy-sensors")
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", type=Path, required=True, help="the study's runs root")
-    parser.add_argument("--study", default="gru-tpe-quick-hybrid")
+    parser.add_argument("--study", default="gru-tpe-quick-hybrid-rung")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--seeds-of-sea", type=int, nargs="+", default=[2])
     parser.add_argument("--work", type=Path, default=Path("input-noise-models"))

@@ -1,31 +1,29 @@
 #!/usr/bin/env bash
-# Issue 41's figures: the main job's final model (README command 1 and the README's refit, on
-# a fresh clone at a fixed commit), then its safety off the training sea, measured.
+# Issue 41's figures for the main job's final model: its safety off the training sea, measured.
+# The model is the one benchmarks/readme_main_job.sh made (README command 1 and the README's
+# refit, on a fresh clone), exported from that clone; this script trains nothing.
 #
-#   bash benchmarks/onboard_main_job.sh CLONE_DIR COMMIT [RESULTS_DIR]
+#   bash benchmarks/onboard_main_job.sh CLONE_DIR [RESULTS_DIR]
 #
-# CLONE_DIR is made a fresh clone of this repository at COMMIT; RESULTS_DIR (default this
+# CLONE_DIR: the clone benchmarks/readme_main_job.sh ran in; RESULTS_DIR (default this
 # checkout's benchmarks/results/onboard) gets final-main-refit.csv (the refit's test table),
 # score-<condition>.csv and summary.csv (benchmarks/onboard_scores.py), switch-served.*
 # (benchmarks/onboard_switch.py); benchmarks/results/nowcast-latency-checks.csv gets the
 # Nowcaster step's latency with its checks against today's (benchmarks/nowcast_latency.py).
 set -euo pipefail
 here=$(cd "$(dirname "$0")/.." && pwd)
-clone=$1
-commit=$2
-results=${3:-$here/benchmarks/results/onboard}
-rm -rf "$clone" && git clone -q "$here" "$clone" && cd "$clone" && git checkout -q "$commit"
-start=$(date +%s)
-python3 -m venv .venv && .venv/bin/pip install -q -c constraints.txt -e . && .venv/bin/hpo-nowcast study --cell gru --no-progress
-echo "README command 1: $(( $(date +%s) - start )) s"
-.venv/bin/hpo-nowcast refit --study gru-tpe-quick-hybrid --seeds 3 --jobs 2 --no-progress
-echo "README command 1 and the refit: $(( $(date +%s) - start )) s"
-mkdir -p "$results"
-cp studies/runs/gru-tpe-quick-hybrid/refit/trial-4-test-nrmse.csv "$results/final-main-refit.csv"
-.venv/bin/python "$here/benchmarks/provenance.py" "$results/final-main-refit.csv" bash benchmarks/onboard_main_job.sh "$@"
-model=$clone/final.safetensors
-.venv/bin/hpo-nowcast export --study gru-tpe-quick-hybrid --format ckpt --out "$model" --overwrite
+clone=$(cd "$1" && pwd)
+results=${2:-$here/benchmarks/results/onboard}
 cd "$here"
+study=$(cd "$clone" && .venv/bin/python -c "
+from hpo_nowcast.study.definitions import definition_file
+from hpo_nowcast.study.plan import DEFAULT_SPACES, space_label_of, study_name
+print(study_name('gru', 'tpe', 'quick', space=space_label_of(definition_file(DEFAULT_SPACES['tpe']))))")
+mkdir -p "$results"
+cp "$clone"/studies/runs/$study/refit/trial-*-test-nrmse.csv "$results/final-main-refit.csv"
+.venv/bin/python benchmarks/provenance.py "$results/final-main-refit.csv" bash benchmarks/onboard_main_job.sh "$@"
+model=$clone/final.safetensors
+(cd "$clone" && .venv/bin/hpo-nowcast export --study "$study" --format ckpt --out "$model" --overwrite)
 # two processes, one per core; then one pass that reads both and writes the summary
 .venv/bin/python benchmarks/onboard_scores.py --model "$model" --out "$results" \
   --conditions paper noisy-sensors sea-state-5 short-crested &

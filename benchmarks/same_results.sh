@@ -22,7 +22,7 @@ runs="$out/runs"
 mkdir -p "$out"
 cli() { "$python" -m hpo_nowcast.cli "$@"; }
 "$python" -c 'import hpo_nowcast, sys; print("package:", hpo_nowcast.__file__, file=sys.stderr)'
-cli study --cell gru --n-trials 4 --runs "$runs" --no-progress
+cli study --cell gru --space hybrid-space --n-trials 4 --runs "$runs" --no-progress  # no final rung: cheap, and the same study in older checkouts
 cli refit --study gru-tpe-quick-hybrid --budget quick --seeds 2 --runs "$runs" --no-progress
 cli export --study gru-tpe-quick-hybrid --format ckpt --out "$out/model.safetensors" --overwrite --runs "$runs"
 "$python" "$(dirname "$0")/provenance.py" "$out/digest.txt" bash "$0" "$@"

@@ -32,7 +32,7 @@ config() {  # NAME SEED CONDITION...: a run config of those conditions' embedded
   echo "$RUNS/configs/$name.yaml"
 }
 main_job() {  # [CONFIG]: the main job's study and its final model (refit, 3 seeds)
-  local study=gru-tpe-quick-hybrid${1:+-$(basename "$1" .yaml)}
+  local study=gru-tpe-quick-hybrid-rung${1:+-$(basename "$1" .yaml)}
   cli study --cell gru ${1:+--config "$1"} --no-progress > /dev/null
   cli refit --study "$study" --seeds 3 --jobs 2 --no-progress > /dev/null
   echo "$study"
@@ -78,7 +78,7 @@ for condition in short-crested noisy-sensors; do
     own=$(main_job "$(config "$condition" 5415 "$condition")")
     score "$own" "$RUNS/configs/fresh-$condition.yaml" "own-$condition"
   fi
-  score_seeds "gru-tpe-quick-hybrid-$condition" "$RUNS/configs/fresh-$condition.yaml" "own-$condition"
+  score_seeds "gru-tpe-quick-hybrid-rung-$condition" "$RUNS/configs/fresh-$condition.yaml" "own-$condition"
 done
 # 2. one mixed training set
 if [[ ! -f "$OUT/mixed-on-bow-quartering.csv" || ! -f "$OUT/mixed-on-paper.csv" ]]; then
@@ -86,6 +86,6 @@ if [[ ! -f "$OUT/mixed-on-bow-quartering.csv" || ! -f "$OUT/mixed-on-paper.csv" 
   score "$mixed" "$RUNS/configs/fresh-bow-quartering.yaml" "mixed-on-bow-quartering"
   score "$mixed" "$RUNS/configs/fresh-paper.yaml" "mixed-on-paper"
 fi
-score_seeds gru-tpe-quick-hybrid-mixed-seas "$RUNS/configs/fresh-bow-quartering.yaml" \
+score_seeds gru-tpe-quick-hybrid-rung-mixed-seas "$RUNS/configs/fresh-bow-quartering.yaml" \
   mixed-on-bow-quartering
 "$PY" "$HERE/benchmarks/sea_conditions_report.py" "$OUT"

@@ -13,6 +13,7 @@ import argparse
 import dataclasses
 import os
 import sys
+import textwrap
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -34,6 +35,22 @@ PRECEDENCE = (
     "names its records relative to the working directory: run a study's later commands, on "
     "any host, from a folder that holds them at the same relative path."
 )
+
+
+class _WholeNames(argparse.HelpFormatter):
+    """Help wrapped at spaces only, so names such as ``hybrid-rung-space`` stay whole."""
+
+    def _split_lines(self, text: str, width: int) -> list[str]:
+        return textwrap.wrap(" ".join(text.split()), width, break_on_hyphens=False)
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        return textwrap.fill(
+            " ".join(text.split()),
+            width,
+            initial_indent=indent,
+            subsequent_indent=indent,
+            break_on_hyphens=False,
+        )
 
 
 def run_paths(args: argparse.Namespace, environment=os.environ) -> RunPaths:
@@ -212,6 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.config = ("--config", "YAML run config (default: embedded data, the paper's best model)")
     p.refit_budgets = tuple(b for b, budget in BUDGETS.items() if budget.ladder is None)
     parser = argparse.ArgumentParser(
+        formatter_class=_WholeNames,
         prog="hpo-nowcast",
         description="Hyperparameter studies for recurrent seq2seq ship-motion nowcasting.",
         epilog=PRECEDENCE,
@@ -220,7 +238,9 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
 
     def command(name: str, text: str, *parents, epilog: str = PRECEDENCE):
-        return commands.add_parser(name, help=text, parents=list(parents), epilog=epilog)
+        return commands.add_parser(
+            name, help=text, parents=list(parents), epilog=epilog, formatter_class=_WholeNames
+        )
 
     from hpo_nowcast.data.conditions import packaged_conditions
 
@@ -294,9 +314,10 @@ def _training_commands(command, p: SimpleNamespace) -> None:
         p.config,
         (
             "--space",
-            "a packaged study definition by name (hybrid-space, paper-grid, hybrid-grid, "
-            "paper-space, wide-space, wide-latency: two objectives) or a YAML file "
-            "(default: paper-grid for the grid, nsga2: wide-latency, else hybrid-space)",
+            "a packaged study definition by name (hybrid-rung-space: with a final rung, "
+            "hybrid-space, paper-grid, hybrid-grid, paper-space, wide-space, wide-latency: two "
+            "objectives) or a YAML file (default: paper-grid for the grid, nsga2: "
+            "wide-latency, else hybrid-rung-space)",
         ),
         (
             "--budget",

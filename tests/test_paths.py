@@ -69,6 +69,7 @@ def test_study_definitions_ship_in_the_package_and_load_by_name_or_path(tmp_path
     packaged = packaged_definitions()
     assert set(packaged) == {
         "hybrid-grid",
+        "hybrid-rung-space",
         "hybrid-space",
         "paper-grid",
         "paper-space",
