@@ -120,9 +120,14 @@ def cmd_study(args: argparse.Namespace) -> int:
             + ("n/a" if held is None else f"{held:.5f}")
         )
     if summary.best is not None:
+        how = (
+            "more seeds of the final rung's best, its own model as seed 0"
+            if plan.definition.final_rung
+            else "the best trial trained at the full budget"
+        )
         print(
-            f"next: hpo-nowcast refit --study {plan.name} --seeds 3 (the best trial trained "
-            f"at the full budget: the study's final model), then evaluate and export"
+            f"next: hpo-nowcast refit --study {plan.name} --seeds 3 ({how}: the study's "
+            "final model), then evaluate and export"
         )
     d = "" if store.location.startswith("s3://") else f"--artifact-dir {store.location} "
     print(f"optuna-dashboard {storage} {d}(or: hpo-nowcast dashboard --study {plan.name})")

@@ -61,6 +61,22 @@ def test_a_default_study_name_tells_a_space_that_is_not_the_papers(
     assert grid.folder == tmp_path / "studies" / "runs" / "gru-grid-quick"
 
 
+def test_the_default_sampled_study_ends_with_a_final_rung_under_its_own_name(
+    tmp_path, monkeypatch, tiny_config, data
+):
+    """The main job (issue 43): the hybrid's search, then its 3 best at refit's budget; a study
+    of the search alone, the default before, keeps its name and so resumes as it was."""
+    monkeypatch.chdir(tmp_path)
+    for sampler in ("tpe", "gp", "random"):
+        plan = plan_study(tiny_config, "gru", sampler, "quick")
+        assert plan.name == f"gru-{sampler}-quick-hybrid-rung"
+        assert plan.definition.final_rung == 3 and plan.definition.pruner == "median"
+    before = plan_study(tiny_config, "gru", "tpe", "quick", space="hybrid-space")
+    assert before.name == "gru-tpe-quick-hybrid" and before.definition.final_rung == 0
+    after = plan_study(tiny_config, "gru", "tpe", "quick")
+    assert before.fingerprint(data) != after.fingerprint(data)
+
+
 @pytest.mark.slow
 def test_grid_runs_each_point_once_and_resumes_without_duplicates(tmp_path, tiny_config, data):
     definition = study_definition_from_dict(
