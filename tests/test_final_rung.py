@@ -10,6 +10,7 @@ from hpo_nowcast.config import load_config
 from hpo_nowcast.data.windows import prepare_data
 from hpo_nowcast.errors import ConfigError
 from hpo_nowcast.models.checkpoint import load_checkpoint
+from hpo_nowcast.study import objective as objective_module
 from hpo_nowcast.study import refit as refit_module
 from hpo_nowcast.study.attrs import FINAL_RUNG
 from hpo_nowcast.study.definitions import Budget, study_definition_from_dict
@@ -47,11 +48,20 @@ def test_the_best_configurations_train_again_and_refit_takes_the_best_as_seed_0(
     monkeypatch.chdir(tmp_path)
     write_runs(tmp_path / "records")
     config = load_config(write_records_config(tmp_path / "run.yaml", folder="records"))
-    data = prepare_data(config.data)
     plan = dataclasses.replace(
         plan_for(tmp_path, config, "random", definition(), name="rung"), final_budget=FINAL
     )
+    data = prepare_data(plan.budget.apply(plan.config).data)  # the search's windows
+    windows = []  # each trial's config's data section, and that of the windows it trains on
+    real_objective_train = objective_module.train
+    monkeypatch.setattr(
+        objective_module,
+        "train",
+        lambda c, d, **k: windows.append((c.data, d.config)) or real_objective_train(c, d, **k),
+    )
     study = run_study(plan, data, n_trials=4, timeout=None, progress=False)
+    assert len(windows) == 6 and all(named == used for named, used in windows)
+    assert sum(named.train_stride == 2 for named, _ in windows) == 2  # the rung's: refit's
     search = [t for t in study.trials if FINAL_RUNG not in t.user_attrs]
     final = [t for t in study.trials if FINAL_RUNG in t.user_attrs]
     assert len(search) == 4 and len(final) == 2

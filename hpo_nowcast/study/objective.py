@@ -15,7 +15,7 @@ import numpy as np
 import optuna
 
 from hpo_nowcast.config import RunConfig
-from hpo_nowcast.data.windows import PreparedData
+from hpo_nowcast.data.windows import PreparedData, prepare_data
 from hpo_nowcast.metrics import nrmse
 from hpo_nowcast.models.checkpoint import save_checkpoint
 from hpo_nowcast.models.model import parameter_count
@@ -108,6 +108,8 @@ def objective(
     config = (plan.final_rung_budget if finalist else plan.budget).apply(
         apply_params(plan.config, params)
     )
+    if finalist:  # the final budget's windows (every 2nd, not the search's every 8th), as
+        data = _final_rung_data(config, data)  # refit prepares them: its seed is this model
     latency_ms = _latency_before_training(trial, plan, data, config=config)
     rung = trial.user_attrs.get(RUNG)
     paused, final, before, saving = None, True, (0.0, 0.0), None
@@ -219,6 +221,22 @@ def _latency_before_training(
         trial.set_user_attr(OVER_LIMIT, why)
         raise optuna.TrialPruned(why)
     return latency_ms
+
+
+_FINAL_RUNG_DATA: dict[str, PreparedData] = {}  # this process's, by data config: one
+
+
+def _final_rung_data(config: RunConfig, search: PreparedData) -> PreparedData:
+    """The windows a final-rung trial trains on: its budget's, prepared as ``refit`` prepares
+    them (:func:`hpo_nowcast.study.refit._data`), so that its model is the very one ``refit``
+    would train with the study's seed; the search's own where the budgets' windows agree."""
+    if config.data == search.config:
+        return search
+    key = repr(config.data)
+    if key not in _FINAL_RUNG_DATA:
+        _FINAL_RUNG_DATA.clear()
+        _FINAL_RUNG_DATA[key] = prepare_data(config.data)
+    return _FINAL_RUNG_DATA[key]
 
 
 def _final_rung_start(
