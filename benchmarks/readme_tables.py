@@ -50,7 +50,7 @@ BLOCK = re.compile(r"(<!-- table: (?P<path>\S+) -->\n)(?P<body>.*?)(<!-- end tab
 _NUMBER = r"[-+]?(?:\d{1,3}(?:,\d{3})+|\d+)(?:\.\d+)?(?:[eE][-+]?\d+)?"
 #: A prose number, an optional unit, and the comment that names its file and cell.
 FIGURE = re.compile(
-    rf"(?P<number>{_NUMBER})(?: ?(?:%|s|ms|h|times|CPU s))?<!-- figure: (?P<spec>[^>]*?) -->"
+    rf"(?P<number>{_NUMBER})(?: ?(?:%|s|ms|h|times|CPU s))?<!-- figure: (?P<spec>[^\n]*?) -->"
 )
 _AGGREGATES = {"min": min, "max": max, "mean": statistics.fmean, "count": len}
 
