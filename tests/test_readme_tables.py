@@ -88,6 +88,6 @@ def test_a_prose_figure_is_its_files_cell_as_rounded_in_the_prose(tmp_path):
     assert "2 rows match" in errors("1<!-- figure: t.csv col=ratio -->")[0]
     assert "no column" in errors("1<!-- figure: t.csv row=wave col=gain -->")[0]
     assert "no such file" in errors("1<!-- figure: u.csv row=wave col=ratio -->")[0]
-    (tmp_path / "c.csv").write_text('budgets,spearman\nquick -> mid,0.627\n')
+    (tmp_path / "c.csv").write_text("budgets,spearman\nquick -> mid,0.627\n")
     assert errors('0.63<!-- figure: c.csv budgets="quick -> mid" col=spearman -->') == []
     assert errors('0.73<!-- figure: c.csv budgets="quick -> mid" col=spearman -->') != []
