@@ -69,15 +69,13 @@ def with_ratio(table: pd.DataFrame) -> pd.DataFrame:
 def walk_through(out: Path, config: str | None) -> None:
     """The README's main job and walk-through, through the CLI, each step timed."""
     from hpo_nowcast.models.checkpoint import load_checkpoint
-    from hpo_nowcast.study.definitions import definition_file
-    from hpo_nowcast.study.plan import DEFAULT_SPACES, space_label_of, study_name
+    from hpo_nowcast.study.plan import default_study_name
     from hpo_nowcast.study.refit_record import RefitRecord
 
     data = ["--config", config] if config else []
     label = Path(config).stem if config else ""
     case = "main" + (f"-{label}" if label else "")
-    space = space_label_of(definition_file(DEFAULT_SPACES["tpe"]))  # the default study's name
-    name = study_name("gru", "tpe", "quick", space=space, data=label)
+    name = default_study_name("gru", "tpe", data=label)
     times = {}
 
     def step(what: str, argv: list[str]) -> None:

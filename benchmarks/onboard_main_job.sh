@@ -16,9 +16,8 @@ clone=$(cd "$1" && pwd)
 results=${2:-$here/benchmarks/results/onboard}
 cd "$here"
 study=$(cd "$clone" && .venv/bin/python -c "
-from hpo_nowcast.study.definitions import definition_file
-from hpo_nowcast.study.plan import DEFAULT_SPACES, space_label_of, study_name
-print(study_name('gru', 'tpe', 'quick', space=space_label_of(definition_file(DEFAULT_SPACES['tpe']))))")
+from hpo_nowcast.study.plan import default_study_name
+print(default_study_name('gru', 'tpe'))")
 mkdir -p "$results"
 cp "$clone"/studies/runs/$study/refit/trial-*-test-nrmse.csv "$results/final-main-refit.csv"
 .venv/bin/python benchmarks/provenance.py "$results/final-main-refit.csv" bash benchmarks/onboard_main_job.sh "$@"

@@ -13,7 +13,7 @@ from hpo_nowcast.errors import ConfigError
 from hpo_nowcast.study import objective as objective_module
 from hpo_nowcast.study import storage as storage_module
 from hpo_nowcast.study.definitions import BUDGETS, load_study_definition, study_definition_from_dict
-from hpo_nowcast.study.plan import StudyPlan, plan_study
+from hpo_nowcast.study.plan import StudyPlan, default_study_name, plan_study
 from hpo_nowcast.study.run import run_study
 from hpo_nowcast.study.storage import default_storage_url
 
@@ -69,7 +69,7 @@ def test_the_default_sampled_study_ends_with_a_final_rung_under_its_own_name(
     monkeypatch.chdir(tmp_path)
     for sampler in ("tpe", "gp", "random"):
         plan = plan_study(tiny_config, "gru", sampler, "quick")
-        assert plan.name == f"gru-{sampler}-quick-hybrid-rung"
+        assert plan.name == f"gru-{sampler}-quick-hybrid-rung" == default_study_name("gru", sampler)
         assert plan.definition.final_rung == 3 and plan.definition.pruner == "median"
     before = plan_study(tiny_config, "gru", "tpe", "quick", space="hybrid-space")
     assert before.name == "gru-tpe-quick-hybrid" and before.definition.final_rung == 0

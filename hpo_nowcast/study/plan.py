@@ -166,6 +166,13 @@ def study_name(
     )
 
 
+def default_study_name(cell: str, sampler: str, budget: str = "quick", data: str = "") -> str:
+    """The name ``hpo-nowcast study --cell CELL --sampler SAMPLER`` gives its study (the
+    sampler's default space): what a script that follows the README refers to."""
+    space = space_label_of(definition_file(DEFAULT_SPACES[sampler]))
+    return study_name(cell, sampler, budget, space=space, data=data)
+
+
 def space_label_of(space: Path) -> str:
     """How a default study name tells a space that is not the paper's: ``wide-space.yaml``
     gives ``wide``; the paper's own definitions give nothing."""
