@@ -24,7 +24,7 @@ the fidelity runs (``benchmarks/results/fidelity/``), 24 points at their refit C
 ``run`` takes every N-th (method, seed) from the P-th, default's seeds first (two processes,
 ``--part 0/2`` and ``--part 1/2``, use both cores); ``random-full`` waits for every seed of
 ``default``. Everything resumes: the studies and refits from their storage under
-``DIR/runs``, each finished run from ``DIR/results/<method>-seed<S>.json``. ``report`` writes
+``DIR/studies``, each finished run from ``DIR/results/<method>-seed<S>.json``. ``report`` writes
 ``DIR/methods.csv`` (per method: seeds, CPU seconds, the handed-over model's test NRMSE
 against the tuned map and the refit's 3-seed mean of it, as median and range; the chosen
 configuration's 3-seed validation loss) and ``DIR/rank-tests.csv`` (each method against
@@ -55,6 +55,7 @@ REFIT_SEEDS = 3
 QUICK_TRIALS = 24  # the main job's
 MAX_FULL_TRIALS = 60  # a cap far past what B allows at refit's budget
 OUT = ROOT / "benchmarks" / "results" / "final-model-equal-cpu"
+RUNS_FOLDER = "studies"  # the runs root of its studies, under --out
 
 
 def plan_of(method: str, seed: int, out: Path, config_file: Path | None = None):
@@ -67,7 +68,7 @@ def plan_of(method: str, seed: int, out: Path, config_file: Path | None = None):
 
     config = load_config(config_file) if config_file else RunConfig()
     config = config.replace("training", threads=1)
-    paths = RunPaths((out / "runs").absolute())
+    paths = RunPaths.resolve(out.absolute() / RUNS_FOLDER)
     name = f"gru-{method}-seed{seed}"
     if method in ("default", "quick-tpe"):
         space = None if method == "default" else "hybrid-space"  # the default before the rung
@@ -136,7 +137,7 @@ def run_one(method: str, seed: int, out: Path, seeds: list[int], config: Path | 
     from hpo_nowcast.study.run import run_study
 
     plan = plan_of(method, seed, out, config)
-    paths = RunPaths((out / "runs").absolute())
+    paths = RunPaths.resolve(out.absolute() / RUNS_FOLDER)
     data = prepare_data(plan.config.data)
     budget = None
     if method == "random-full":
