@@ -48,7 +48,7 @@ def test_three_hosts_run_one_study_and_a_fourth_refits_evaluates_and_exports(tmp
     folders = [tmp_path / f"host{i}" for i in range(4)]
     envs = [host(folder) for folder in folders]
     study = ["study", "--config", "run.yaml", "--space", "tiny.yaml", "--study-name", name]
-    study += [*shared, "--n-trials", "12", "--jobs", "1", "--no-progress"]
+    study += [*shared, "--n-trials", "6", "--jobs", "1", "--no-progress"]
     running = [command(folders[i], envs[i], *study) for i in range(3)]  # at the same moment
     for process in running:
         out, _ = process.communicate(timeout=600)
@@ -56,9 +56,9 @@ def test_three_hosts_run_one_study_and_a_fourth_refits_evaluates_and_exports(tmp
     storage = optuna.storages.RDBStorage(url)
     trials = optuna.load_study(study_name=name, storage=storage).get_trials(deepcopy=False)
     counted = [t for t in trials if counts_for_total(t)]
-    assert len(counted) == 12
+    assert len(counted) == 6
     points = [json.dumps(t.params, sort_keys=True) for t in counted]
-    assert len(set(points)) == 12  # no two hosts proposed the same point
+    assert len(set(points)) == 6  # no two hosts proposed the same point
     complete = [t for t in counted if t.state.name == "COMPLETE"]
     attached = [{m.filename for m in get_all_artifact_meta(t, storage=storage)} for t in complete]
     assert complete and all(

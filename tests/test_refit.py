@@ -248,11 +248,12 @@ if __name__ == "__main__":
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("signalled", ["parent", "process group"])
-def test_kill_pid_stops_a_refit_and_its_worker_processes(tmp_path, signalled):
-    """`kill PID` to a refit training its seeds in worker processes, or a scheduler's SIGTERM
-    to its whole process group, ends them too, at once, instead of waiting for their
-    trainings; no worker takes the next seed (a seed cut off is trained again next time)."""
+def test_a_sigterm_to_the_process_group_stops_a_refit_and_its_worker_processes(tmp_path):
+    """A scheduler's SIGTERM to the whole process group of a refit training its seeds in
+    worker processes ends them at once, instead of waiting for their trainings; no worker
+    takes the next seed (a seed cut off is trained again next time). (`kill PID` to the
+    parent alone: the same pool, study.processes, whose test of it is the study's,
+    tests/test_study.py.)"""
     import os
     import signal
     import subprocess
@@ -272,10 +273,7 @@ def test_kill_pid_stops_a_refit_and_its_worker_processes(tmp_path, signalled):
         workers = [int(p.name) for p in folder.iterdir()]
         assert len(workers) == 2, "the workers never started their trainings"
         time.sleep(2)  # into their epochs, Lightning's SIGTERM handler set
-        if signalled == "parent":
-            parent.send_signal(signal.SIGTERM)
-        else:
-            os.killpg(parent.pid, signal.SIGTERM)
+        os.killpg(parent.pid, signal.SIGTERM)
         assert parent.wait(timeout=60) == 130
     finally:
         if parent.poll() is None:

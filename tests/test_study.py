@@ -567,11 +567,11 @@ if __name__ == "__main__":
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("signalled", ["parent", "process group"])
-def test_kill_pid_stops_a_study_and_its_workers_their_trials_interrupted(tmp_path, signalled):
+def test_kill_pid_stops_a_study_and_its_workers_their_trials_interrupted(tmp_path):
     """`kill PID` reaches the parent only: its workers, training on, are interrupted in
-    turn, so the parent neither waits for their trials to end nor leaves them running. A
-    scheduler's SIGTERM to the whole process group does the same."""
+    turn, so the parent neither waits for their trials to end nor leaves them running. (A
+    scheduler's SIGTERM to the whole process group: the same pool, study.processes, whose
+    test of it is refit's, tests/test_refit.py.)"""
     import os
     import signal
     import subprocess
@@ -595,10 +595,7 @@ def test_kill_pid_stops_a_study_and_its_workers_their_trials_interrupted(tmp_pat
         else:
             pytest.fail("the workers never started their trials")
         time.sleep(3)  # into their trainings (Lightning's)
-        if signalled == "parent":
-            parent.send_signal(signal.SIGTERM)
-        else:
-            os.killpg(parent.pid, signal.SIGTERM)
+        parent.send_signal(signal.SIGTERM)
         assert parent.wait(timeout=60) == 130
     finally:
         if parent.poll() is None:

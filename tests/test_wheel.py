@@ -122,15 +122,18 @@ def test_the_wheel_runs_study_evaluate_and_export_from_an_empty_folder(tmp_path)
     assert Path(where.strip()).is_relative_to(venv), where  # the wheel's, not the checkout's
     before = {"venv": files(venv), "inputs": files(inputs)}
     started = time.time()
+    # hybrid-space, loaded from the wheel by name: the default's search without its final
+    # rung, whose training at refit's budget (tests/test_final_rung.py) is no wheel's matter
     study = ["study", "--cell", "gru", "--n-trials", "1", "--config", str(config)]
-    assert "study gru-tpe-quick-hybrid-rung-tiny: tpe over" in run(
+    study += ["--space", "hybrid-space"]
+    assert "study gru-tpe-quick-hybrid-tiny: tpe over" in run(
         "hpo-nowcast", *study, "--no-progress"
     )
     run(
         "hpo-nowcast",
         "evaluate",
         "--study",
-        "gru-tpe-quick-hybrid-rung-tiny",
+        "gru-tpe-quick-hybrid-tiny",
         "--samples",
         "5",
         "--no-progress",
@@ -139,7 +142,7 @@ def test_the_wheel_runs_study_evaluate_and_export_from_an_empty_folder(tmp_path)
         "hpo-nowcast",
         "export",
         "--study",
-        "gru-tpe-quick-hybrid-rung-tiny",
+        "gru-tpe-quick-hybrid-tiny",
         "--out",
         "gru.safetensors",
     )
@@ -148,15 +151,13 @@ def test_the_wheel_runs_study_evaluate_and_export_from_an_empty_folder(tmp_path)
     runs = work / "studies" / "runs"
     assert sorted(p.name for p in work.iterdir()) == ["gru.safetensors", "studies"]
     assert (runs / "studies.db").is_file() and list((runs / "artifacts").iterdir())
-    report = runs / "gru-tpe-quick-hybrid-rung-tiny" / "report"
+    report = runs / "gru-tpe-quick-hybrid-tiny" / "report"
     assert (report / "report.md").is_file()
-    # the default study's one search trial (0), then its final rung (1): the best trial
-    checkpoints = runs / "gru-tpe-quick-hybrid-rung-tiny" / "checkpoints"
+    checkpoints = runs / "gru-tpe-quick-hybrid-tiny" / "checkpoints"
     assert sorted(p.name for p in checkpoints.glob("trial-*.safetensors")) == [
-        "trial-0.safetensors",
-        "trial-1.safetensors",
+        "trial-0.safetensors"
     ]
-    trial = checkpoints / "trial-1.safetensors"
+    trial = checkpoints / "trial-0.safetensors"
     calibrated = load_checkpoint(work / "gru.safetensors")
     assert calibrated.calibration  # of the trial's model, by its path in the runs root:
     assert calibrated.extra["source"] == str(trial.relative_to(runs))
@@ -169,7 +170,7 @@ def test_the_wheel_runs_study_evaluate_and_export_from_an_empty_folder(tmp_path)
     allowed = (*LIBRARY_CACHES, DATA_CACHE)
     homeless = [p for p in files(home) if not any(Path(p).is_relative_to(a) for a in allowed)]
     assert homeless == [] and files(temporary) == {}
-    checkout = ROOT / "studies" / "runs" / "gru-tpe-quick-hybrid-rung-tiny"
+    checkout = ROOT / "studies" / "runs" / "gru-tpe-quick-hybrid-tiny"
     assert not checkout.exists() or all(
         p.stat().st_mtime < started for p in checkout.rglob("*") if p.is_file()
     )
