@@ -28,7 +28,11 @@ resamples), ``configurations.csv`` (per configuration: its parameters, each budg
 rank, the refit seeds' mean and range), ``disagreement.csv`` (per pair of budgets, Spearman of each
 hyperparameter with the rank change: which one the budgets disagree on) and
 ``quick-vs-refit.png`` (rank at the quick budget against rank at the refit budget, the seed
-range as bars).
+range as bars), ``final-rung.csv`` (what a final rung of K would have picked) and
+``right-pick.csv``: the main job's chosen configuration's validation losses at refit's budget
+(``--main-job``, a refit runs file such as ``final-main-refit-runs.csv``: its 3 seeds) against
+the seed range of the best configuration here (the lowest 3-seed mean of those with 3 seeds):
+the issue's "right pick" is that mean inside that range.
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ from provenance import write_versions  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "benchmarks" / "results" / "fidelity"
+MAIN_JOB = ROOT / "benchmarks" / "results" / "final-main-refit-runs.csv"
 SOBOL_SEED, SOBOL_POINTS = 43, 16
 #: The configurations earlier runs picked (benchmarks/results/compare-gru-quick-equal-cpu,
 #: final-main.csv); the grid point has no learning rate of its own: the default 1e-3.
@@ -223,8 +228,9 @@ def _bootstrap(x: np.ndarray, y: np.ndarray, statistic, draws: int = 2000) -> tu
     return tuple(np.nanquantile(values, [0.025, 0.975]))
 
 
-def report(out: Path) -> None:
-    """Correlations between budgets, the per-configuration table, the disagreement, figure."""
+def report(out: Path, main_job: Path = MAIN_JOB) -> None:
+    """Correlations between budgets, the per-configuration table, the disagreement, figure,
+    what a final rung would pick, and whether the main job's pick is the right one."""
     from scipy.stats import kendalltau, spearmanr
 
     runs = done_runs(out)
@@ -273,6 +279,10 @@ def report(out: Path) -> None:
     pd.DataFrame(disagreement).to_csv(out / "disagreement.csv", index=False, float_format="%.3g")
     rung = final_rung_table(table, runs)
     rung.to_csv(out / "final-rung.csv", index=False, float_format="%.6g")
+    if main_job.is_file():
+        pick = right_pick(table, pd.read_csv(main_job)["val_loss"])
+        pick.to_csv(out / "right-pick.csv", index=False, float_format="%.6g")
+        print(pick.to_string())
     both = table.dropna(subset=["quick", "refit mean"])
     if len(both) >= 4:
         _figure(both, out / "quick-vs-refit.png")
@@ -325,6 +335,33 @@ def final_rung_table(table: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def right_pick(table: pd.DataFrame, chosen: pd.Series) -> pd.DataFrame:
+    """One row: the main job's pick's seed mean and range (``chosen``: its seeds' validation
+    losses at refit's budget) against the best configuration's range, among those with 3
+    refit seeds (none yet: no row)."""
+    full = table[table["refit seeds"] == 3]
+    if full.empty:
+        return pd.DataFrame()
+    best = full["refit mean"].idxmin()
+    low, high = full.loc[best, "refit min"], full.loc[best, "refit max"]
+    return pd.DataFrame(
+        [
+            {
+                "main job seeds": len(chosen),
+                "main job mean": chosen.mean(),
+                "main job min": chosen.min(),
+                "main job max": chosen.max(),
+                "best": best,
+                "best mean": full.loc[best, "refit mean"],
+                "best's range low": low,
+                "best's range high": high,
+                "configurations with 3 seeds": len(full),
+                "right pick": bool(low <= chosen.mean() <= high),
+            }
+        ]
+    )
+
+
 def _figure(both: pd.DataFrame, path: Path) -> None:
     import matplotlib
 
@@ -362,12 +399,15 @@ def main() -> None:
     parser.add_argument("what", choices=("run", "report"))
     parser.add_argument("--part", default="0/1", help="i/n: this process's share of the runs")
     parser.add_argument("--out", type=Path, default=OUT)
+    parser.add_argument(
+        "--main-job", type=Path, default=MAIN_JOB, help="report: the main job's refit runs"
+    )
     args = parser.parse_args()
     if args.what == "run":
         part, parts = map(int, args.part.split("/"))
         run(args.out, part, parts)
     else:
-        report(args.out)
+        report(args.out, args.main_job)
 
 
 if __name__ == "__main__":
