@@ -158,7 +158,7 @@ def _in_order(runs: pd.DataFrame) -> list[tuple]:
     """Every (configuration, budget, seed) in BUDGET_SEEDS' order, every configuration at one
     budget and seed before the next; the refit's seed 0 goes to the configurations by their
     quick rank (what a final rung trains first), its later seeds to the configurations in the
-    order of their refit seed 0 (best first), once every seed 0 is done: the best
+    order of their refit seed 0 (best first; those without one yet last): the best
     configurations' seed ranges are what the issue's right pick is judged by."""
     names = list(configurations())
     quick = runs[runs["budget"] == "quick"].set_index("configuration")["validation_loss"]
@@ -167,15 +167,15 @@ def _in_order(runs: pd.DataFrame) -> list[tuple]:
     else:
         first = names
     seed0 = runs[(runs["budget"] == "refit") & (runs["seed"] == 0)]
-    if len(seed0) == len(names):
-        names_later = list(seed0.sort_values("validation_loss")["configuration"])
-    else:
-        names_later = names
+    # best seed 0 first; those whose seed 0 is still running last (a slow low learning rate
+    # would otherwise hold a process before the best configurations' seeds)
+    done0 = list(seed0.sort_values("validation_loss")["configuration"])
+    names_later = done0 + [n for n in names if n not in done0]
     order = []
     for b, s in BUDGET_SEEDS:
         later = b == "refit" and s > 0
         order += [(n, b, s) for n in (names_later if later else first if b == "refit" else names)]
-    if len(seed0) == len(names):  # seeds 1 and 2 of one configuration before the next's
+    if done0:  # seeds 1 and 2 of one configuration before the next's
         head = [r for r in order if not (r[1] == "refit" and r[2] > 0)]
         tail = [(n, "refit", s) for n in names_later for s in (1, 2)]
         order = head + tail
@@ -279,8 +279,8 @@ def report(out: Path, main_job: Path = MAIN_JOB) -> None:
     pd.DataFrame(disagreement).to_csv(out / "disagreement.csv", index=False, float_format="%.3g")
     rung = final_rung_table(table, runs)
     rung.to_csv(out / "final-rung.csv", index=False, float_format="%.6g")
-    if main_job.is_file():
-        pick = right_pick(table, pd.read_csv(main_job)["val_loss"])
+    pick = right_pick(table, pd.read_csv(main_job)["val_loss"]) if main_job.is_file() else None
+    if pick is not None and not pick.empty:
         pick.to_csv(out / "right-pick.csv", index=False, float_format="%.6g")
         print(pick.to_string())
     both = table.dropna(subset=["quick", "refit mean"])
