@@ -383,12 +383,12 @@ def _figure(both: pd.DataFrame, path: Path) -> None:
         capsize=3,
     )
     for name, x, y in zip(both.index, quick, order, strict=True):
-        if not name.startswith("sobol"):
+        if not name.startswith("sobol") or y <= 3:  # the earlier picks and the refit's best
             axes.annotate(name, (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
     top = len(both) + 1
     axes.plot([0, top], [0, top], color="grey", lw=0.5)
     axes.set_xlabel("rank at the quick budget (seed 0)")
-    axes.set_ylabel("rank at the refit budget (3-seed mean; bars: seed range)")
+    axes.set_ylabel("rank at the refit budget (seed mean; bars: range over 2-3 seeds)")
     axes.set_title("Does the quick budget rank as the final model's does?", fontsize=9)
     figure.tight_layout()
     figure.savefig(path, dpi=110)
