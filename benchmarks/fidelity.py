@@ -291,6 +291,16 @@ def report(out: Path, main_job: Path = MAIN_JOB) -> None:
     print(pd.DataFrame(rows).to_string())
 
 
+def best_configuration(table: pd.DataFrame) -> tuple[str, float, float] | None:
+    """The lowest 3-seed refit mean among the configurations with 3 refit seeds, and its seed
+    range (min, max): what the issue's right pick is judged against; None before any."""
+    full = table[table["refit seeds"] == 3]
+    if full.empty:
+        return None
+    best = full["refit mean"].idxmin()
+    return best, full.loc[best, "refit min"], full.loc[best, "refit max"]
+
+
 def final_rung_table(table: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
     """What a final rung of K would have handed over, had the search trained these
     configurations: the K best at the search budget trained again at the refit's (with the
@@ -301,11 +311,9 @@ def final_rung_table(table: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
     refit = runs[runs["budget"] == "refit"]
     loss = refit.pivot(index="configuration", columns="seed", values="validation_loss")
     cpu = refit.pivot(index="configuration", columns="seed", values="cpu_seconds")
-    full = table[table["refit seeds"] == 3]
-    if full.empty:
+    if (best := best_configuration(table)) is None:
         return pd.DataFrame()
-    best = full["refit mean"].idxmin()
-    low, high = full.loc[best, "refit min"], full.loc[best, "refit max"]
+    best, low, high = best
     rows = []
     for search in ("quick", "mid"):
         ranked = table[search].dropna().sort_values().index
@@ -339,11 +347,9 @@ def right_pick(table: pd.DataFrame, chosen: pd.Series) -> pd.DataFrame:
     """One row: the main job's pick's seed mean and range (``chosen``: its seeds' validation
     losses at refit's budget) against the best configuration's range, among those with 3
     refit seeds (none yet: no row)."""
-    full = table[table["refit seeds"] == 3]
-    if full.empty:
+    if (best := best_configuration(table)) is None:
         return pd.DataFrame()
-    best = full["refit mean"].idxmin()
-    low, high = full.loc[best, "refit min"], full.loc[best, "refit max"]
+    best, low, high = best
     return pd.DataFrame(
         [
             {
@@ -352,10 +358,10 @@ def right_pick(table: pd.DataFrame, chosen: pd.Series) -> pd.DataFrame:
                 "main job min": chosen.min(),
                 "main job max": chosen.max(),
                 "best": best,
-                "best mean": full.loc[best, "refit mean"],
+                "best mean": table.loc[best, "refit mean"],
                 "best's range low": low,
                 "best's range high": high,
-                "configurations with 3 seeds": len(full),
+                "configurations with 3 seeds": int((table["refit seeds"] == 3).sum()),
                 "right pick": bool(low <= chosen.mean() <= high),
             }
         ]
