@@ -256,6 +256,9 @@ class TrainingConfig:
     #: put data.sensor_noise on the training windows' inputs (fresh draws every batch; the
     #: targets stay clean), so that the network learns from what a ship's sensors give
     input_noise: bool = False
+    #: train on the output held at data.lower_bounds, as it is served: a forecast below a
+    #: bound costs what one at the bound costs (a loss for a censored signal, a dry probe)
+    censored_loss: bool = False
 
     def __post_init__(self) -> None:
         for key in ("batch_size", "max_epochs", "patience"):
@@ -298,15 +301,16 @@ class RunConfig:
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready form (tuples become lists); :func:`config_from_dict` reverses it.
         The paper's condition (``data.condition`` unset), the default sensor noise, clean
-        training inputs and no lower bounds are left out, so that every config, checkpoint
-        and study fingerprint from before they existed reads the same."""
+        training inputs, the plain MSE and no lower bounds are left out, so that every config,
+        checkpoint and study fingerprint from before they existed reads the same."""
         plain = _plain(dataclasses.asdict(self))
         if plain["data"]["condition"] is None:
             del plain["data"]["condition"]
         if self.data.sensor_noise == SensorNoiseConfig():
             del plain["data"]["sensor_noise"]
-        if not self.training.input_noise:
-            del plain["training"]["input_noise"]
+        for flag in ("input_noise", "censored_loss"):
+            if not getattr(self.training, flag):
+                del plain["training"][flag]
         if not self.data.lower_bounds:
             del plain["data"]["lower_bounds"]
         return plain

@@ -162,13 +162,50 @@ def test_the_guard_is_the_best_gain_in_0_1_and_never_worse_than_the_map(runs, hy
         row = report[variable]
         assert row["val_nrmse_guarded"] == pytest.approx(guarded[k], rel=1e-4, abs=1e-6)
         assert row["val_nrmse_guarded"] <= row["val_nrmse_linear"] * (1 + GUARD_TOLERANCE) + 1e-9
-        assert row["val_nrmse_guarded"] <= row["val_nrmse_hybrid"] * (1 + GUARD_TOLERANCE) + 1e-9
-        # no other gain in [0, 1] does better on validation
+        if not row["held_out"]:
+            continue  # the tolerance path: within the tolerance of the map (above)
+        assert row["val_nrmse_guarded"] < row["val_nrmse_linear"]
+        # a gain that held out: no other gain in [0, 1] does better on validation
         for other in np.linspace(0, 1, 11):
             model.residual_gain[k] = float(other)
             tried = validation_nrmse()[k]
             assert row["val_nrmse_guarded"] <= tried * (1 + GUARD_TOLERANCE) + 1e-6
         model.residual_gain.copy_(gain)
+
+
+def _windows_nrmse(error: np.ndarray, residual: np.ndarray, gain: float) -> float:
+    return float(np.sqrt(np.mean((error - gain * residual) ** 2, axis=1)).mean())
+
+
+def test_a_residual_that_helps_on_both_halves_of_validation_keeps_its_best_gain():
+    from hpo_nowcast.models.training import _guard_gain
+
+    rng = np.random.default_rng(0)
+    residual = rng.normal(size=(200, 30))
+    error = 0.5 * residual + 0.1 * rng.normal(size=(200, 30))
+    gain, held_out = _guard_gain(residual, error)
+    assert held_out and gain == pytest.approx(0.5, abs=0.02)
+    around = [_windows_nrmse(error, residual, g) for g in (gain - 0.01, gain + 0.01)]
+    assert _windows_nrmse(error, residual, gain) <= min(around)
+
+
+def test_a_residual_that_helps_on_one_half_only_gets_the_tolerance_gain_not_its_best():
+    """On the first half the residual is half the error; on the second, noise: the gain fitted
+    on all windows (about 0.4) would lower their NRMSE, but it does not hold out."""
+    from hpo_nowcast.models.training import GUARD_TOLERANCE, _guard_gain
+
+    rng = np.random.default_rng(1)
+    residual = rng.normal(size=(200, 30))
+    error = 0.1 * rng.normal(size=(200, 30))
+    error[:100] += 0.5 * residual[:100]
+    assert _windows_nrmse(error, residual, 0.4) < _windows_nrmse(error, residual, 0.0)
+    gain, held_out = _guard_gain(residual, error)
+    assert not held_out and 0 < gain < 0.05
+    for rows in (slice(None), slice(100, None)):
+        assert (
+            _windows_nrmse(error[rows], residual[rows], gain)
+            <= (1 + GUARD_TOLERANCE) * _windows_nrmse(error[rows], residual[rows], 0.0) + 1e-12
+        )
 
 
 def test_the_guard_is_fitted_without_the_test_windows(runs, hybrid_config):

@@ -224,3 +224,37 @@ def test_a_bounded_target_is_held_at_its_bound_and_so_are_its_baselines(
     assert table.loc["c", ("test", "linear")] != free.loc["c", ("test", "linear")]
     with pytest.raises(ConfigError, match="lower_bounds.z: not a target"):
         prepare_data(tiny_config.replace("data", lower_bounds={"z": 0.0}).data, runs).lower_bound()
+
+
+def test_the_censored_loss_charges_a_forecast_below_the_bound_as_one_at_it(runs, tiny_config):
+    """training.censored_loss: the training loss is the MSE of the output held at the bounds
+    (the plain MSE charges the unclipped output); off, the config reads as before."""
+    from hpo_nowcast.config import RunConfig, config_from_dict
+    from hpo_nowcast.models.training import NowcastModule, build_model
+
+    assert "censored_loss" not in RunConfig().to_dict()["training"]  # fingerprints unchanged
+    config = tiny_config.replace("data", lower_bounds={"c": 0.05})
+    censored = config.replace("training", censored_loss=True)
+    assert config_from_dict(censored.to_dict()) == censored
+    data = prepare_data(config.data, runs)
+    model = build_model(config.model, data)  # bounded, as train builds it
+    assert np.isfinite(model.lower_bound[2])
+    model.set_lower_bound([-np.inf, -np.inf, 0.1])  # scaled: above some untrained outputs
+    module = NowcastModule(model, 1e-3)
+    module.log = lambda *args, **kwargs: None
+    x, y = data.train.tensors()
+    model.train()
+    torch.manual_seed(0)
+    plain = module.training_step((x, y), 0)
+    module.censored = True
+    torch.manual_seed(0)
+    held = module.training_step((x, y), 0)
+    torch.manual_seed(0)
+    out = model(x)
+    assert (out[..., 2] < model.lower_bound[2]).any()  # the case this is about
+    expected = torch.nn.functional.mse_loss(torch.maximum(out, model.lower_bound), y)
+    assert plain.item() == pytest.approx(torch.nn.functional.mse_loss(out, y).item(), rel=1e-6)
+    assert held.item() == pytest.approx(expected.item(), rel=1e-6)
+    assert held.item() != pytest.approx(plain.item(), rel=1e-6)
+    result = train(censored.replace("training", max_epochs=2), data, progress=False)
+    assert np.isfinite(result.best_val_loss)

@@ -53,6 +53,7 @@ class NowcastModule(pl.LightningModule):
         self.optimizer_state = optimizer_state  # a paused training's Adam, to continue it
         # (D,) the sensor-noise std put on the training inputs (scaled), or None
         self.input_noise: torch.Tensor | None = None
+        self.censored = False  # training.censored_loss: the output held at its lower bounds
         self.loss = nn.MSELoss()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -62,7 +63,10 @@ class NowcastModule(pl.LightningModule):
         x, y = batch
         if self.input_noise is not None:  # drawn from torch's stream: resumable, seeded
             x = x + torch.randn_like(x) * self.input_noise.to(x)
-        loss = self.loss(self.model(x), y)
+        out = self.model(x)
+        if self.censored and self.model.lower_bound is not None:
+            out = torch.maximum(out, self.model.lower_bound)  # as validation scores it
+        loss = self.loss(out, y)
         self.log("train_loss", loss, on_step=False, on_epoch=True, prog_bar=True, batch_size=len(x))
         return loss
 
@@ -315,10 +319,13 @@ def fit_residual_gain(model: Seq2Seq, data: PreparedData) -> dict[str, dict[str,
     validation NRMSE of ``linear + g r``, the paper's metric that every table ranks by (the
     mean over windows of the RMS over the horizon; convex in g, so its bounded minimum is
     exact). At g = 0 the channel is the linear map's, so the guarded hybrid is never worse than
-    its own linear part on validation. Where the residual does not help at all, the gain is the
-    largest within :data:`GUARD_TOLERANCE` of the map's NRMSE instead (the band needs a
-    spread). Sets ``model.residual_gain`` and ``model.guard``; returns, per variable, the gain
-    and the validation NRMSE of the linear part, the unguarded and the guarded hybrid.
+    its own linear part on validation. The gain is kept only where the residual helps on
+    held-out windows too (:func:`_guard_gain`: fitted on each contiguous half of the validation
+    windows, it must lower the other half's NRMSE, both ways); elsewhere it is the largest
+    within :data:`GUARD_TOLERANCE` of the map's NRMSE (the band needs a spread). Sets
+    ``model.residual_gain`` and ``model.guard``; returns, per variable, the gain, whether it
+    held out (``held_out``, 1 or 0) and the validation NRMSE of the linear part, the unguarded
+    and the guarded hybrid.
 
     The gain is fitted on the NRMSE, not the MSE that training minimizes: the closed-form MSE
     gain kept residuals that lower a few large errors and add small ones to many windows,
@@ -326,8 +333,6 @@ def fit_residual_gain(model: Seq2Seq, data: PreparedData) -> dict[str, dict[str,
     (``benchmarks/band_defaults.py``, ``band-defaults-guard.csv``): worst variable 1.000 times
     the map with the NRMSE gain, 1.008 with the MSE gain (on the final model).
     """
-    from scipy.optimize import minimize_scalar
-
     if model.skip is None:
         raise ValueError("the guard is the hybrid's (model.skip: linear)")
     windows = data.validation.with_stride(1)
@@ -337,27 +342,8 @@ def fit_residual_gain(model: Seq2Seq, data: PreparedData) -> dict[str, dict[str,
     full = predict(model, windows).astype(np.float64)  # (N, T', K)
     linear = model._linear(x).double().numpy()
     residual, error = full - linear, y.double().numpy() - linear
-    gains = np.ones(len(data.targets))
-    for k in range(len(gains)):
-        r, e = residual[..., k], error[..., k]
-
-        def nrmse_at(g: float, r=r, e=e) -> float:  # per variable, up to its 2-sigma scale
-            return float(np.sqrt(np.mean((e - g * r) ** 2, axis=1)).mean())
-
-        if not np.any(r):
-            continue  # an untrained residual: nothing to guard
-        best = minimize_scalar(nrmse_at, bounds=(0.0, 1.0), method="bounded").x
-        if nrmse_at(best) < nrmse_at(0.0):
-            gains[k] = best
-            continue
-        # Convex with its minimum at 0: the largest g within the tolerance, by bisection.
-        allowed = (1 + GUARD_TOLERANCE) * nrmse_at(0.0)
-        low, high = 0.0, 1.0
-        if nrmse_at(high) > allowed:
-            for _ in range(50):
-                middle = (low + high) / 2
-                low, high = (middle, high) if nrmse_at(middle) <= allowed else (low, middle)
-            gains[k] = low
+    fits = [_guard_gain(residual[..., k], error[..., k]) for k in range(len(data.targets))]
+    gains = np.array([gain for gain, _ in fits])
     model.residual_gain.copy_(torch.as_tensor(gains, dtype=model.residual_gain.dtype))
     truth = data.to_physical(y.numpy())
 
@@ -370,11 +356,63 @@ def fit_residual_gain(model: Seq2Seq, data: PreparedData) -> dict[str, dict[str,
         "val_nrmse_guarded": scores(gains),
     }
     report = {
-        variable: {"gain": float(gains[k]), **{name: float(v[k]) for name, v in table.items()}}
+        variable: {
+            "gain": float(gains[k]),
+            "held_out": float(fits[k][1]),
+            **{name: float(v[k]) for name, v in table.items()},
+        }
         for k, variable in enumerate(data.targets)
     }
     model.guard = report  # recorded in the checkpoint
     return report
+
+
+def _guard_gain(residual: np.ndarray, error: np.ndarray) -> tuple[float, bool]:
+    """One variable's guard gain on its residual (N, T') against the map's error (N, T'), and
+    whether the residual helped on held-out windows.
+
+    The NRMSE-optimal gain over every window is kept only if the gain fitted on each
+    contiguous half of the windows also lowers the other half's NRMSE below the map's: a gain
+    that buys a fraction of a percent on overlapping windows of one sea is noise. Otherwise
+    the tolerance path: the largest gain within :data:`GUARD_TOLERANCE` of the map's NRMSE on
+    every window and on each half.
+    """
+    from scipy.optimize import minimize_scalar
+
+    if not np.any(residual):
+        return 1.0, False  # an untrained residual: nothing to guard
+    everything, half = slice(None), len(residual) // 2
+    first, second = slice(None, half), slice(half, None)
+
+    def nrmse_at(g: float, rows: slice = everything) -> float:  # up to the 2-sigma scale
+        return float(np.sqrt(np.mean((error[rows] - g * residual[rows]) ** 2, axis=1)).mean())
+
+    def fitted(rows: slice) -> float:
+        return minimize_scalar(nrmse_at, bounds=(0.0, 1.0), args=(rows,), method="bounded").x
+
+    best = fitted(everything)
+    held_out = half > 0 and all(
+        nrmse_at(fitted(fit), check) < nrmse_at(0.0, check)
+        for fit, check in ((first, second), (second, first))
+    )
+    if held_out and nrmse_at(best) < nrmse_at(0.0):
+        return best, True
+
+    parts = (everything, first, second) if half > 0 else (everything,)
+
+    def tolerated(g: float) -> bool:  # on every window and on each half
+        return all(
+            nrmse_at(g, rows) <= (1 + GUARD_TOLERANCE) * nrmse_at(0.0, rows) for rows in parts
+        )
+
+    # Each NRMSE is convex in g and tolerated at 0: the largest tolerated g, by bisection.
+    low, high = 0.0, 1.0
+    if tolerated(high):
+        return high, False
+    for _ in range(50):
+        middle = (low + high) / 2
+        low, high = (middle, high) if tolerated(middle) else (low, middle)
+    return low, False
 
 
 def train(
@@ -413,6 +451,7 @@ def train(
         restore_random_states(paused.random, shuffle)
     module = NowcastModule(model, training.learning_rate, paused and paused.optimizer)
     module.input_noise = _input_noise(training, data)
+    module.censored = training.censored_loss
     best, epoch_clock, pause = BestWeights(paused), EpochClock(), Pause(shuffle)
     stopper = _early_stopping(training.patience, paused)
     identity, saving = training_identity(config, data), []
