@@ -39,6 +39,7 @@ training:
   seed: 0
   threads: null             # torch threads; null keeps torch's default
   input_noise: false        # data.sensor_noise on the training inputs (measured worse: docs/model.md)
+  censored_loss: false      # train on the output held at data.lower_bounds (with bounds: better)
 baselines:
   linear_ridge: auto        # the linear map every result is shown next to: its ridge chosen
                             # on validation per target over 0 and 1e-16 .. 1e-1, or a number

@@ -450,8 +450,7 @@ def train(
             return _nothing_left(model, paused, data=data, clock=clock)
         restore_random_states(paused.random, shuffle)
     module = NowcastModule(model, training.learning_rate, paused and paused.optimizer)
-    module.input_noise = _input_noise(training, data)
-    module.censored = training.censored_loss
+    module.input_noise, module.censored = _input_noise(training, data), training.censored_loss
     best, epoch_clock, pause = BestWeights(paused), EpochClock(), Pause(shuffle)
     stopper = _early_stopping(training.patience, paused)
     identity, saving = training_identity(config, data), []
