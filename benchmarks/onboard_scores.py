@@ -14,12 +14,14 @@ the training sea's; the summary's worst ratio is over those.
 Writes ``score-<condition>.csv`` (per variable) and ``summary.csv`` (per condition: the
 means, on board / persistence, the worst moving variable's on board / persistence, model /
 persistence, on board / map, and the fallback share), with ``summary-versions.json``.
-Resumable: a condition whose table exists is read, not scored again.
+Resumable: a condition whose table exists for the same model (its file's SHA-256, in
+``score-<condition>.json``) is read, not scored again; another model's is scored afresh.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
 import sys
@@ -68,13 +70,14 @@ def main() -> None:
     training_sigma = pd.Series(
         scale * (scaler.maximum - scaler.minimum) / 2, index=scaler.variables
     )
+    digest = hashlib.sha256(args.model.read_bytes()).hexdigest()
     rows = []
     for condition in args.conditions:
         path = args.out / f"score-{condition}.csv"
         meta = args.out / f"score-{condition}.json"
-        if path.exists() and meta.exists():
+        extra = json.loads(meta.read_text()) if meta.exists() else {}
+        if path.exists() and extra.get("model_sha256") == digest:
             table = pd.read_csv(path, index_col=0)
-            extra = json.loads(meta.read_text())
         else:
             named = None if condition == "paper" else condition
             records = DataConfig(surrogate_seed=args.seed, condition=named)
@@ -91,6 +94,7 @@ def main() -> None:
                 for v in scaler.variables
             }
             extra = {
+                "model_sha256": digest,
                 "forecasts": board.forecasts,
                 "fallback forecasts": board.alarms,
                 "served": board.served,
