@@ -179,18 +179,26 @@ def parts_of(model, windows: WindowSet) -> tuple[np.ndarray, np.ndarray, np.ndar
     return y.double().numpy(), linear, predict(model, windows).astype(np.float64) - linear
 
 
-def guard_table(checkpoint, data, fresh_all: WindowSet) -> pd.DataFrame:
-    model = checkpoint.model
+def unguarded_parts(model, *sets: WindowSet) -> list[tuple[np.ndarray, ...]]:
+    """:func:`parts_of` each window set with the guard and safety off, as
+    ``training.fit_residual_gain`` fits the guard; the model's own are restored after."""
     kept_gain, kept_safety = model.residual_gain.clone(), model.safety
-    model.safety = None  # the guard is fitted without it (training.fit_residual_gain)
+    model.safety = None
     model.residual_gain.fill_(1.0)
     try:
-        y, linear, residual = parts_of(model, data.validation.with_stride(1))
-        by_nrmse, by_mse = guard_gains(residual, y - linear)
-        truth, fresh_linear, fresh_residual = parts_of(model, fresh_all)
+        return [parts_of(model, windows) for windows in sets]
     finally:
         model.residual_gain.copy_(kept_gain)
         model.safety = kept_safety
+
+
+def guard_table(checkpoint, data, fresh_all: WindowSet) -> pd.DataFrame:
+    model = checkpoint.model
+    kept_gain = model.residual_gain.clone()
+    (y, linear, residual), (truth, fresh_linear, fresh_residual) = unguarded_parts(
+        model, data.validation.with_stride(1), fresh_all
+    )
+    by_nrmse, by_mse = guard_gains(residual, y - linear)
     physical = data.to_physical
     truth = physical(truth)
 

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
-from band_defaults import fresh_windows, parts_of  # benchmarks/, the script's own folder
+from band_defaults import fresh_windows, unguarded_parts  # benchmarks/, the script's own folder
 from provenance import write_versions
 
 from hpo_nowcast.data.windows import prepare_data
@@ -72,16 +72,11 @@ def model_rows(path: Path, seeds: list[int]) -> list[dict]:
     checkpoint = load_checkpoint(path)
     config = checkpoint.config.replace("data", train_stride=1, validation_stride=1)
     data = prepare_data(config.data)
-    model = checkpoint.model
-    kept_gain, kept_safety = model.residual_gain.clone(), model.safety
-    model.safety = None  # the guard is fitted without it, as training.fit_residual_gain does
-    model.residual_gain.fill_(1.0)
-    try:
-        y, linear, residual = parts_of(model, data.validation.with_stride(1))
-        seas = {seed: parts_of(model, fresh_windows(checkpoint, data, seed, 1)) for seed in seeds}
-    finally:
-        model.residual_gain.copy_(kept_gain)
-        model.safety = kept_safety
+    fresh = [fresh_windows(checkpoint, data, seed, 1) for seed in seeds]
+    (y, linear, residual), *parts = unguarded_parts(
+        checkpoint.model, data.validation.with_stride(1), *fresh
+    )
+    seas = dict(zip(seeds, parts, strict=True))
     error = y - linear
     targets = list(data.targets)
     old = np.array(
