@@ -6,7 +6,7 @@ trained, and with it fitted again by this checkout (benchmarks/refit_safety.py),
 
 Writes, per variable: the test NRMSE mean over seeds with its range, before and after, the
 clean-tuned map and persistence, and after / map. Test windows are looked at once, here, to
-report; nothing is chosen on them (the gate is chosen on validation windows).
+report; nothing is chosen on them (the gate is chosen on the training windows).
 """
 
 from __future__ import annotations

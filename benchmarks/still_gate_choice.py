@@ -1,12 +1,14 @@
-"""Which targets should the still gate hold? The model's own choice against two fixed rules.
+"""Which targets should the still gate hold? The model's own choice against other rules.
 
-``safety._still_gate`` gates a target (serves it by persistence while it keeps still over
-the encoder's window) where that lowers its NRMSE on the validation windows. On the main
-job's final model that choice leaves IP3 out (the gate costs it a few percent on validation),
-and off its training sea IP3 then loses to persistence on board. This scores the model's
-deterministic forecast with three gates: as fitted, on both immersion probes, and on every
-target that is also an input; on the validation windows and on every window of fresh seas
-(seed 2 of each ``--conditions``; seed 1 is the scoring sea, never used here).
+The still gate serves a target by persistence while it keeps still over the encoder's
+window. Until the rule of today (``safety._still_gate``: the targets still over at least
+``REST_SHARE`` of the training windows) it was chosen per target where it lowered the NRMSE
+on the validation windows; on the main job's final model that left IP3 out (the gate costs it
+a few percent on validation), and off its training sea IP3 then lost to persistence on board.
+This scores the model's deterministic forecast with four gates: as fitted, that validation
+choice, both immersion probes, and every target that is also an input; on the validation
+windows and on every window of fresh seas (seed 2 of each ``--conditions``; seed 1 is the
+scoring sea, never used here).
 
     python benchmarks/still_gate_choice.py --model FINAL.safetensors
         [--conditions paper sea-state-5 head-seas short-crested]
@@ -43,20 +45,31 @@ ROOT = Path(__file__).resolve().parents[1]
 PROBES = ("ip3", "ip5")
 
 
-def gates(spec: dict, data) -> dict[str, list]:
+def gates(model, spec: dict, data) -> dict[str, list]:
     scale = np.asarray(spec["target_scale"])
+    handed = {k for k, _ in spec["persistence"]}
 
     def gate(names) -> list:
         return [
             [k, data.inputs.index(t), float(STILL_SHARE * scale[k])]
             for k, t in enumerate(data.targets)
-            if t in names and t in data.inputs
+            if t in names and t in data.inputs and k not in handed
         ]
 
+    def validation_nrmse(gated: list) -> np.ndarray:  # scaled, as fit_safety scored it
+        model.safety = Safety(dict(spec, still_persistence=gated), *sizes)
+        windows = data.validation.with_stride(1)
+        error = (windows.tensors()[1].numpy() - predict(model, windows)) / scale
+        return np.mean(np.sqrt(np.mean(error**2, axis=1)), axis=0)
+
+    sizes = len(data.inputs), len(data.targets)
+    every = gate(data.inputs)
+    before, after = validation_nrmse([]), validation_nrmse(every)
     return {
         "as fitted": spec["still_persistence"],
+        "validation choice": [c for c in every if after[c[0]] < before[c[0]]],
         "both probes": gate(PROBES),
-        "every input target": gate(data.inputs),
+        "every input target": every,
     }
 
 
@@ -80,7 +93,7 @@ def main() -> None:
     held = nrmse(truth, data.to_physical(persistence(x, data.inputs, data.targets, y.shape[1])))
     extra = {k: v for k, v in checkpoint.extra.items() if k != "safety"}
     rows, folder = [], Path(tempfile.mkdtemp())
-    for name, gated in gates(spec, data).items():
+    for name, gated in gates(model, spec, data).items():
         model.safety = Safety(
             dict(spec, still_persistence=gated), len(data.inputs), len(data.targets)
         )

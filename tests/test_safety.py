@@ -13,7 +13,7 @@ from hpo_nowcast.config import SensorNoiseConfig, config_from_dict
 from hpo_nowcast.data.windows import Segment, WindowSet, prepare_data
 from hpo_nowcast.errors import ConfigError
 from hpo_nowcast.models.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from hpo_nowcast.models.safety import fit_safety
+from hpo_nowcast.models.safety import REST_SHARE, STILL_SHARE, fit_safety
 from hpo_nowcast.models.training import train
 from hpo_nowcast.onboard.export import export_model
 from hpo_nowcast.onboard.health import BLEND_STEPS, CONFIRM_S, HOLD_S, MODEL, Health
@@ -256,30 +256,29 @@ def test_a_still_window_is_held_at_its_last_value_with_each_samples_spread_kept(
     assert np.all(forecast.upper[:, 2] > forecast.lower[:, 2])  # the model's band, not 0
 
 
-def test_the_still_gate_is_chosen_where_it_lowers_the_validation_error(hybrid):
-    """fit_safety keeps the gate for the targets whose validation NRMSE it lowers, and the
-    recorded validation NRMSE is the gated model's."""
+def test_the_still_gate_holds_the_targets_at_rest_in_training(hybrid):
+    """fit_safety gates the targets still over at least REST_SHARE of the training windows
+    (the clipped channel c, dry most of the time; not the oscillations), whatever the gate
+    does on validation, and the recorded validation NRMSE is the gated model's."""
     path, data, _ = hybrid
     model = load_checkpoint(path).model
     spec = fit_safety(model, data)
-    chosen = {k for k, _, _ in spec["still_persistence"]}
-    assert chosen <= {k for k, t in enumerate(data.targets) if t in data.inputs}
-    assert all(width > 0 for _, _, width in spec["still_persistence"])
-    x, y = data.validation.with_stride(1).tensors()
+    handed = {k for k, _ in spec["persistence"]}
     scale = np.asarray(spec["target_scale"])
-
-    def nrmse_with(gate: list) -> np.ndarray:
-        model.set_safety(dict(spec, still_persistence=gate))
-        model.eval()
-        with torch.no_grad():
-            out = model(x).double().numpy()
-        return np.mean(np.sqrt(np.mean(((y.double().numpy() - out) / scale) ** 2, axis=1)), 0)
-
-    np.testing.assert_allclose(
-        nrmse_with(spec["still_persistence"]), spec["validation_nrmse"]["model"], rtol=1e-6
-    )
-    every = [[2, 2, spec["target_scale"][2] * 0.01]]
-    if 2 in chosen:
-        assert nrmse_with(every)[2] < nrmse_with([])[2]
-    else:
-        assert nrmse_with(every)[2] >= nrmse_with([])[2]
+    x, _ = data.train.with_stride(1).tensors()
+    at_rest = set()
+    for k, target in enumerate(data.targets):
+        window = x[:, :, data.inputs.index(target)].numpy()
+        share = np.mean(window.max(axis=1) - window.min(axis=1) <= STILL_SHARE * scale[k])
+        if share >= REST_SHARE and k not in handed:
+            at_rest.add(k)
+    assert {k for k, _, _ in spec["still_persistence"]} == at_rest
+    assert data.targets.index("c") in at_rest | handed
+    assert not ({data.targets.index("a"), data.targets.index("b")} & at_rest)
+    xv, yv = data.validation.with_stride(1).tensors()
+    model.set_safety(spec)
+    model.eval()
+    with torch.no_grad():
+        out = model(xv).double().numpy()
+    validation = np.mean(np.sqrt(np.mean(((yv.double().numpy() - out) / scale) ** 2, axis=1)), 0)
+    np.testing.assert_allclose(validation, spec["validation_nrmse"]["model"], rtol=1e-6)

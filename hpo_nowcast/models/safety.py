@@ -20,10 +20,13 @@ export format:
   validation is served by persistence (the last observed value).
 - **the still gate**: a target that kept still over the whole window (its range within
   :data:`STILL_SHARE` of its training spread: an immersion probe dry for the encoder's
-  steps) is served by persistence, for the targets where that beat the model on validation
-  windows. A dry probe stays dry more often than the network, which anticipates wetting
-  from the waves, allows; off the training sea (a calmer one, where the probe is dry nearly
-  always) the network's anticipations are what loses to persistence. Monte Carlo
+  steps) is served by persistence, for the targets at rest in training (still over at least
+  :data:`REST_SHARE` of the training windows: the probes). A dry probe stays dry more often
+  than the network, which anticipates wetting from the waves, allows; off the training sea
+  (a calmer one, where the probe is dry nearly always) the network's anticipations are what
+  loses to persistence. The choice is not made on validation windows: on the training sea,
+  where the network has learnt the dry spells, the gate can cost a probe a few percent there
+  and gain it ten times on a calmer sea (docs/measured.md). Monte Carlo
   realizations keep their spread about the held value (their mean is it), so the band stays
   the model's; one realization alone (the deterministic output) is the held value.
 
@@ -60,6 +63,10 @@ BAND_QUANTILE = 0.95
 #: A target is still while it keeps within this share of its training spread (sigma), as
 #: the on-board checks' floor (onboard/health.py SCALE_FLOOR).
 STILL_SHARE = 0.01
+#: The still gate holds a target that kept still over at least this share of the training
+#: windows (the surrogate's probes: 0.18 to 0.99 over the packaged conditions; every other
+#: target at most 0.05 on the paper's sea).
+REST_SHARE = 0.1
 
 
 class Safety(nn.Module):
@@ -214,7 +221,7 @@ def fit_safety(model: nn.Module, data: PreparedData) -> dict[str, Any]:
         if spec["persistence"]:
             model.safety = Safety(spec, x.shape[2], y.shape[2])
             model_nrmse = nrmse(_predict(model, validation))
-        spec["still_persistence"] = _still_gate(model, spec, data, before=model_nrmse, nrmse=nrmse)
+        spec["still_persistence"] = _still_gate(x, spec, data)
         model.safety = Safety(spec, x.shape[2], y.shape[2])  # the spec's later keys join it
         if spec["still_persistence"]:
             model_nrmse = nrmse(_predict(model, validation))
@@ -233,25 +240,26 @@ def fit_safety(model: nn.Module, data: PreparedData) -> dict[str, Any]:
     return spec
 
 
-def _still_gate(model: nn.Module, spec: dict, data: PreparedData, before: np.ndarray, nrmse):
+def _still_gate(x: torch.Tensor, spec: dict, data: PreparedData) -> list[list]:
     """The still gate's ``[target, column, width]`` for the targets (inputs too, not handed
-    over) whose validation NRMSE it lowers, each tried with the gate on every candidate."""
+    over) that kept still over at least :data:`REST_SHARE` of the (batch, T, D) training
+    windows ``x``."""
     handed = {k for k, _ in spec["persistence"]}
     scale = np.asarray(spec["target_scale"])
-    candidates = [
-        [k, data.inputs.index(target), float(STILL_SHARE * scale[k])]
-        for k, target in enumerate(data.targets)
-        if target in data.inputs and k not in handed
-    ]
-    if not candidates:
-        return []
-    trial = dict(spec, still_persistence=candidates)
-    model.safety = Safety(trial, len(data.inputs), len(data.targets))
-    gated = nrmse(_predict(model, data.validation.with_stride(1)))
-    chosen = [c for c in candidates if gated[c[0]] < before[c[0]]]
+    chosen, shares = [], []
+    for k, target in enumerate(data.targets):
+        if target not in data.inputs or k in handed:
+            continue
+        column, width = data.inputs.index(target), float(STILL_SHARE * scale[k])
+        window = x[:, :, column]
+        share = float(((window.amax(dim=1) - window.amin(dim=1)) <= width).double().mean())
+        if share >= REST_SHARE:
+            chosen.append([k, column, width])
+            shares.append(f"{target} {share:.0%}")
     if chosen:
-        names = ", ".join(data.targets[c[0]] for c in chosen)
-        _logger.info("persistence beats the model on still validation windows of %s", names)
+        _logger.info(
+            "still gate (still over this share of training windows): %s", ", ".join(shares)
+        )
     return chosen
 
 
