@@ -65,7 +65,7 @@ BAND_QUANTILE = 0.95
 STILL_SHARE = 0.01
 #: The still gate holds a target that kept still over at least this share of the training
 #: windows (the surrogate's probes: 0.18 to 0.99 over the packaged conditions; every other
-#: target at most 0.05 on the paper's sea).
+#: target but the short-crested sea's surge at most 0.054: benchmarks/still_shares.py).
 REST_SHARE = 0.1
 
 
