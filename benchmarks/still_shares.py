@@ -14,7 +14,6 @@ import sys
 import warnings
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -23,7 +22,7 @@ from provenance import write_versions  # noqa: E402
 from hpo_nowcast.config import DataConfig  # noqa: E402
 from hpo_nowcast.data.conditions import DEFAULT_CONDITION, packaged_conditions  # noqa: E402
 from hpo_nowcast.data.windows import prepare_data  # noqa: E402
-from hpo_nowcast.models.safety import REST_SHARE, STILL_SHARE  # noqa: E402
+from hpo_nowcast.models.safety import REST_SHARE, still_shares  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -41,17 +40,11 @@ def main() -> None:
         data = prepare_data(DataConfig(condition=named))
         x, y = data.train.with_stride(1).tensors()
         scale = 2 * y.double().numpy().reshape(-1, y.shape[2]).std(axis=0)  # as fit_safety
-        for k, target in enumerate(data.targets):
-            if target not in data.inputs:
-                continue
-            window = x[:, :, data.inputs.index(target)].numpy()
-            share = float(
-                np.mean(window.max(axis=1) - window.min(axis=1) <= STILL_SHARE * scale[k])
-            )
+        for k, share in still_shares(x, data, scale).items():
             rows.append(
                 {
                     "condition": condition,
-                    "target": target,
+                    "target": data.targets[k],
                     "still share": share,
                     "gated": share >= REST_SHARE,
                 }

@@ -240,27 +240,33 @@ def fit_safety(model: nn.Module, data: PreparedData) -> dict[str, Any]:
     return spec
 
 
+def still_shares(x: torch.Tensor, data: PreparedData, scale: np.ndarray) -> dict[int, float]:
+    """Per target that is also an input, the share of the (batch, T, D) windows ``x`` over
+    which it kept still (its range within :data:`STILL_SHARE` of ``scale``, its 2 sigma)."""
+    shares = {}
+    for k, target in enumerate(data.targets):
+        if target in data.inputs:
+            window = x[:, :, data.inputs.index(target)]
+            still = (window.amax(dim=1) - window.amin(dim=1)) <= STILL_SHARE * scale[k]
+            shares[k] = float(still.double().mean())
+    return shares
+
+
 def _still_gate(x: torch.Tensor, spec: dict, data: PreparedData) -> list[list]:
     """The still gate's ``[target, column, width]`` for the targets (inputs too, not handed
     over) that kept still over at least :data:`REST_SHARE` of the (batch, T, D) training
     windows ``x``."""
     handed = {k for k, _ in spec["persistence"]}
     scale = np.asarray(spec["target_scale"])
-    chosen, shares = [], []
-    for k, target in enumerate(data.targets):
-        if target not in data.inputs or k in handed:
-            continue
-        column, width = data.inputs.index(target), float(STILL_SHARE * scale[k])
-        window = x[:, :, column]
-        share = float(((window.amax(dim=1) - window.amin(dim=1)) <= width).double().mean())
-        if share >= REST_SHARE:
-            chosen.append([k, column, width])
-            shares.append(f"{target} {share:.0%}")
-    if chosen:
-        _logger.info(
-            "still gate (still over this share of training windows): %s", ", ".join(shares)
-        )
-    return chosen
+    at_rest = {
+        k: share
+        for k, share in still_shares(x, data, scale).items()
+        if share >= REST_SHARE and k not in handed
+    }
+    if at_rest:
+        names = ", ".join(f"{data.targets[k]} {share:.0%}" for k, share in at_rest.items())
+        _logger.info("still gate (still over this share of training windows): %s", names)
+    return [[k, data.inputs.index(data.targets[k]), float(STILL_SHARE * scale[k])] for k in at_rest]
 
 
 def _robust_map(
